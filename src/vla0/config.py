@@ -1,0 +1,153 @@
+"""Configuration: one dataclass per concern, validated on construction, with presets.
+
+``PolicyConfig`` is everything a checkpoint needs to act (saved as ``vla0_config.json``
+beside the weights and the processor): the base model, the action codec (horizon, bins,
+per-dimension min/max), the images, the prompt options, the masked-action augmentation
+used in training, and the default ensembling. Training options live in
+``vla0.train.TrainConfig``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from vla0.codec import ActionCodec
+from vla0.ensemble import EnsembleConfig
+from vla0.errors import UserError
+from vla0.images import ImageConfig
+
+DEFAULT_MODEL = "Qwen/Qwen2.5-VL-3B-Instruct"
+
+
+@dataclass
+class ActionConfig:
+    horizon: int = 8  # H: actions predicted per chunk
+    bins: int = 1000  # B: integers are 0..B
+    low: list[float] | None = None  # per-dimension min of the training actions
+    high: list[float] | None = None  # per-dimension max
+
+    def __post_init__(self):
+        if self.horizon < 1:
+            raise UserError(f"horizon must be >= 1, got {self.horizon}")
+        if self.bins < 1:
+            raise UserError(f"bins must be >= 1, got {self.bins}")
+        if (self.low is None) != (self.high is None):
+            raise UserError("give both action low and high, or neither")
+        if self.low is not None:
+            ActionCodec(self.low, self.high, self.bins)  # validates the statistics
+
+    @property
+    def action_dim(self) -> int | None:
+        return None if self.low is None else len(self.low)
+
+    def codec(self) -> ActionCodec:
+        if self.low is None:
+            raise UserError("the action statistics (low/high) are not set: they come from the dataset")
+        return ActionCodec(self.low, self.high, self.bins)
+
+
+@dataclass
+class PromptConfig:
+    use_state: bool = False  # append the proprioceptive state to the instruction (not in the paper)
+    state_low: list[float] | None = None  # state statistics, used when use_state
+    state_high: list[float] | None = None
+    add_vision_id: bool | None = None  # Qwen's "Picture N:" labels; None = when more than one image
+
+
+@dataclass
+class MaskingConfig:
+    """Masked action augmentation (training only)."""
+
+    enabled: bool = True
+    p_unmasked: float = 0.1  # share of samples left untouched
+    max_fraction: float = 0.4  # masked share of the action characters ~ Uniform(0, max_fraction)
+
+    def __post_init__(self):
+        if not 0 <= self.p_unmasked <= 1:
+            raise UserError(f"p_unmasked must be in [0, 1], got {self.p_unmasked}")
+        if not 0 <= self.max_fraction < 1:
+            raise UserError(f"max_fraction must be in [0, 1), got {self.max_fraction}")
+
+
+@dataclass
+class PolicyConfig:
+    model: str = DEFAULT_MODEL  # hub id or local folder of the base VLM
+    action: ActionConfig = field(default_factory=ActionConfig)
+    images: ImageConfig = field(default_factory=ImageConfig)
+    prompt: PromptConfig = field(default_factory=PromptConfig)
+    masking: MaskingConfig = field(default_factory=MaskingConfig)
+    ensemble: EnsembleConfig = field(default_factory=EnsembleConfig)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PolicyConfig":
+        return from_dict(cls, d)
+
+    def save(self, folder: str | Path) -> None:
+        from vla0.keys import CONFIG_FILE
+
+        path = Path(folder) / CONFIG_FILE
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.to_dict(), indent=2))
+        tmp.replace(path)
+
+    @classmethod
+    def load(cls, folder: str | Path) -> "PolicyConfig":
+        from vla0.keys import CONFIG_FILE
+
+        path = Path(folder) / CONFIG_FILE
+        if not path.is_file():
+            raise UserError(f"{folder} is not a vla0 checkpoint: {CONFIG_FILE} is missing")
+        return cls.from_dict(json.loads(path.read_text()))
+
+
+def from_dict(cls, d: dict):
+    """Build a (nested) dataclass from a dict, rejecting unknown keys by name."""
+    if not isinstance(d, dict):
+        raise UserError(f"expected a mapping for {cls.__name__}, got {type(d).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - set(fields))
+    if unknown:
+        raise UserError(f"unknown {cls.__name__} field(s) {unknown}; known: {sorted(fields)}")
+    kwargs = {}
+    for name, value in d.items():
+        sub = _dataclass_type(fields[name])
+        kwargs[name] = from_dict(sub, value) if sub is not None and isinstance(value, dict) else value
+    return cls(**kwargs)
+
+
+def _dataclass_type(f: dataclasses.Field):
+    factory = f.default_factory if f.default_factory is not dataclasses.MISSING else None
+    if factory is not None and isinstance(factory, type) and dataclasses.is_dataclass(factory):
+        return factory
+    return None
+
+
+# -- presets ------------------------------------------------------------------------
+def libero_policy() -> PolicyConfig:
+    """The paper's LIBERO recipe: Qwen2.5-VL-3B, H 8, B 1000, two tiled 224 crops."""
+    return PolicyConfig(
+        model=DEFAULT_MODEL,
+        action=ActionConfig(horizon=8, bins=1000),
+        images=ImageConfig(cameras=["image", "wrist_image"], size=224, crop_scale=0.875, tile=True),
+        masking=MaskingConfig(enabled=True, p_unmasked=0.1, max_fraction=0.4),
+        ensemble=EnsembleConfig(mode="v1", action_horizon=1, max_chunks=8),
+    )
+
+
+def debug_policy(model: str = "") -> PolicyConfig:
+    """Tiny and fast: a small random model, small images, short horizon."""
+    return PolicyConfig(
+        model=model,
+        action=ActionConfig(horizon=4, bins=100),
+        images=ImageConfig(cameras=["image", "wrist_image"], size=56, crop_scale=0.875, tile=True),
+        ensemble=EnsembleConfig(mode="v1", action_horizon=1, max_chunks=4),
+    )
+
+
+POLICY_PRESETS = {"libero": libero_policy, "debug": debug_policy}

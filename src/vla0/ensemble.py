@@ -1,0 +1,86 @@
+"""Temporal ensembling of predicted action chunks. Pure numpy.
+
+The policy predicts a chunk of H actions every ``action_horizon`` steps. Before each
+new chunk is added, every older chunk drops its first ``action_horizon`` steps (a chunk
+left empty is discarded) and only the newest ``max_chunks`` are kept. The executed
+actions are, per step, the weighted mean of the chunks that cover that step.
+
+Weights, by mode (age 0 = the newest chunk):
+  ``none``  only the newest chunk (no ensembling)
+  ``v1``    newest 1, every older chunk 0.5            (VLA-0 "version 1", the paper's)
+  ``v2``    ``decay ** age``                           (VLA-0 "version 2")
+  ``act``   ``exp(-k * i)``, i = 0 for the oldest chunk (ACT's temporal ensembling)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+MODES = ("none", "v1", "v2", "act")
+
+
+@dataclass
+class EnsembleConfig:
+    mode: str = "v1"
+    action_horizon: int = 1  # steps executed per model call
+    max_chunks: int = 8  # E: chunks kept at most
+    decay: float = 0.5  # w for "v2"
+    act_k: float = 0.01  # k for "act"
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise ValueError(f"ensemble mode must be one of {', '.join(MODES)}; got {self.mode!r}")
+        if self.action_horizon < 1:
+            raise ValueError(f"action_horizon must be >= 1, got {self.action_horizon}")
+        if self.max_chunks < 1:
+            raise ValueError(f"max_chunks must be >= 1, got {self.max_chunks}")
+        if not 0 < self.decay <= 1:
+            raise ValueError(f"decay must be in (0, 1], got {self.decay}")
+
+
+class ActionEnsembler:
+    def __init__(self, config: EnsembleConfig | None = None):
+        self.config = config or EnsembleConfig()
+        self.chunks: list[np.ndarray] = []  # oldest first, each [h_i, D]
+
+    def reset(self) -> None:
+        self.chunks = []
+
+    def _weights(self) -> np.ndarray:
+        n = len(self.chunks)
+        age = np.arange(n - 1, -1, -1, dtype=np.float64)  # oldest first
+        mode = self.config.mode
+        if mode == "none":
+            return (age == 0).astype(np.float64)
+        if mode == "v1":
+            return np.where(age == 0, 1.0, 0.5)
+        if mode == "v2":
+            return self.config.decay**age
+        return np.exp(-self.config.act_k * np.arange(n, dtype=np.float64))
+
+    def add(self, chunk) -> np.ndarray:
+        """Add a new chunk ``[H, D]``; return the next ``action_horizon`` actions to run."""
+        chunk = np.asarray(chunk, dtype=np.float64)
+        if chunk.ndim != 2 or chunk.shape[0] == 0:
+            raise ValueError(f"chunk must have shape [H, D] with H >= 1, got {chunk.shape}")
+        if self.chunks and chunk.shape[1] != self.chunks[0].shape[1]:
+            raise ValueError(f"chunk has {chunk.shape[1]} dims, earlier chunks {self.chunks[0].shape[1]}")
+        step = self.config.action_horizon
+        if self.config.mode == "none":
+            self.chunks = []
+        self.chunks = [c[step:] for c in self.chunks if len(c) > step]
+        self.chunks.append(chunk)
+        self.chunks = self.chunks[-self.config.max_chunks :]
+        return self.current(min(step, len(chunk)))
+
+    def current(self, steps: int) -> np.ndarray:
+        """Weighted mean over chunks for each of the next ``steps`` steps: ``[steps, D]``."""
+        weights = self._weights()
+        out = []
+        for t in range(steps):
+            covering = [(w, c[t]) for w, c in zip(weights, self.chunks) if len(c) > t and w > 0]
+            total = sum(w for w, _ in covering)
+            out.append(sum(w * a for w, a in covering) / total)
+        return np.stack(out)

@@ -1,0 +1,119 @@
+"""Camera images -> the images the VLM sees. Shared by training and the policy at run time.
+
+Training: random crop of ``crop_scale`` of each side, colour jitter (brightness, contrast,
+saturation, hue, in random order), resize to ``size``. Evaluation: centre crop, no jitter.
+With ``tile`` the cameras are placed side by side into one ``size x (n * size)`` image.
+
+Random choices come from a numpy ``Generator`` that the caller passes in, so a sample's
+augmentation is a pure function of its seed (resumed runs reproduce it exactly).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from PIL import Image
+from torchvision.transforms.v2 import functional as F
+
+from vla0.errors import UserError
+
+
+@dataclass
+class ImageConfig:
+    cameras: list[str] = field(default_factory=lambda: ["image", "wrist_image"])  # in prompt order
+    size: int = 224  # side of each camera image fed to the model (multiple of 28)
+    crop_scale: float = 0.875  # crop this fraction of each side (random in training, centre at eval)
+    tile: bool = True  # one image, cameras side by side (paper); False: separate images
+    jitter: bool = True  # colour jitter in training
+    brightness: float = 0.2
+    contrast: float = 0.2
+    saturation: float = 0.2
+    hue: float = 0.05
+
+    def __post_init__(self):
+        if isinstance(self.cameras, str):
+            self.cameras = [c for c in self.cameras.split(",") if c]
+        if not self.cameras:
+            raise UserError("at least one camera is needed")
+        if len(set(self.cameras)) != len(self.cameras):
+            raise UserError(f"cameras listed twice: {self.cameras}")
+        if self.size < 28 or self.size % 28:
+            raise UserError(f"image size must be a multiple of 28 (the vision patch grid), got {self.size}")
+        if not 0 < self.crop_scale <= 1:
+            raise UserError(f"crop_scale must be in (0, 1], got {self.crop_scale}")
+
+    @property
+    def num_images(self) -> int:
+        return 1 if self.tile else len(self.cameras)
+
+    @property
+    def image_shape(self) -> tuple[int, int]:
+        """(height, width) of each image given to the processor."""
+        return (self.size, self.size * len(self.cameras)) if self.tile else (self.size, self.size)
+
+
+def find_camera(images: dict, name: str):
+    """Look a camera up by its exact key, else by its last dotted part ("observation.images.x" -> "x")."""
+    if name in images:
+        return images[name]
+    short = name.rsplit(".", 1)[-1]
+    if short in images:
+        return images[short]
+    raise UserError(f"camera {name!r} not in the observation; it has {sorted(images)}")
+
+
+def _to_tensor(img) -> torch.Tensor:
+    """HWC uint8 (numpy, PIL or CHW tensor) -> CHW uint8 tensor."""
+    if isinstance(img, torch.Tensor):
+        t = img
+        if t.ndim == 3 and t.shape[-1] == 3 and t.shape[0] != 3:
+            t = t.permute(2, 0, 1)
+        if t.dtype != torch.uint8:  # lerobot gives float images in [0, 1]
+            t = (t.float().clamp(0, 1) * 255).round().to(torch.uint8)
+        return t.contiguous()
+    arr = np.asarray(img)
+    if arr.ndim != 3 or arr.shape[-1] != 3:
+        raise UserError(f"camera images must be HxWx3, got shape {arr.shape}")
+    if arr.dtype != np.uint8:
+        arr = (np.clip(arr.astype(np.float32), 0, 1) * 255).round().astype(np.uint8)
+    return torch.from_numpy(np.ascontiguousarray(arr)).permute(2, 0, 1)
+
+
+def _jitter(t: torch.Tensor, cfg: ImageConfig, rng: np.random.Generator) -> torch.Tensor:
+    ops = [
+        lambda x: F.adjust_brightness(x, rng.uniform(1 - cfg.brightness, 1 + cfg.brightness)),
+        lambda x: F.adjust_contrast(x, rng.uniform(1 - cfg.contrast, 1 + cfg.contrast)),
+        lambda x: F.adjust_saturation(x, rng.uniform(1 - cfg.saturation, 1 + cfg.saturation)),
+        lambda x: F.adjust_hue(x, rng.uniform(-cfg.hue, cfg.hue)),
+    ]
+    for i in rng.permutation(len(ops)):
+        t = ops[i](t)
+    return t
+
+
+def transform_camera(img, cfg: ImageConfig, train: bool, rng: np.random.Generator | None = None) -> torch.Tensor:
+    """One camera frame -> ``[3, size, size]`` uint8."""
+    t = _to_tensor(img)
+    h, w = t.shape[-2:]
+    ch, cw = max(1, round(h * cfg.crop_scale)), max(1, round(w * cfg.crop_scale))
+    if train:
+        rng = rng or np.random.default_rng()
+        top, left = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
+    else:
+        top, left = (h - ch) // 2, (w - cw) // 2
+    t = t[:, top : top + ch, left : left + cw]
+    if (ch, cw) != (cfg.size, cfg.size):
+        t = F.resize(t, [cfg.size, cfg.size], antialias=True)
+    if train and cfg.jitter:
+        t = _jitter(t, cfg, rng)
+    return t
+
+
+def prepare_images(images: dict, cfg: ImageConfig, train: bool, rng: np.random.Generator | None = None) -> list:
+    """Named camera frames -> the list of PIL images for the prompt (one if tiled)."""
+    frames = [transform_camera(find_camera(images, c), cfg, train, rng) for c in cfg.cameras]
+    if cfg.tile:
+        frames = [torch.cat(frames, dim=-1)]  # side by side: [3, size, n * size]
+    return [Image.fromarray(f.permute(1, 2, 0).numpy()) for f in frames]

@@ -1,0 +1,49 @@
+"""The policy interface: numpy in, numpy out.
+
+  reset()                       start a new episode (clears ensembling / queued actions)
+  predict_chunk(obs) -> [H, D]  one model call: the next H actions
+  act(obs) -> [D]               the action to execute now
+
+``obs`` is the dict described in ``vla0.keys``. Runners only ever call ``reset`` and
+``act``, so a policy can equally be a local model, a scripted expert or a remote server.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from vla0.ensemble import ActionEnsembler, EnsembleConfig
+
+
+class ChunkPolicy:
+    """Base class: subclasses implement ``predict_chunk``; ``act`` runs the chunks with
+    temporal ensembling, calling the model every ``action_horizon`` steps."""
+
+    def __init__(self, ensemble: EnsembleConfig | None = None):
+        self.ensembler = ActionEnsembler(ensemble or EnsembleConfig())
+        self._queue: list[np.ndarray] = []
+
+    def reset(self) -> None:
+        self.ensembler.reset()
+        self._queue = []
+
+    def predict_chunk(self, obs: dict) -> np.ndarray:  # [H, D]
+        raise NotImplementedError
+
+    def act(self, obs: dict) -> np.ndarray:  # [D]
+        if not self._queue:
+            self._queue = list(self.ensembler.add(self.predict_chunk(obs)))
+        return self._queue.pop(0)
+
+
+class ZeroPolicy(ChunkPolicy):
+    """Always the no-op action (zeros, gripper value configurable): a harness check."""
+
+    def __init__(self, action_dim: int, gripper: float | None = None):
+        super().__init__(EnsembleConfig(mode="none"))
+        self.action = np.zeros(action_dim)
+        if gripper is not None:
+            self.action[-1] = gripper
+
+    def predict_chunk(self, obs: dict) -> np.ndarray:
+        return self.action[None].copy()

@@ -1,0 +1,60 @@
+"""Shared fixtures: the real Qwen2 tokenizer and a tiny random Qwen2.5-VL, built once."""
+
+import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch is imported (ENV.md's thread trap)
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import torch  # noqa: E402
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="session")
+def tiny_model_dir(tmp_path_factory):
+    from vla0.tiny import TinyModelConfig, make_tiny_model
+
+    return make_tiny_model(tmp_path_factory.mktemp("tiny"), TinyModelConfig())
+
+
+@pytest.fixture(scope="session")
+def processor(tiny_model_dir):
+    from transformers import AutoProcessor
+
+    return AutoProcessor.from_pretrained(tiny_model_dir)
+
+
+@pytest.fixture(scope="session")
+def tokenizer(processor):
+    return processor.tokenizer
+
+
+def make_policy_config(model_dir, tile=True, cameras=("image", "wrist_image"), size=56, horizon=4, dims=7, bins=100):
+    from vla0.config import ActionConfig, PolicyConfig
+    from vla0.images import ImageConfig
+
+    return PolicyConfig(
+        model=str(model_dir),
+        action=ActionConfig(horizon=horizon, bins=bins, low=[-1.0] * dims, high=[1.0] * dims),
+        images=ImageConfig(cameras=list(cameras), size=size, tile=tile),
+    )
+
+
+def random_sample(rng, cameras=("image", "wrist_image"), horizon=4, dims=7, side=64, with_actions=True):
+    s = {
+        "images": {c: rng.integers(0, 256, (side, side, 3), dtype=np.uint8) for c in cameras},
+        "instruction": "put the red block in the bowl",
+    }
+    if with_actions:
+        s["actions"] = rng.uniform(-1, 1, (horizon, dims))
+    return s
+
+
+@pytest.fixture(scope="session")
+def tiny_model(tiny_model_dir):
+    from vla0.model import VLA0Model
+
+    return VLA0Model.from_pretrained(str(tiny_model_dir), make_policy_config(tiny_model_dir))
