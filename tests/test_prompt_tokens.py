@@ -71,10 +71,10 @@ def reference_supervised(model, sample):
     images = prepare_images(sample["images"], model.config.images, train=False)
     action_text = model.codec.encode(sample["actions"])
     n_img = model.config.images.num_images
-    kw = dict(add_vision_id=model.add_vision_id)
-    full = render(model.processor, build_messages(model.system, n_img, sample["instruction"], None, action_text),
+    kw = dict(add_vision_id=model.encoder.add_vision_id)
+    full = render(model.processor, build_messages(model.encoder.system, n_img, sample["instruction"], None, action_text),
                   generation_prompt=False, **kw)  # fmt: skip
-    prompt = render(model.processor, build_messages(model.system, n_img, sample["instruction"]), True, **kw)
+    prompt = render(model.processor, build_messages(model.encoder.system, n_img, sample["instruction"]), True, **kw)
     full_ids = model.processor(text=[full], images=[images])["input_ids"][0]
     prompt_ids = model.processor(text=[prompt], images=[images])["input_ids"][0]
     full_ids, prompt_ids = list(full_ids), list(prompt_ids)

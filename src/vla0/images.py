@@ -22,7 +22,7 @@ from vla0.errors import UserError
 
 @dataclass
 class ImageConfig:
-    cameras: list[str] = field(default_factory=lambda: ["image", "wrist_image"])  # in prompt order
+    cameras: list[str] = field(default_factory=lambda: ["image", "wrist_image"])  # in prompt order; [] = all
     size: int = 224  # side of each camera image fed to the model (multiple of 28)
     crop_scale: float = 0.875  # crop this fraction of each side (random in training, centre at eval)
     tile: bool = True  # one image, cameras side by side (paper); False: separate images
@@ -35,8 +35,6 @@ class ImageConfig:
     def __post_init__(self):
         if isinstance(self.cameras, str):
             self.cameras = [c for c in self.cameras.split(",") if c]
-        if not self.cameras:
-            raise UserError("at least one camera is needed")
         if len(set(self.cameras)) != len(self.cameras):
             raise UserError(f"cameras listed twice: {self.cameras}")
         if self.size < 28 or self.size % 28:

@@ -1,0 +1,270 @@
+"""LeRobot datasets as VLA-0 training samples.
+
+``open_dataset`` checks a dataset before any training starts (keys, cameras, finite and
+non-constant actions, episode lengths), computes the per-dimension action min/max, and
+splits held-out episodes. ``FrameDataset`` turns frame ``t`` into a sample whose target is
+actions ``t .. t+H-1`` (lerobot repeats the last action past an episode's end), encoded by
+the same ``SampleEncoder`` the policy uses at run time. ``ShardedBatchSampler`` gives each
+rank its own slice of every global batch, deterministically from (seed, position), which
+makes resumed runs replay exactly what an uninterrupted run would have seen.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vla0.errors import UserError
+from vla0.keys import IMAGES, INSTRUCTION, STATE
+
+# Key names of known datasets: cameras (in prompt order), action, state.
+KEY_PRESETS = {
+    "lerobot/libero": {
+        "cameras": ["observation.images.image", "observation.images.image2"],
+        "action_key": "action",
+        "state_key": "observation.state",
+    },
+    "physical-intelligence/libero": {
+        "cameras": ["image", "wrist_image"],
+        "action_key": "actions",
+        "state_key": "state",
+    },
+}
+LEROBOT_DEFAULTS = {"action_key": "action", "state_key": "observation.state"}
+
+
+@dataclass
+class DataConfig:
+    dataset: str = ""  # hub id or local folder of a LeRobot dataset (format v3.0)
+    keys: str = "auto"  # key preset: auto (by dataset id), lerobot/libero, physical-intelligence/libero, lerobot
+    action_key: str | None = None  # default from the preset ("action")
+    state_key: str | None = None  # default from the preset ("observation.state"); "" = no state
+    val_episodes: int = 0  # the last N episodes are held out for validation
+    drop_short_episodes: bool = False  # skip episodes shorter than the horizon instead of failing
+    video_backend: str = "pyav"
+    num_workers: int = 0  # DataLoader worker processes
+
+
+@dataclass
+class DatasetInfo:
+    """What ``open_dataset`` learned about a dataset."""
+
+    repo_id: str
+    root: Path | None
+    fps: int
+    cameras: list[str]
+    action_key: str
+    state_key: str | None
+    action_low: np.ndarray
+    action_high: np.ndarray
+    state_low: np.ndarray | None
+    state_high: np.ndarray | None
+    train_episodes: list[int]
+    val_episodes: list[int]
+    episode_lengths: dict[int, int]
+    features: dict = field(repr=False, default_factory=dict)
+
+
+def _resolve_source(name: str) -> tuple[str, Path | None]:
+    path = Path(name).expanduser()
+    if path.exists():
+        if not (path / "meta" / "info.json").is_file():
+            raise UserError(f"{name} is not a LeRobot dataset folder (meta/info.json is missing)")
+        return f"local/{path.resolve().name}", path.resolve()
+    if name.startswith((".", "/", "~")) or name.count("/") != 1:
+        raise UserError(f"dataset {name!r} not found: no such folder, and not a hub id of the form owner/name")
+    return name, None
+
+
+def _check_version(info: dict, name: str) -> None:
+    version = str(info.get("codebase_version", "?"))
+    if not version.startswith("v3"):
+        raise UserError(
+            f"dataset {name} is in LeRobot format {version}; vla0 reads v3.0. Convert it with lerobot's "
+            "`python -m lerobot.scripts.convert_dataset_v21_to_v30 --repo-id <id>` (v2.0 data needs lerobot's "
+            "v2.0->v2.1 step first), or use the same data already in v3.0 (LIBERO: `lerobot/libero`)."
+        )
+
+
+def load_lerobot(repo_id: str, root: Path | None, **kwargs):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    try:
+        return LeRobotDataset(repo_id, root=root, **kwargs)
+    except UserError:
+        raise
+    except Exception as e:  # the hub is unreachable, the id is wrong, files are missing
+        where = f"folder {root}" if root else f"hub id {repo_id}"
+        raise UserError(f"cannot open the LeRobot dataset ({where}): {type(e).__name__}: {e}") from e
+
+
+def open_dataset(cfg: DataConfig, cameras: list[str] | None, horizon: int, with_state: bool = False):
+    """Validate the dataset and return (LeRobotDataset, DatasetInfo). Raises UserError on bad input."""
+    if not cfg.dataset:
+        raise UserError("no dataset given: pass --dataset (a LeRobot hub id or a local folder)")
+    repo_id, root = _resolve_source(cfg.dataset)
+    if root is not None:
+        _check_version(json.loads((root / "meta" / "info.json").read_text()), cfg.dataset)
+    preset_name = cfg.keys
+    if preset_name == "auto":
+        preset_name = next((k for k in KEY_PRESETS if cfg.dataset.rstrip("/").endswith(k)), "lerobot")
+    if preset_name != "lerobot" and preset_name not in KEY_PRESETS:
+        raise UserError(f"unknown key preset {cfg.keys!r}; known: auto, lerobot, {', '.join(KEY_PRESETS)}")
+    preset = KEY_PRESETS.get(preset_name, LEROBOT_DEFAULTS)
+    action_key = cfg.action_key or preset["action_key"]
+    state_key = preset["state_key"] if cfg.state_key is None else (cfg.state_key or None)
+
+    ds = load_lerobot(repo_id, root, video_backend=cfg.video_backend)
+    _check_version(ds.meta.info, cfg.dataset)
+    features = ds.meta.features
+    camera_keys = list(ds.meta.camera_keys)
+    cameras = list(cameras or preset.get("cameras") or camera_keys)
+    if not cameras:
+        raise UserError(f"dataset {cfg.dataset} has no camera features; features: {sorted(features)}")
+    missing = [c for c in cameras if c not in features]
+    if missing:
+        raise UserError(f"camera(s) {missing} not in dataset {cfg.dataset}; its cameras are {camera_keys}")
+    not_images = [c for c in cameras if c not in camera_keys]
+    if not_images:
+        raise UserError(f"{not_images} are not image or video features; the cameras are {camera_keys}")
+    for role, key in (("action", action_key), ("state", state_key if with_state else None)):
+        if key is not None and key not in features:
+            raise UserError(f"{role} key {key!r} not in dataset {cfg.dataset}; features: {sorted(features)}")
+    if state_key is not None and state_key not in features:
+        state_key = None
+
+    columns = ds.hf_dataset.with_format("numpy")
+    actions = np.asarray(columns[action_key], dtype=np.float64)
+    episodes = np.asarray(columns["episode_index"])
+    actions = actions.reshape(len(actions), -1)
+    bad = ~np.isfinite(actions)
+    if bad.any():
+        rows = np.flatnonzero(bad.any(axis=1))
+        raise UserError(
+            f"{action_key!r} has NaN/inf in {rows.size} frame(s) (e.g. frame {int(rows[0])} of episode "
+            f"{int(episodes[rows[0]])}, dimension(s) {np.flatnonzero(bad[rows[0]]).tolist()}); clean the data first"
+        )
+    low, high = actions.min(axis=0), actions.max(axis=0)
+    flat = np.flatnonzero(high <= low)
+    if flat.size:
+        raise UserError(
+            f"action dimension(s) {flat.tolist()} of {action_key!r} are constant ({low[flat].tolist()}); "
+            "VLA-0 maps each dimension's min..max to 0..B, so a constant one cannot be encoded: drop it from the data"
+        )
+    state_low = state_high = None
+    if with_state:
+        if state_key is None:
+            raise UserError(f"the state is to go into the prompt but dataset {cfg.dataset} has no state key")
+        states = np.asarray(columns[state_key], dtype=np.float64).reshape(len(actions), -1)
+        if not np.isfinite(states).all():
+            raise UserError(f"{state_key!r} has NaN/inf values")
+        state_low, state_high = states.min(axis=0), states.max(axis=0)
+        same = state_high <= state_low
+        state_high = np.where(same, state_low + 1.0, state_high)  # a constant state dim encodes to 0
+
+    ids, counts = np.unique(episodes, return_counts=True)
+    lengths = {int(e): int(n) for e, n in zip(ids, counts)}
+    short = [e for e, n in lengths.items() if n < horizon]
+    if short and not cfg.drop_short_episodes:
+        raise UserError(
+            f"{len(short)} episode(s) are shorter than the horizon H={horizon} (e.g. episode {short[0]}: "
+            f"{lengths[short[0]]} frames); pass --data.drop-short-episodes true to skip them, or lower the horizon"
+        )
+    usable = [e for e in lengths if e not in short]
+    if cfg.val_episodes >= len(usable):
+        raise UserError(f"--data.val-episodes {cfg.val_episodes} leaves no training episode ({len(usable)} usable)")
+    split = len(usable) - cfg.val_episodes
+    info = DatasetInfo(
+        repo_id=repo_id, root=root, fps=int(ds.meta.fps), cameras=cameras, action_key=action_key,
+        state_key=state_key, action_low=low, action_high=high, state_low=state_low, state_high=state_high,
+        train_episodes=usable[:split], val_episodes=usable[split:], episode_lengths=lengths, features=features,
+    )  # fmt: skip
+    return ds, info
+
+
+def frames_of(ds, episodes: list[int]) -> np.ndarray:
+    """Frame indices (into the whole dataset) of the given episodes, in order."""
+    ep = np.asarray(ds.hf_dataset.with_format("numpy")["episode_index"])
+    return np.flatnonzero(np.isin(ep, episodes))
+
+
+def open_frames(info: DatasetInfo, horizon: int, video_backend: str = "pyav"):
+    """The dataset again, now returning H future actions per frame and uint8 images."""
+    delta = {info.action_key: [i / info.fps for i in range(horizon)]}
+    return load_lerobot(info.repo_id, info.root, delta_timestamps=delta, video_backend=video_backend,
+                        return_uint8=True)  # fmt: skip
+
+
+def to_sample(frame: dict, info: DatasetInfo, with_actions: bool = True) -> dict:
+    """A lerobot frame -> the observation dict of ``vla0.keys`` (+ actions [H, D])."""
+    sample = {
+        IMAGES: {c: frame[c] for c in info.cameras},
+        INSTRUCTION: str(frame["task"]),
+    }
+    if info.state_key is not None:
+        sample[STATE] = np.asarray(frame[info.state_key], dtype=np.float64).reshape(-1)
+    if with_actions:
+        sample["actions"] = np.asarray(frame[info.action_key], dtype=np.float64).reshape(
+            -1, len(info.action_low)
+        )
+    return sample
+
+
+class FrameDataset(torch.utils.data.Dataset):
+    """Indexed by ``(epoch, frame)`` pairs so augmentation is a pure function of them."""
+
+    def __init__(self, lerobot_ds, info: DatasetInfo, encoder, train: bool, seed: int):
+        self.ds = lerobot_ds
+        self.info = info
+        self.encoder = encoder
+        self.train = train
+        self.seed = seed
+
+    def __len__(self) -> int:
+        return len(self.ds)
+
+    def __getitem__(self, key) -> dict:
+        epoch, index = key
+        rng = np.random.default_rng([self.seed, int(epoch), int(index)])
+        feat = self.encoder.encode(to_sample(self.ds[int(index)], self.info), train=self.train, rng=rng)
+        feat["index"] = int(index)
+        return feat
+
+
+class ShardedBatchSampler(torch.utils.data.Sampler):
+    """Yields this rank's micro-batches of ``(epoch, frame)`` keys, forever, from ``start``.
+
+    Every epoch is a fresh permutation of ``frames`` from ``(seed, epoch)``; each global
+    batch of ``world * batch_size`` frames is cut into one disjoint slice per rank (the
+    epoch's tail that does not fill a global batch is dropped).
+    """
+
+    def __init__(self, frames: np.ndarray, batch_size: int, rank: int, world: int, seed: int, start: int = 0):
+        self.frames = np.asarray(frames)
+        self.batch_size, self.rank, self.world, self.seed = batch_size, rank, world, seed
+        self.per_epoch = len(self.frames) // (batch_size * world)
+        if self.per_epoch == 0:
+            raise UserError(
+                f"{len(self.frames)} training frames cannot fill one global batch of {batch_size} x {world} ranks"
+            )
+        self.start = start
+
+    def batch(self, position: int) -> list[tuple[int, int]]:
+        epoch, step = divmod(position, self.per_epoch)
+        perm = np.random.default_rng([self.seed, epoch]).permutation(len(self.frames))
+        g = self.batch_size * self.world
+        mine = perm[step * g + self.rank * self.batch_size : step * g + (self.rank + 1) * self.batch_size]
+        return [(epoch, int(self.frames[i])) for i in mine]
+
+    def __iter__(self):
+        position = self.start
+        while True:
+            yield self.batch(position)
+            position += 1
+
+    def __len__(self) -> int:  # one epoch; the iterator itself is endless
+        return self.per_epoch

@@ -1,0 +1,419 @@
+"""Training: one loop for one CPU, one GPU, or N GPUs on N nodes, through Accelerate.
+
+Launch with ``vla0 train ...`` (one process) or ``accelerate launch -m vla0.cli train ...`` /
+``torchrun --nproc-per-node N -m vla0.cli train ...``. The run folder holds:
+
+  run_config.json          the resolved configuration
+  metrics.jsonl, tb/       losses, learning rate, samples/s, validation
+  checkpoints/step_NNNNNN  policy checkpoints (weights + processor + vla0_config.json)
+                           with training_state/ (optimizer, scheduler, RNG, data position)
+  checkpoints/last         link to the newest complete checkpoint
+
+Checkpoints are written to a temporary folder and renamed into place, so a crash never
+leaves a broken ``last``. ``--resume`` continues from ``last`` exactly: on the CPU a run
+killed and resumed logs the same losses as one that was never interrupted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vla0.config import PolicyConfig, debug_policy, libero_policy
+from vla0.dataset import DataConfig, FrameDataset, ShardedBatchSampler, frames_of, open_dataset, open_frames, to_sample
+from vla0.errors import UserError
+
+STATE_DIR = "training_state"
+TRAINER_STATE = "trainer_state.json"
+
+
+@dataclass
+class TrainConfig:
+    out: str = "runs/vla0"  # run folder
+    steps: int | None = None  # optimizer steps (or give epochs)
+    epochs: float | None = None
+    batch_size: int = 8  # per device, per micro-batch
+    grad_accum: int = 1  # micro-batches per optimizer step (global batch = batch x accum x devices)
+    lr: float = 5e-6
+    scale_lr_by_world: bool = False  # lr x number of processes (the authors' LIBERO config)
+    weight_decay: float = 0.0
+    betas: list[float] = field(default_factory=lambda: [0.9, 0.999])
+    schedule: str = "constant"  # constant | cosine
+    warmup_steps: int = 0
+    max_grad_norm: float = 0.0  # 0 = no clipping (the paper)
+    mixed_precision: str = "auto"  # auto (bf16 on GPU, none on CPU) | bf16 | fp16 | no
+    gradient_checkpointing: bool = False
+    lora_rank: int = 0  # > 0: train LoRA adapters (peft) instead of the full model
+    fsdp: bool = False  # shard parameters/gradients/optimizer (full fine-tuning of 3B on small cards)
+    save_every: int = 1000
+    keep_last: int = 3  # periodic checkpoints kept (0 = all)
+    log_every: int = 10
+    val_every: int = 0  # 0 = validate only at the end (if there are held-out episodes)
+    val_samples: int = 64
+    seed: int = 0
+    threads: int = 0  # torch CPU threads (0 = leave as is)
+    tensorboard: bool = True
+    wandb: bool = False
+    record_samples: bool = False  # write the frame indices each rank trained on (checks sharding)
+
+    def __post_init__(self):
+        if self.schedule not in ("constant", "cosine"):
+            raise UserError(f"schedule must be constant or cosine, got {self.schedule!r}")
+        if self.mixed_precision not in ("auto", "bf16", "fp16", "no"):
+            raise UserError(f"mixed_precision must be auto, bf16, fp16 or no, got {self.mixed_precision!r}")
+        for name in ("batch_size", "grad_accum", "save_every", "log_every"):
+            if getattr(self, name) < 1:
+                raise UserError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.steps is not None and self.steps < 1:
+            raise UserError(f"steps must be >= 1, got {self.steps}")
+        if self.epochs is not None and self.epochs <= 0:
+            raise UserError(f"epochs must be > 0, got {self.epochs}")
+
+
+@dataclass
+class RunConfig:
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+
+def libero_run() -> RunConfig:
+    """The paper's LIBERO recipe (authors' LIBERO config: 24 epochs, batch 8 per GPU)."""
+    policy = libero_policy()
+    policy.images.cameras = []  # from the dataset's key preset
+    return RunConfig(
+        policy=policy,
+        data=DataConfig(dataset="lerobot/libero", keys="lerobot/libero"),
+        train=TrainConfig(epochs=24, batch_size=8, lr=5e-6, mixed_precision="auto", save_every=2000),
+    )
+
+
+def debug_run() -> RunConfig:
+    """A tiny random model (built on the fly) for smoke runs on a CPU."""
+    policy = debug_policy(model="")
+    policy.images.cameras = []  # all the dataset's cameras
+    return RunConfig(
+        policy=policy,
+        train=TrainConfig(steps=20, batch_size=4, lr=1e-3, save_every=10, log_every=1, val_samples=8),
+    )
+
+
+RUN_PRESETS = {"libero": libero_run, "debug": debug_run}
+
+
+# -- checkpoints ---------------------------------------------------------------------
+def checkpoint_dir(out: Path) -> Path:
+    return out / "checkpoints"
+
+
+def last_checkpoint(out: Path) -> Path | None:
+    link = checkpoint_dir(out) / "last"
+    if not link.exists():
+        return None
+    target = link.resolve()
+    if not (target / STATE_DIR / TRAINER_STATE).is_file():
+        return None
+    return target
+
+
+def _publish(tmp: Path, final: Path) -> None:
+    """Rename a fully written checkpoint into place, then repoint ``last`` atomically."""
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    link = final.parent / "last"
+    tmp_link = final.parent / ".last.tmp"
+    if tmp_link.is_symlink() or tmp_link.exists():
+        tmp_link.unlink()
+    tmp_link.symlink_to(final.name)
+    os.replace(tmp_link, link)
+
+
+def _prune(out: Path, keep: int) -> None:
+    if keep <= 0:
+        return
+    steps = sorted(p for p in checkpoint_dir(out).glob("step_*") if p.is_dir())
+    current = last_checkpoint(out)
+    for p in steps[:-keep]:
+        if current is None or p.resolve() != current:
+            shutil.rmtree(p, ignore_errors=True)
+
+
+# -- the loop ------------------------------------------------------------------------
+class _Collate:
+    def __init__(self, encoder):
+        self.encoder = encoder
+
+    def __call__(self, feats):
+        return self.encoder.collate(feats, "right"), [f["index"] for f in feats]
+
+
+def _resolve_model(cfg: RunConfig, out: Path, accelerator) -> str:
+    if cfg.policy.model:
+        return cfg.policy.model
+    tiny = out / "base-model"
+    if accelerator.is_main_process and not (tiny / "config.json").is_file():
+        from vla0.tiny import make_tiny_model
+
+        make_tiny_model(tiny)
+    accelerator.wait_for_everyone()
+    cfg.policy.model = str(tiny)
+    return str(tiny)
+
+
+def _lr_lambda(cfg: TrainConfig, total: int):
+    def f(step: int) -> float:
+        if cfg.warmup_steps and step < cfg.warmup_steps:
+            return (step + 1) / cfg.warmup_steps
+        if cfg.schedule == "cosine":
+            progress = (step - cfg.warmup_steps) / max(1, total - cfg.warmup_steps)
+            return 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+        return 1.0
+
+    return f
+
+
+def _make_accelerator(cfg: TrainConfig):
+    from accelerate import Accelerator
+    from accelerate.utils import set_seed
+
+    mp = cfg.mixed_precision
+    if mp == "auto":
+        mp = "bf16" if torch.cuda.is_available() else "no"
+    kwargs = {}
+    if cfg.fsdp:
+        from accelerate import FullyShardedDataParallelPlugin
+
+        kwargs["fsdp_plugin"] = FullyShardedDataParallelPlugin(
+            auto_wrap_policy="transformer_based_wrap", state_dict_type="FULL_STATE_DICT"
+        )
+    cpu = not torch.cuda.is_available()  # torchrun on CPUs: accelerate only goes distributed (gloo) with cpu=True
+    acc = Accelerator(gradient_accumulation_steps=cfg.grad_accum, mixed_precision=mp, cpu=cpu, **kwargs)
+    set_seed(cfg.seed)
+    return acc
+
+
+def validate(model, val_ds, info, frames: np.ndarray, n: int, batch_size: int) -> dict:
+    """Held-out action L1 (in action units and in bins) and the share of repaired outputs."""
+    pick = frames[np.linspace(0, len(frames) - 1, num=min(n, len(frames))).astype(int)]
+    span = model.codec.span
+    errs, repaired, failed = [], 0, 0
+    for i in range(0, len(pick), batch_size):
+        samples = [to_sample(val_ds[int(j)], info) for j in pick[i : i + batch_size]]
+        results, _ = model.predict([{**s, "actions": None} for s in samples])
+        for r, s in zip(results, samples):
+            errs.append(np.abs(r.actions - s["actions"]))
+            repaired += r.repaired
+            failed += r.failed
+    err = np.stack(errs)  # [N, H, D]
+    return {
+        "val/l1": float(err.mean()),
+        "val/l1_bins": float((err / span * model.codec.bins).mean()),
+        "val/repair_rate": repaired / len(pick),
+        "val/failure_rate": failed / len(pick),
+        "val/samples": len(pick),
+    }
+
+
+def train(cfg: RunConfig, resume: bool = False) -> Path:
+    """Run (or, with ``resume``, continue) training; return the final checkpoint folder."""
+    from vla0.model import VLA0Model
+
+    tc = cfg.train
+    if tc.threads:
+        torch.set_num_threads(tc.threads)
+    out = Path(tc.out)
+    accelerator = _make_accelerator(tc)
+    main = accelerator.is_main_process
+    resume_from = last_checkpoint(out) if resume else None
+    if resume and resume_from is None and main:
+        print(f"no checkpoint in {checkpoint_dir(out)}; starting from scratch")
+    if resume_from is None and (out / "run_config.json").exists() and last_checkpoint(out) is not None:
+        raise UserError(f"{out} already holds a run; pass --resume to continue it, or choose another --out")
+
+    # Everything the user could have got wrong is checked before the model is loaded.
+    pc = cfg.policy
+    ds, info = open_dataset(cfg.data, cameras=pc.images.cameras or None, horizon=pc.action.horizon,
+                                 with_state=pc.prompt.use_state)  # fmt: skip
+    pc.images.cameras = info.cameras
+    pc.action.low, pc.action.high = info.action_low.tolist(), info.action_high.tolist()
+    pc.action.__post_init__()
+    if pc.prompt.use_state:
+        pc.prompt.state_low, pc.prompt.state_high = info.state_low.tolist(), info.state_high.tolist()
+    frames = frames_of(ds, info.train_episodes)
+    val_frames = frames_of(ds, info.val_episodes) if info.val_episodes else np.empty(0, int)
+    del ds
+    model_path = _resolve_model(cfg, out, accelerator)
+
+    out.mkdir(parents=True, exist_ok=True)
+    if main:
+        (out / "run_config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
+
+    model = VLA0Model.from_pretrained(model_path, pc)
+    if tc.gradient_checkpointing:
+        model.vlm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+    if tc.lora_rank:
+        model.vlm = _add_lora(model.vlm, tc.lora_rank)
+        model.loss_module.vlm = model.vlm
+
+    world, rank = accelerator.num_processes, accelerator.process_index
+    steps_per_epoch = len(frames) // (tc.batch_size * world * tc.grad_accum)
+    if steps_per_epoch == 0:
+        raise UserError(f"{len(frames)} frames cannot fill one step of {tc.batch_size}x{tc.grad_accum}x{world}")
+    total = tc.steps if tc.steps is not None else max(1, round((tc.epochs or 1) * steps_per_epoch))
+
+    lr = tc.lr * (world if tc.scale_lr_by_world else 1)
+    params = [p for p in model.vlm.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=lr, betas=tuple(tc.betas), weight_decay=tc.weight_decay)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _lr_lambda(tc, total))
+    module, optimizer, scheduler = accelerator.prepare(model.loss_module, optimizer, scheduler)
+
+    step = 0
+    if resume_from is not None:
+        accelerator.load_state(str(resume_from / STATE_DIR))
+        step = json.loads((resume_from / STATE_DIR / TRAINER_STATE).read_text())["step"]
+        if main:
+            print(f"resumed from {resume_from} at step {step}")
+    if step >= total:
+        if main:
+            print(f"already trained for {step} of {total} steps")
+        return resume_from
+
+    train_ds = FrameDataset(open_frames(info, pc.action.horizon, cfg.data.video_backend), info, model.encoder,
+                            train=True, seed=tc.seed)  # fmt: skip
+    sampler = ShardedBatchSampler(frames, tc.batch_size, rank, world, tc.seed, start=step * tc.grad_accum)
+    loader = torch.utils.data.DataLoader(train_ds, batch_sampler=sampler, collate_fn=_Collate(model.encoder),
+                                         num_workers=cfg.data.num_workers)  # fmt: skip
+    logger = _Logger(out, cfg, main)
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=total, initial=step, disable=not main, desc="train", dynamic_ncols=True)
+    module.train()
+    it = iter(loader)
+    t_last, samples_since = time.perf_counter(), 0
+    data_time = compute_time = 0.0
+    while step < total:
+        losses = []
+        for _ in range(tc.grad_accum):
+            t0 = time.perf_counter()
+            batch, indices = next(it)
+            t1 = time.perf_counter()
+            with accelerator.accumulate(module):
+                loss = module(**{k: v.to(accelerator.device) for k, v in batch.items()})
+                accelerator.backward(loss)
+                if tc.max_grad_norm > 0 and accelerator.sync_gradients:
+                    accelerator.clip_grad_norm_(module.parameters(), tc.max_grad_norm)
+                optimizer.step()
+                scheduler.step()
+                optimizer.zero_grad()
+            losses.append(loss.detach())
+            data_time += t1 - t0
+            compute_time += time.perf_counter() - t1
+            samples_since += len(indices) * world
+            if tc.record_samples:
+                with open(out / f"samples_rank{rank}.jsonl", "a") as f:
+                    f.write(json.dumps({"step": step, "indices": indices}) + "\n")
+        step += 1
+        step_loss = accelerator.reduce(torch.stack(losses).mean(), reduction="mean").item()
+        bar.update(1)
+        if step % tc.log_every == 0 or step == total:
+            now = time.perf_counter()
+            rate = samples_since / (now - t_last)
+            logger.log(step, {"loss": step_loss, "lr": scheduler.get_last_lr()[0], "samples_per_s": rate,
+                              "data_s": data_time, "compute_s": compute_time})  # fmt: skip
+            bar.set_postfix(loss=f"{step_loss:.4f}", sps=f"{rate:.1f}")
+            t_last, samples_since, data_time, compute_time = now, 0, 0.0, 0.0
+        do_val = len(val_frames) and ((tc.val_every and step % tc.val_every == 0) or step == total)
+        if do_val:
+            if main:
+                logger.log(step, validate(model, train_ds.ds, info, val_frames, tc.val_samples, tc.batch_size))
+            accelerator.wait_for_everyone()
+            module.train()
+        if step % tc.save_every == 0 or step == total:
+            _save(accelerator, model, out, step, tc.keep_last)
+    bar.close()
+    logger.close()
+    return last_checkpoint(out)
+
+
+def _save(accelerator, model: "VLA0Model", out: Path, step: int, keep_last: int) -> None:
+    ckpts = checkpoint_dir(out)
+    final = ckpts / f"step_{step:06d}"
+    tmp = ckpts / f".tmp-step_{step:06d}"
+    if accelerator.is_main_process:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        tmp.mkdir(parents=True)
+    accelerator.wait_for_everyone()
+    accelerator.save_state(str(tmp / STATE_DIR))  # optimizer, scheduler, RNG states (all ranks)
+    state_dict = accelerator.get_state_dict(model.loss_module)
+    if accelerator.is_main_process:
+        vlm = accelerator.unwrap_model(model.loss_module).vlm
+        prefix = "vlm."
+        weights = {k[len(prefix) :]: v for k, v in state_dict.items() if k.startswith(prefix)}
+        if hasattr(vlm, "merge_and_unload"):  # LoRA: the policy checkpoint holds merged weights
+            import copy
+
+            vlm = copy.deepcopy(vlm).merge_and_unload()
+            weights = None
+        vlm.save_pretrained(tmp, state_dict=weights)
+        model.processor.save_pretrained(tmp)
+        model.config.save(tmp)
+        (tmp / STATE_DIR / TRAINER_STATE).write_text(json.dumps({"step": step}))
+        _publish(tmp, final)
+        _prune(out, keep_last)
+    accelerator.wait_for_everyone()
+
+
+def _add_lora(vlm, rank: int):
+    try:
+        from peft import LoraConfig, get_peft_model
+    except ImportError as e:
+        raise UserError("LoRA needs peft: pip install 'vla0[lora]'") from e
+    targets = ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"]
+    return get_peft_model(vlm, LoraConfig(r=rank, lora_alpha=2 * rank, target_modules=targets))
+
+
+class _Logger:
+    def __init__(self, out: Path, cfg: RunConfig, main: bool):
+        self.main = main
+        self.path = out / "metrics.jsonl"
+        self.tb = self.wandb = None
+        if not main:
+            return
+        if cfg.train.tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.tb = SummaryWriter(str(out / "tb"))
+        if cfg.train.wandb:
+            try:
+                import wandb
+            except ImportError as e:
+                raise UserError("--train.wandb needs the wandb package: pip install wandb") from e
+            self.wandb = wandb.init(project="vla0", config=dataclasses.asdict(cfg), dir=str(out))
+
+    def log(self, step: int, values: dict) -> None:
+        if not self.main:
+            return
+        with open(self.path, "a") as f:
+            f.write(json.dumps({"step": step, "time": time.time(), **values}) + "\n")
+        for k, v in values.items():
+            if self.tb is not None:
+                self.tb.add_scalar(k, v, step)
+        if self.wandb is not None:
+            self.wandb.log(values, step=step)
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
+        if self.wandb is not None:
+            self.wandb.finish()

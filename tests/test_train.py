@@ -1,0 +1,207 @@
+"""Data and training on small LeRobot datasets made here: samples, CLI runs, checkpoints,
+SIGKILL-and-resume equality, disjoint shards across two gloo processes, bad input."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from lerobot_utils import make_dataset
+
+from vla0.dataset import DataConfig, ShardedBatchSampler, frames_of, open_dataset, open_frames, to_sample
+from vla0.errors import UserError
+
+ENV = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "HF_HUB_OFFLINE": "1", "PYTHONUNBUFFERED": "1"}
+
+
+def ramp(e, t):
+    return [t / 10, e, np.sin(t), 0.5 * t]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return make_dataset(tmp_path_factory.mktemp("data") / "two_cams", episodes=3, length=12, action_fn=ramp)
+
+
+@pytest.fixture(scope="module")
+def video_dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data") / "odd_keys_video"
+    return make_dataset(root, episodes=2, length=8, cameras=("cam.left top", "observation.images.side"),
+                        action_key="robot_action", state_key=None, video=True, dims=3)  # fmt: skip
+
+
+def test_samples_have_future_actions_padding_and_stats(dataset):
+    ds, info = open_dataset(DataConfig(dataset=str(dataset), val_episodes=1), None, horizon=4)
+    assert info.cameras == ["observation.images.front", "observation.images.wrist"]
+    assert info.train_episodes == [0, 1] and info.val_episodes == [2]
+    np.testing.assert_allclose(info.action_low, [0, 0, np.sin(np.arange(12)).min(), 0], atol=1e-6)
+    np.testing.assert_allclose(info.action_high, [1.1, 2, np.sin(np.arange(12)).max(), 5.5], atol=1e-6)
+    frames = open_frames(info, horizon=4)
+    first = to_sample(frames[0], info)
+    np.testing.assert_allclose(first["actions"], [ramp(0, t) for t in range(4)], atol=1e-6)
+    last = to_sample(frames[11], info)  # last frame of episode 0: the chunk repeats it
+    np.testing.assert_allclose(last["actions"], [ramp(0, 11)] * 4, atol=1e-6)
+    assert first["instruction"] == "task number 0" and first["state"].shape == (3,)
+    assert set(first["images"]) == set(info.cameras)
+    assert list(frames_of(ds, [1])) == list(range(12, 24))
+
+
+def test_video_dataset_with_odd_keys(video_dataset):
+    _, info = open_dataset(DataConfig(dataset=str(video_dataset), action_key="robot_action"), None, horizon=2)
+    assert info.cameras == ["cam.left top", "observation.images.side"] and info.state_key is None
+    s = to_sample(open_frames(info, 2)[3], info)
+    assert s["actions"].shape == (2, 3)
+    assert tuple(s["images"]["cam.left top"].shape) == (3, 32, 32)
+
+
+def test_sharded_sampler_is_disjoint_and_deterministic():
+    frames = np.arange(100, 150)
+    a = ShardedBatchSampler(frames, 4, rank=0, world=2, seed=3)
+    b = ShardedBatchSampler(frames, 4, rank=1, world=2, seed=3)
+    for pos in range(a.per_epoch):
+        ia, ib = {i for _, i in a.batch(pos)}, {i for _, i in b.batch(pos)}
+        assert not ia & ib and len(ia) == len(ib) == 4
+    one_epoch = [i for pos in range(a.per_epoch) for s in (a, b) for _, i in s.batch(pos)]
+    assert len(set(one_epoch)) == len(one_epoch) == 48  # 50 frames, tail of 2 dropped
+    resumed = ShardedBatchSampler(frames, 4, rank=0, world=2, seed=3, start=5)
+    assert next(iter(resumed)) == a.batch(5)
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"dataset": "/nonexistent/data"}, "not found"),
+        ({"dataset": "not-a-hub-id"}, "not found"),
+        ({"action_key": "actions"}, "action key 'actions' not in dataset"),
+    ],
+)
+def test_bad_dataset_arguments(dataset, kwargs, message):
+    cfg = DataConfig(**{"dataset": str(dataset), **kwargs})
+    with pytest.raises(UserError, match=message):
+        open_dataset(cfg, None, horizon=4)
+
+
+def test_unknown_camera_lists_available(dataset):
+    with pytest.raises(UserError, match=r"not in dataset .* its cameras are \['observation.images.front'"):
+        open_dataset(DataConfig(dataset=str(dataset)), ["observation.images.top"], horizon=4)
+
+
+def test_nan_constant_and_short_episodes_rejected(tmp_path):
+    nan = make_dataset(tmp_path / "nan", episodes=1, length=5, dims=2,
+                       action_fn=lambda e, t: [t, np.nan if t == 3 else 1.0])  # fmt: skip
+    with pytest.raises(UserError, match="NaN/inf in 1 frame"):
+        open_dataset(DataConfig(dataset=str(nan)), None, horizon=2)
+    const = make_dataset(tmp_path / "const", episodes=1, length=5, dims=2, action_fn=lambda e, t: [t, 0.25])
+    with pytest.raises(UserError, match=r"dimension\(s\) \[1\] .* are constant"):
+        open_dataset(DataConfig(dataset=str(const)), None, horizon=2)
+    short = make_dataset(tmp_path / "short", lengths=[6, 2, 6], dims=2)
+    with pytest.raises(UserError, match="shorter than the horizon H=4 .*episode 1: 2 frames"):
+        open_dataset(DataConfig(dataset=str(short)), None, horizon=4)
+    _, info = open_dataset(DataConfig(dataset=str(short), drop_short_episodes=True), None, horizon=4)
+    assert info.train_episodes == [0, 2]
+
+
+def test_v2_dataset_gets_conversion_message(tmp_path):
+    root = tmp_path / "old"
+    (root / "meta").mkdir(parents=True)
+    (root / "meta" / "info.json").write_text(json.dumps({"codebase_version": "v2.0"}))
+    with pytest.raises(UserError, match="format v2.0; vla0 reads v3.0.*lerobot/libero"):
+        open_dataset(DataConfig(dataset=str(root)), None, horizon=4)
+
+
+def _train_cmd(data, model, out, steps, extra=()):
+    return [sys.executable, "-m", "vla0.cli", "train", "--preset", "debug", "--dataset", str(data), "--model",
+            str(model), "--out", str(out), "--steps", str(steps), "--batch-size", "2", "--save-every", "2",
+            "--train.log-every", "1", "--train.threads", "1", "--train.tensorboard", "false", *extra]  # fmt: skip
+
+
+def _losses(out: Path) -> dict[int, float]:
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    return {r["step"]: r["loss"] for r in rows if "loss" in r}  # a re-run step overwrites the killed one
+
+
+def test_cli_trains_checkpoints_and_policy_acts(dataset, tiny_model_dir, tmp_path):
+    out = tmp_path / "run"
+    r = subprocess.run(_train_cmd(dataset, tiny_model_dir, out, 4, ["--data.val-episodes", "1",
+                       "--train.val-samples", "2"]), env=ENV, capture_output=True, text=True)  # fmt: skip
+    assert r.returncode == 0, r.stderr[-3000:]
+    saved = json.loads((out / "run_config.json").read_text())
+    assert saved["train"]["steps"] == 4 and saved["policy"]["images"]["cameras"] == [
+        "observation.images.front", "observation.images.wrist"]  # fmt: skip
+    rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in rows if "loss" in x] == [1, 2, 3, 4]
+    assert any("val/l1" in x and "val/repair_rate" in x for x in rows)
+    last = (out / "checkpoints" / "last").resolve()
+    assert last.name == "step_000004"
+    from vla0.policy import Policy
+
+    policy = Policy.from_pretrained(last, device="cpu")
+    frames = open_frames(open_dataset(DataConfig(dataset=str(dataset)), None, 4)[1], 4)
+    obs = to_sample(frames[0], open_dataset(DataConfig(dataset=str(dataset)), None, 4)[1], with_actions=False)
+    obs["images"] = {k.rsplit(".", 1)[-1]: v.permute(1, 2, 0).numpy() for k, v in obs["images"].items()}
+    a = policy.act(obs)
+    assert a.shape == (4,) and np.isfinite(a).all()
+    assert np.all(a >= policy.model.codec.low - 1e-9) and np.all(a <= policy.model.codec.high + 1e-9)
+    # a second run into the same folder without --resume must not overwrite it
+    again = subprocess.run(_train_cmd(dataset, tiny_model_dir, out, 4), env=ENV, capture_output=True, text=True)
+    assert again.returncode == 2 and "pass --resume" in again.stderr
+
+
+def test_sigkill_and_resume_reproduces_the_losses(dataset, tiny_model_dir, tmp_path):
+    steps = 8
+    ref = tmp_path / "uninterrupted"
+    r = subprocess.run(_train_cmd(dataset, tiny_model_dir, ref, steps), env=ENV, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-3000:]
+
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(_train_cmd(dataset, tiny_model_dir, out, steps), env=ENV,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    deadline = time.time() + 300
+    while time.time() < deadline:  # kill once step 4 is checkpointed and step 5 has been logged
+        if (out / "checkpoints" / "step_000004").is_dir() and max(_losses(out), default=0) >= 5:
+            break
+        if proc.poll() is not None:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert max(_losses(out)) < steps, "the run finished before it could be killed"
+    r = subprocess.run(_train_cmd(dataset, tiny_model_dir, out, steps, ["--resume"]), env=ENV,
+                       capture_output=True, text=True)  # fmt: skip
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "resumed from" in r.stdout
+    a, b = _losses(ref), _losses(out)
+    assert sorted(a) == sorted(b) == list(range(1, steps + 1))
+    assert [a[s] for s in a] == [b[s] for s in a]  # bit-identical on the CPU
+
+
+def test_two_gloo_processes_see_disjoint_shards(dataset, tiny_model_dir, tmp_path):
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29533",
+           "-m", "vla0.cli", *_train_cmd(dataset, tiny_model_dir, out, 3, ["--train.record-samples", "true"])[3:]]  # fmt: skip
+    r = subprocess.run(cmd, env=ENV, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    seen = {}
+    for rank in (0, 1):
+        rows = [json.loads(x) for x in (out / f"samples_rank{rank}.jsonl").read_text().splitlines()]
+        seen[rank] = [tuple(row["indices"]) for row in rows]
+    assert len(seen[0]) == len(seen[1]) == 3
+    for s0, s1 in zip(seen[0], seen[1]):
+        assert not set(s0) & set(s1)
+    assert (out / "checkpoints" / "last" / "model.safetensors").is_file()
+
+
+def test_cli_bad_input_is_one_clear_line(dataset, tiny_model_dir, tmp_path):
+    r = subprocess.run(_train_cmd(dataset, tiny_model_dir, tmp_path / "x", 2, ["--cameras", "observation.images.nope"]),
+                       env=ENV, capture_output=True, text=True)  # fmt: skip
+    assert r.returncode == 2
+    assert "vla0 train: error: camera(s) ['observation.images.nope'] not in dataset" in r.stderr
+    assert "Traceback" not in r.stderr
+    r = subprocess.run(_train_cmd(dataset, tiny_model_dir, tmp_path / "y", 2, ["--train.lr", "fast"]),
+                       env=ENV, capture_output=True, text=True)  # fmt: skip
+    assert r.returncode == 2 and "--train.lr" in r.stderr and "Traceback" not in r.stderr
