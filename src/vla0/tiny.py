@@ -10,6 +10,7 @@ plain ``transformers`` ``from_pretrained`` and with ``vla0.model.VLA0Model.from_
 
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -58,11 +59,14 @@ class TinyModelConfig:
     vision_depth: int = 2
     vision_heads: int = 4
     vision_intermediate_size: int = 128
+    vocab_size: int = 0  # 0: the real Qwen2 vocabulary; N: a byte-level BPE of N tokens trained here
     seed: int = 0
 
     def __post_init__(self):
+        if self.vocab_size and self.vocab_size < 300:
+            raise UserError("vocab_size must be 0 (the real Qwen vocabulary) or at least 300 (256 bytes + merges)")
         for name, value in asdict(self).items():
-            if name != "seed" and (not isinstance(value, int) or value < 1):
+            if name not in ("seed", "vocab_size") and (not isinstance(value, int) or value < 1):
                 raise UserError(f"{name} must be a positive integer, got {value!r}")
         if self.hidden_size % self.num_heads or (self.hidden_size // self.num_heads) % 2:
             raise UserError("hidden_size / num_heads must be an even whole number (the head size)")
@@ -85,7 +89,6 @@ def _tiktoken_file() -> Path:
 
 def build_qwen2_tokenizer():
     """The real Qwen2/Qwen2.5 tokenizer (151,643 BPE tokens + Qwen's special tokens)."""
-    from tokenizers import AddedToken
     from transformers import Qwen2Tokenizer
     from transformers.convert_slow_tokenizer import TikTokenConverter
     from transformers.models.qwen2.tokenization_qwen2 import PRETOKENIZE_REGEX
@@ -93,17 +96,58 @@ def build_qwen2_tokenizer():
     path = str(_tiktoken_file())
     vocab, merges = TikTokenConverter(vocab_file=path, pattern=PRETOKENIZE_REGEX).extract_vocab_merges_from_model(path)
     tok = Qwen2Tokenizer(vocab=vocab, merges=merges, unk_token=None, eos_token=None, pad_token=None)
+    return _finish_tokenizer(tok, len(vocab))
+
+
+def _finish_tokenizer(tok, base: int):
+    """Add Qwen's special tokens after the ``base`` BPE tokens, in Qwen's order; set eos/pad/template."""
+    from tokenizers import AddedToken
+
     # Added one by one and checked, so that a change in transformers cannot shift the ids.
     for i, token in enumerate(QWEN_SPECIAL_TOKENS + QWEN_PLAIN_ADDED_TOKENS):
         special = token in QWEN_SPECIAL_TOKENS
         tok.add_tokens([AddedToken(token, special=special, normalized=False)], special_tokens=special)
         got = tok.convert_tokens_to_ids(token)
-        if got != len(vocab) + i:
-            raise RuntimeError(f"{token} got id {got}, expected {len(vocab) + i}")
+        if got != base + i:
+            raise RuntimeError(f"{token} got id {got}, expected {base + i}")
     tok.eos_token = "<|im_end|>"
     tok.pad_token = "<|endoftext|>"
     tok.chat_template = QWEN2_VL_CHAT_TEMPLATE
     return tok
+
+
+def _small_vocab_corpus() -> list[str]:
+    from vla0.prompt import system_prompt
+
+    rng = __import__("random").Random(0)
+    lines = [system_prompt(h, d, b) for h in (1, 2, 4, 8, 16) for d in (4, 6, 7) for b in (100, 250, 1000)]
+    lines += [" ".join(str(rng.randint(0, 1000)) for _ in range(40)) for _ in range(200)]
+    lines += ["Picture 1: Picture 2: State: put the red block in the bowl, open the top drawer, press the button "
+              "from the top, reach the goal, pick up the object and place it at the goal, push the puck"]
+    return lines
+
+
+def build_small_tokenizer(vocab_size: int):
+    """A byte-level BPE trained here with Qwen2's pre-tokenisation (digits and spaces single),
+    plus Qwen's special tokens: the Qwen2 tokenizer's behaviour with a few hundred rows."""
+    from tokenizers import Regex, Tokenizer, decoders, models, pre_tokenizers, trainers
+    from transformers import Qwen2Tokenizer
+    from transformers.models.qwen2.tokenization_qwen2 import PRETOKENIZE_REGEX
+
+    bpe = Tokenizer(models.BPE())
+    bpe.pre_tokenizer = pre_tokenizers.Sequence([
+        pre_tokenizers.Split(Regex(PRETOKENIZE_REGEX), behavior="isolated"),
+        pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=False),
+    ])  # fmt: skip
+    bpe.decoder = decoders.ByteLevel()
+    n_added = len(QWEN_SPECIAL_TOKENS) + len(QWEN_PLAIN_ADDED_TOKENS)
+    trainer = trainers.BpeTrainer(vocab_size=vocab_size - n_added, show_progress=False,
+                                  initial_alphabet=pre_tokenizers.ByteLevel.alphabet())  # fmt: skip
+    bpe.train_from_iterator(_small_vocab_corpus(), trainer)
+    model = json.loads(bpe.to_str())["model"]
+    merges = [tuple(m.split(" ")) if isinstance(m, str) else tuple(m) for m in model["merges"]]
+    return _finish_tokenizer(Qwen2Tokenizer(vocab=model["vocab"], merges=merges, unk_token=None, eos_token=None,
+                                            pad_token=None), len(model["vocab"]))  # fmt: skip
 
 
 def build_tiny_processor(tokenizer=None):
@@ -128,14 +172,17 @@ def build_tiny_model(config: TinyModelConfig | None = None, tokenizer=None):
 
     cfg = config or TinyModelConfig()
     ids = {t: 151643 + i for i, t in enumerate(QWEN_SPECIAL_TOKENS)}
+    rows = QWEN_VOCAB_ROWS
     if tokenizer is not None:
         ids = {t: tokenizer.convert_tokens_to_ids(t) for t in QWEN_SPECIAL_TOKENS}
+        if cfg.vocab_size:
+            rows = -(-len(tokenizer) // 64) * 64  # embedding rows, padded as Qwen pads its own
     half_head = cfg.hidden_size // cfg.num_heads // 2
     # mrope_section (temporal, height, width) must sum to head_dim / 2.
     t_sec = half_head - 2 * (half_head * 3 // 8)
     mrope = [t_sec, half_head * 3 // 8, half_head * 3 // 8]
     text_config = dict(
-        vocab_size=QWEN_VOCAB_ROWS,
+        vocab_size=rows,
         hidden_size=cfg.hidden_size,
         intermediate_size=cfg.intermediate_size,
         num_hidden_layers=cfg.num_layers,
@@ -181,8 +228,9 @@ def make_tiny_model(out_dir: str | Path, config: TinyModelConfig | None = None) 
     """Build and save the tiny model and its processor into ``out_dir``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    processor = build_tiny_processor()
-    model = build_tiny_model(config, processor.tokenizer)
+    cfg = config or TinyModelConfig()
+    processor = build_tiny_processor(build_small_tokenizer(cfg.vocab_size) if cfg.vocab_size else None)
+    model = build_tiny_model(cfg, processor.tokenizer)
     model.save_pretrained(out)
     processor.save_pretrained(out)
     return out

@@ -57,8 +57,13 @@ class EpisodeLog:
         return {r.key for r in self.read()}
 
     def append(self, result: EpisodeResult) -> None:
-        with open(self.path, "a") as f:
-            f.write(json.dumps(asdict(result)) + "\n")
+        with open(self.path, "a+b") as f:
+            f.seek(0, os.SEEK_END)
+            if f.tell():  # a line cut short by a crash must not swallow this record
+                f.seek(-1, os.SEEK_END)
+                if f.read(1) != b"\n":
+                    f.write(b"\n")
+            f.write((json.dumps(asdict(result)) + "\n").encode())
             f.flush()
             os.fsync(f.fileno())
 

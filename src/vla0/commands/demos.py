@@ -1,0 +1,71 @@
+"""``vla0 demos <simulator>``: record expert demonstrations as a LeRobot dataset.
+
+  vla0 demos metaworld --tasks reach-v3,button-press-topdown-v3 --episodes 50 --out data/mw
+
+Each simulator is a sub-command; ``vla0.commands.demos_libero`` adds ``libero`` when it is
+installed. The work is done in ``vla0.sim.<simulator>``.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+from vla0.errors import UserError
+
+OTHER_SIMULATORS = ["vla0.commands.demos_libero"]  # each defines add_parser(demos_subparsers)
+
+
+def add_parser(subparsers) -> None:
+    parser = subparsers.add_parser("demos", help="record expert demonstrations as a LeRobot dataset",
+                                   description=__doc__.split("\n")[0].replace("``", ""))
+    simulators = parser.add_subparsers(dest="simulator", required=True, metavar="SIMULATOR")
+    add_metaworld_parser(simulators)
+    for module in OTHER_SIMULATORS:
+        try:
+            mod = importlib.import_module(module)
+        except ModuleNotFoundError as e:
+            if e.name == module:
+                continue  # that simulator's command is not part of this build
+            raise
+        mod.add_parser(simulators)
+
+
+def add_metaworld_parser(simulators) -> None:
+    from vla0.sim import metaworld as mw
+
+    p = simulators.add_parser("metaworld", help="Meta-World v3 scripted experts",
+                              description="Successful episodes of Meta-World's scripted experts; failed seeds are "
+                              "skipped and listed in meta/vla0_demos.json with the kept seeds.")
+    p.add_argument("--tasks", required=True, help="comma-separated Meta-World v3 tasks, e.g. reach-v3,push-v3")
+    p.add_argument("--episodes", type=int, required=True, help="successful episodes per task")
+    p.add_argument("--out", required=True, help="dataset folder to create (must not exist or be empty)")
+    p.add_argument("--seed-start", type=int, default=mw.DEMO_SEED_START,
+                   help=f"first seed (default %(default)s); seeds from {mw.EVAL_SEED_START} up are kept for evaluation")
+    p.add_argument("--image-size", type=int, default=mw.DEFAULT_IMAGE_SIZE,
+                   help="square image side in pixels (default %(default)s)")
+    p.add_argument("--cameras", default=",".join(mw.DEFAULT_CAMERAS),
+                   help="comma-separated camera names (default %(default)s)")
+    p.add_argument("--max-steps", type=int, default=mw.DEFAULT_MAX_STEPS,
+                   help="steps before an episode counts as failed (default %(default)s)")
+    p.add_argument("--max-tries", type=int, default=None, help="seeds tried per task (default 2 * episodes + 10)")
+    p.add_argument("--video", action="store_true", help="store images as AV1 videos instead of PNG frames")
+    p.add_argument("--repo-id", default="vla0/metaworld-demos",
+                   help="dataset name recorded in its metadata (default %(default)s)")
+    p.set_defaults(func=run_metaworld)
+
+
+def run_metaworld(args) -> int:
+    from vla0.sim import metaworld as mw
+
+    if args.image_size < 16:
+        raise UserError(f"--image-size must be >= 16, got {args.image_size}")
+    record = mw.generate_demos(mw.check_tasks(args.tasks), args.episodes, args.out, seed_start=args.seed_start,
+                               image_size=args.image_size, cameras=mw.camera_names(args.cameras),
+                               video=args.video, max_steps=args.max_steps, max_tries=args.max_tries,
+                               repo_id=args.repo_id)
+    for task, entry in record["tasks"].items():
+        seeds = entry["seeds"]
+        print(f"{task}: {len(seeds)} episodes (seeds {seeds[0]}..{seeds[-1]}), "
+              f"{len(entry['rejected_seeds'])} seeds rejected, {sum(entry['steps'])} frames")
+    print(f"dataset written to {args.out}")
+    return 0

@@ -1,0 +1,114 @@
+"""``vla0 eval <simulator>``: run a policy on seeded episodes; write results.json and results.md.
+
+  vla0 eval metaworld --policy runs/ckpt --tasks reach-v3 --episodes 20 --out runs/eval
+
+``--policy`` is a checkpoint folder or a baseline: ``expert`` (the scripted expert),
+``zero`` (no-op actions) or ``blind`` (replays a training demo of ``--demos``, goal-blind).
+A rerun with the same ``--out`` skips finished episodes. ``vla0.commands.eval_libero`` adds
+more sub-commands (``libero``, ``merge``) when it is present.
+"""
+
+from __future__ import annotations
+
+import importlib
+from pathlib import Path
+
+from vla0.errors import UserError
+
+OTHER_SIMULATORS = ["vla0.commands.eval_libero"]  # each defines add_parser(eval_subparsers)
+BASELINES = ("expert", "zero", "blind")
+
+
+def add_parser(subparsers) -> None:
+    parser = subparsers.add_parser("eval", help="evaluate a policy in a simulator", description=__doc__.split("\n")[0].replace("``", ""))
+    simulators = parser.add_subparsers(dest="simulator", required=True, metavar="SIMULATOR")
+    add_metaworld_parser(simulators)
+    for module in OTHER_SIMULATORS:
+        try:
+            mod = importlib.import_module(module)
+        except ModuleNotFoundError as e:
+            if e.name == module:
+                continue  # that command is not part of this build
+            raise
+        mod.add_parser(simulators)
+
+
+def add_metaworld_parser(simulators) -> None:
+    from vla0.ensemble import MODES
+    from vla0.sim import metaworld as mw
+
+    p = simulators.add_parser("metaworld", help="Meta-World v3 tasks",
+                              description=__doc__.split("\n\n")[1].replace("\n", " "))
+    p.add_argument("--policy", required=True, help=f"checkpoint folder, or one of {', '.join(BASELINES)}")
+    p.add_argument("--tasks", required=True, help="comma-separated Meta-World v3 tasks")
+    p.add_argument("--episodes", type=int, required=True, help="episodes per task")
+    p.add_argument("--out", required=True, help="results folder (reused: finished episodes are skipped)")
+    p.add_argument("--seed-start", type=int, default=mw.EVAL_SEED_START,
+                   help="seed of episode 0; episode i gets seed-start + i (default %(default)s)")
+    p.add_argument("--max-steps", type=int, default=mw.DEFAULT_MAX_STEPS,
+                   help="steps before an episode counts as failed (default %(default)s)")
+    p.add_argument("--demos", default=None,
+                   help="the training demo dataset: its seeds are refused for evaluation; needed by --policy blind")
+    p.add_argument("--ensemble", choices=MODES, default=None, help="temporal ensembling (default: the policy's)")
+    p.add_argument("--action-horizon", type=int, default=None, help="actions executed per model call")
+    p.add_argument("--image-size", type=int, default=None, help="rendered image side (default: that of --demos, else 224)")
+    p.add_argument("--cameras", default=None, help="comma-separated cameras (default: the policy's)")
+    p.add_argument("--video", action="store_true", help="write an mp4 of every episode under OUT/videos")
+    p.set_defaults(func=run_metaworld)
+
+
+def load_policy(spec: str, ensemble: str | None, action_horizon: int | None, demos: str | None):
+    """A policy object, or a ``task -> policy`` factory for the per-task baselines."""
+    from vla0.policy_base import ZeroPolicy
+    from vla0.sim import metaworld as mw
+
+    if spec == "expert":
+        return mw.ExpertPolicy
+    if spec == "zero":
+        return ZeroPolicy(mw.ACTION_DIM)
+    if spec == "blind":
+        if demos is None:
+            raise UserError("--policy blind replays a training demo: give the dataset with --demos")
+        return lambda task: mw.goal_blind_policy(demos, task)
+    if not Path(spec).is_dir():
+        raise UserError(f"--policy {spec!r} is neither a checkpoint folder nor one of {', '.join(BASELINES)}")
+    from vla0.policy import Policy  # the model stack, loaded only for a real checkpoint
+
+    policy = Policy.from_pretrained(spec)  # ensembling as the checkpoint says, unless overridden
+    options = {k: v for k, v in (("mode", ensemble), ("action_horizon", action_horizon)) if v is not None}
+    if options:
+        try:
+            policy = policy.with_ensemble(**options)
+        except ValueError as e:
+            raise UserError(str(e)) from None
+    if policy.action_dim != mw.ACTION_DIM:
+        raise UserError(f"{spec} predicts {policy.action_dim}-D actions; Meta-World needs {mw.ACTION_DIM}")
+    return policy
+
+
+def run_metaworld(args) -> int:
+    from vla0.sim import metaworld as mw
+    from vla0.sim.results import markdown_table
+
+    tasks = mw.check_tasks(args.tasks)
+    if args.episodes < 1:
+        raise UserError(f"--episodes must be >= 1, got {args.episodes}")
+    seeds = mw.eval_seeds(args.episodes, args.seed_start)
+    demos_size = None
+    if args.demos:  # checked before a model is loaded
+        mw.check_disjoint(tasks, seeds, args.demos)
+        demos_size = mw.load_demos_meta(args.demos)["image_size"]
+    policy = load_policy(args.policy, args.ensemble, args.action_horizon, args.demos)
+    # render as the training demos were rendered, so the policy's own crop and resize match
+    image_size = args.image_size or demos_size or mw.DEFAULT_IMAGE_SIZE
+    cameras = mw.camera_names(args.cameras) if args.cameras else None
+    meta = {"policy": args.policy, "demos": args.demos}
+    if hasattr(policy, "ensembler"):
+        config = policy.ensembler.config
+        meta.update(ensemble=config.mode, action_horizon=config.action_horizon, max_chunks=config.max_chunks)
+    summary = mw.run(policy, tasks, args.episodes, seeds, args.out,
+                     max_steps=args.max_steps, image_size=image_size, cameras=cameras, video=args.video,
+                     demos=args.demos, meta=meta)
+    print(markdown_table(summary))
+    print(f"results written to {args.out}")
+    return 0

@@ -1,0 +1,470 @@
+"""Meta-World v3: seeded episodes, expert demonstrations as a LeRobot dataset, and the runner.
+
+  MetaWorldEnv(task, seed)        one episode's env: upright camera images, state, success
+  ExpertPolicy(task)              Meta-World's scripted expert behind the policy interface
+  goal_blind_policy(demos, task)  replays one training demo open-loop (a baseline)
+  generate_demos(...)             successful expert episodes -> LeRobot v3.0 dataset
+  run(policy, ...) -> summary     the runner contract of ``vla0.sim.results``
+
+Seeding. In Meta-World 3.1.1 ``env.reset(seed=...)`` ignores its seed, so an episode is
+identified by the seed its env was *built* with: every episode gets a fresh
+goal-observable env made with ``seed=s`` (its goal and object positions follow from s).
+Convention: demonstrations use seeds counting up from ``DEMO_SEED_START`` (0), evaluation
+from ``EVAL_SEED_START`` (10_000); ``generate_demos`` refuses to reach into the evaluation
+range and ``run`` refuses seeds that a demo dataset recorded for the same task.
+
+Observations follow ``vla0.keys``; ``obs[STATE]`` is proprioception only (hand xyz and
+gripper opening, the first 4 numbers of Meta-World's vector), because the full vector
+holds object and goal positions that a vision policy must not be given. The full vector is
+passed as ``obs[RAW_OBS]`` for the scripted expert. This module knows nothing about models.
+metaworld and mujoco are imported inside functions, so importing this module is cheap.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from vla0.ensemble import EnsembleConfig
+from vla0.errors import UserError
+from vla0.keys import IMAGES, INSTRUCTION, STATE
+from vla0.policy_base import ChunkPolicy
+from vla0.sim.results import EpisodeLog, EpisodeResult, write_results
+
+SUITE = "metaworld"
+FPS = 80  # Meta-World's control rate
+ACTION_DIM = 4  # dx, dy, dz (hand), gripper effort (-1 open .. 1 close)
+STATE_DIM = 4  # hand xyz, gripper opening
+RAW_OBS = "metaworld_obs"  # extra obs key: Meta-World's full 39-D vector
+DEFAULT_CAMERAS = ("corner", "gripperPOV")
+DEFAULT_IMAGE_SIZE = 224
+DEFAULT_MAX_STEPS = 300  # env limit is 500; the experts need 30-150 steps
+DEMO_SEED_START = 0
+EVAL_SEED_START = 10_000
+DEMOS_META_FILE = "meta/vla0_demos.json"  # inside a demo dataset: task -> seeds, episodes
+POLICY_COUNTERS = ("calls", "repaired_calls", "failed_calls")  # per-episode model calls and text repairs, if kept
+WRITER_THREADS = 2  # PNG encoding overlaps rendering: ~1.6x faster demos on 2 cores
+
+INSTRUCTIONS = {
+    "assembly-v3": "pick up the nut and place it onto the peg",
+    "basketball-v3": "dunk the basketball into the basket",
+    "bin-picking-v3": "move the puck from one bin to the other bin",
+    "box-close-v3": "pick up the lid and close the box with it",
+    "button-press-topdown-v3": "press the button from the top",
+    "button-press-topdown-wall-v3": "reach over the wall and press the button from the top",
+    "button-press-v3": "press the button",
+    "button-press-wall-v3": "reach around the wall and press the button",
+    "coffee-button-v3": "push the button on the coffee machine",
+    "coffee-pull-v3": "pull the mug away from the coffee machine",
+    "coffee-push-v3": "push the mug under the coffee machine",
+    "dial-turn-v3": "rotate the dial",
+    "disassemble-v3": "pick the nut off the peg",
+    "door-close-v3": "close the door",
+    "door-lock-v3": "lock the door by turning the lock",
+    "door-open-v3": "open the door",
+    "door-unlock-v3": "unlock the door by turning the lock",
+    "drawer-close-v3": "push the drawer closed",
+    "drawer-open-v3": "open the drawer",
+    "faucet-close-v3": "turn the faucet clockwise to close it",
+    "faucet-open-v3": "turn the faucet counter-clockwise to open it",
+    "hammer-v3": "hammer the nail into the wall",
+    "hand-insert-v3": "insert the gripper into the hole",
+    "handle-press-side-v3": "press the handle down from the side",
+    "handle-press-v3": "press the handle down",
+    "handle-pull-side-v3": "pull the handle up from the side",
+    "handle-pull-v3": "pull the handle up",
+    "lever-pull-v3": "pull the lever up",
+    "peg-insert-side-v3": "insert the peg into the hole from the side",
+    "peg-unplug-side-v3": "unplug the peg from the side",
+    "pick-out-of-hole-v3": "pick the peg out of the hole",
+    "pick-place-v3": "pick up the puck and place it at the goal",
+    "pick-place-wall-v3": "pick up the puck and place it at the goal behind the wall",
+    "plate-slide-back-side-v3": "slide the plate sideways out of the cabinet",
+    "plate-slide-back-v3": "slide the plate back out of the cabinet",
+    "plate-slide-side-v3": "slide the plate sideways into the cabinet",
+    "plate-slide-v3": "slide the plate into the cabinet",
+    "push-back-v3": "push the puck back to the goal",
+    "push-v3": "push the puck to the goal",
+    "push-wall-v3": "push the puck around the wall to the goal",
+    "reach-v3": "reach the goal position",
+    "reach-wall-v3": "reach over the wall to the goal position",
+    "shelf-place-v3": "pick up the puck and place it on the shelf",
+    "soccer-v3": "kick the ball into the goal",
+    "stick-pull-v3": "grab the stick and pull the box with it",
+    "stick-push-v3": "grab the stick and push the box with it",
+    "sweep-into-v3": "sweep the puck into the hole",
+    "sweep-v3": "sweep the puck off the table",
+    "window-close-v3": "slide the window closed",
+    "window-open-v3": "slide the window open",
+}
+
+
+def check_tasks(tasks: str | Sequence[str]) -> list[str]:
+    """Task names from a list or a comma-separated string; UserError for unknown ones."""
+    if isinstance(tasks, str):
+        tasks = [t.strip() for t in tasks.split(",") if t.strip()]
+    unknown = [t for t in tasks if t not in INSTRUCTIONS]
+    if unknown:
+        raise UserError(f"unknown Meta-World task(s) {', '.join(unknown)}; valid: {', '.join(INSTRUCTIONS)}")
+    if not tasks:
+        raise UserError("no Meta-World task given")
+    return list(tasks)
+
+
+def camera_names(cameras: str | Sequence[str] | None) -> tuple[str, ...]:
+    """Camera names from a list or comma string; accepts dataset keys (observation.images.X)."""
+    if cameras is None:
+        return ()
+    if isinstance(cameras, str):
+        cameras = cameras.split(",")
+    return tuple(c.strip().removeprefix("observation.images.") for c in cameras if c.strip())
+
+
+class MetaWorldEnv:
+    """One episode of one task, built fresh from its seed (see the module docstring).
+
+    Renders with its own ``mujoco.Renderer`` (MSAA, shadows and reflections off: several
+    times faster than gym's ``render()``). Cameras whose up axis points below the horizon
+    (``corner``, ``corner2``..``4`` in Meta-World's model) are turned 180 degrees so that
+    every image comes upright.
+    """
+
+    def __init__(self, task: str, seed: int, *, image_size: int = DEFAULT_IMAGE_SIZE,
+                 cameras: Sequence[str] = DEFAULT_CAMERAS):
+        import mujoco
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
+
+        check_tasks([task])
+        self.task, self.seed, self.instruction = task, int(seed), INSTRUCTIONS[task]
+        self.env = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{task}-goal-observable"](seed=self.seed)
+        model = self.env.model
+        self.cameras = tuple(cameras)
+        known = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(model.ncam)]
+        missing = [c for c in self.cameras if c not in known]
+        if missing:
+            raise UserError(f"unknown Meta-World camera(s) {', '.join(missing)}; valid: {', '.join(known)}")
+        self.renderer = None
+        if self.cameras:
+            model.vis.quality.offsamples = 0  # read when the GL context is made, so before the Renderer
+            model.vis.global_.offwidth = max(model.vis.global_.offwidth, image_size)
+            model.vis.global_.offheight = max(model.vis.global_.offheight, image_size)
+            self.renderer = mujoco.Renderer(model, image_size, image_size)
+            self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+            self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        self._raw = None
+        self._rotate: dict[str, bool] = {}
+
+    def reset(self) -> dict:
+        raw, _ = self.env.reset()
+        # decided once per episode, so a tracking camera never flips mid-episode
+        self._rotate = {c: self.env.data.cam(c).xmat.reshape(3, 3)[2, 1] < 0 for c in self.cameras}
+        self._raw = raw
+        return self._obs()
+
+    def step(self, action) -> tuple[dict, bool]:
+        """Execute one action; return (observation, success)."""
+        action = np.clip(np.asarray(action, dtype=np.float64).reshape(-1), -1.0, 1.0)
+        if action.shape != (ACTION_DIM,):
+            raise ValueError(f"Meta-World actions have {ACTION_DIM} numbers, got shape {action.shape}")
+        self._raw, _, _, _, info = self.env.step(action)
+        return self._obs(), bool(info["success"])
+
+    def render(self) -> dict[str, np.ndarray]:
+        images = {}
+        for cam in self.cameras:
+            self.renderer.update_scene(self.env.data, camera=cam)
+            image = self.renderer.render()  # [S, S, 3] uint8
+            images[cam] = np.ascontiguousarray(image[::-1, ::-1] if self._rotate[cam] else image)
+        return images
+
+    def _obs(self) -> dict:
+        return {
+            IMAGES: self.render(),
+            INSTRUCTION: self.instruction,
+            STATE: self._raw[:STATE_DIM].astype(np.float32),
+            RAW_OBS: self._raw.copy(),  # float64, as the experts were written for
+        }
+
+    def close(self) -> None:
+        # an EGL context left to the garbage collector errors at interpreter exit
+        if self.renderer is not None:
+            self.renderer.close()
+            self.renderer = None
+        self.env.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class ExpertPolicy(ChunkPolicy):
+    """Meta-World's scripted expert for one task; reads ``obs[RAW_OBS]``, needs no images."""
+
+    action_dim, horizon, cameras = ACTION_DIM, 1, ()
+
+    def __init__(self, task: str):
+        from metaworld.policies import ENV_POLICY_MAP
+
+        super().__init__(EnsembleConfig(mode="none"))
+        check_tasks([task])
+        self.task = task
+        self.expert = ENV_POLICY_MAP[task]()
+
+    def predict_chunk(self, obs: dict) -> np.ndarray:  # [1, 4]
+        if RAW_OBS not in obs:
+            raise ValueError(f"ExpertPolicy needs obs[{RAW_OBS!r}], the full Meta-World vector (see MetaWorldEnv)")
+        action = self.expert.get_action(np.asarray(obs[RAW_OBS], dtype=np.float64))
+        return np.clip(action, -1.0, 1.0)[None].astype(np.float64)
+
+
+class ReplayPolicy(ChunkPolicy):
+    """Plays a fixed action sequence open-loop, then holds still with the last gripper command."""
+
+    action_dim, horizon, cameras = ACTION_DIM, 1, ()
+
+    def __init__(self, actions: np.ndarray):
+        super().__init__(EnsembleConfig(mode="none"))
+        self.actions = np.asarray(actions, dtype=np.float64)  # [T, 4]
+        self.t = 0
+
+    def reset(self) -> None:
+        super().reset()
+        self.t = 0
+
+    def predict_chunk(self, obs: dict) -> np.ndarray:
+        if self.t < len(self.actions):
+            action = self.actions[self.t]
+        else:
+            action = np.zeros(ACTION_DIM)
+            action[-1] = self.actions[-1, -1]
+        self.t += 1
+        return action[None].copy()
+
+
+def load_demos_meta(dataset_dir: str | Path) -> dict:
+    path = Path(dataset_dir) / DEMOS_META_FILE
+    if not path.exists():
+        raise UserError(f"{dataset_dir} is not a vla0 Meta-World demo dataset (no {DEMOS_META_FILE})")
+    return json.loads(path.read_text())
+
+
+def demo_seeds(demos: str | Path | dict) -> dict[str, list[int]]:
+    """task -> seeds of the kept training episodes, from a dataset folder or such a dict."""
+    if isinstance(demos, dict):
+        return {t: [int(s) for s in seeds] for t, seeds in demos.items()}
+    return {t: v["seeds"] for t, v in load_demos_meta(demos)["tasks"].items()}
+
+
+def goal_blind_policy(demos: str | Path, task: str, demo: int = 0) -> ReplayPolicy:
+    """A baseline: the actions of training demo number ``demo`` of ``task``, replayed blind.
+
+    Evaluation seeds differ from demo seeds, so this shows how much of a task is solved
+    without looking at where the goal is."""
+    import pyarrow.parquet as pq
+
+    check_tasks([task])
+    tasks = load_demos_meta(demos)["tasks"]
+    if task not in tasks or not tasks[task]["episode_index"]:
+        raise UserError(f"the demo dataset {demos} has no episode of {task}; it has {', '.join(tasks)}")
+    episode = tasks[task]["episode_index"][demo]
+    files = sorted((Path(demos) / "data").glob("**/*.parquet"))
+    table = pq.read_table(files, columns=["episode_index", "frame_index", "action"]).to_pandas()
+    rows = table[table.episode_index == episode].sort_values("frame_index")
+    return ReplayPolicy(np.stack(rows.action.to_numpy()))
+
+
+def _features(cameras: Sequence[str], image_size: int, video: bool) -> dict:
+    image = {"dtype": "video" if video else "image", "shape": (image_size, image_size, 3),
+             "names": ["height", "width", "channels"]}
+    features = {f"observation.images.{c}": dict(image) for c in cameras}
+    features["observation.state"] = {"dtype": "float32", "shape": (STATE_DIM,),
+                                     "names": ["hand_x", "hand_y", "hand_z", "gripper"]}
+    features["observation.environment_state"] = {"dtype": "float32", "shape": (39,), "names": None}
+    features["action"] = {"dtype": "float32", "shape": (ACTION_DIM,), "names": ["dx", "dy", "dz", "gripper"]}
+    features["seed"] = {"dtype": "int64", "shape": (1,), "names": None}
+    return features
+
+
+def check_max_steps(max_steps: int) -> None:
+    if not 1 <= max_steps <= 500:
+        raise UserError(f"max_steps must be in 1..500 (Meta-World's episode limit), got {max_steps}")
+
+
+def rollout(policy, env: MetaWorldEnv, max_steps: int, record: bool = False):
+    """Run one episode until success or ``max_steps``.
+    Returns (success, steps, frames): frames are (obs, action) pairs when ``record``."""
+    policy.reset()
+    obs, frames = env.reset(), []
+    for step in range(1, max_steps + 1):
+        action = np.asarray(policy.act(obs), dtype=np.float64).reshape(-1)
+        if record:
+            frames.append((obs, np.clip(action, -1.0, 1.0)))
+        obs, success = env.step(action)
+        if success:
+            return True, step, frames
+    return False, max_steps, frames
+
+
+def generate_demos(tasks: str | Sequence[str], episodes: int, out_dir: str | Path, *,
+                   seed_start: int = DEMO_SEED_START, image_size: int = DEFAULT_IMAGE_SIZE,
+                   cameras: Sequence[str] = DEFAULT_CAMERAS, video: bool = False,
+                   max_steps: int = DEFAULT_MAX_STEPS, max_tries: int | None = None,
+                   repo_id: str = "vla0/metaworld-demos", progress: bool = True) -> dict:
+    """Record ``episodes`` successful expert episodes per task as a LeRobot v3.0 dataset.
+
+    Seeds count up from ``seed_start`` per task; a seed whose episode fails is skipped
+    (and listed), at most ``max_tries`` seeds per task (default 2 * episodes + 10).
+    Returns the record also written to ``meta/vla0_demos.json``."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from tqdm import tqdm
+
+    tasks, cameras = check_tasks(tasks), camera_names(cameras)
+    if episodes < 1:
+        raise UserError(f"--episodes must be >= 1, got {episodes}")
+    if not cameras:
+        raise UserError("at least one camera is needed")
+    out = Path(out_dir)
+    if out.exists() and any(out.iterdir()):
+        raise UserError(f"{out} already exists and is not empty; choose a new output folder")
+    if out.exists():
+        out.rmdir()  # LeRobotDataset.create wants to make the folder itself
+    check_max_steps(max_steps)
+    max_tries = max_tries or 2 * episodes + 10
+    dataset = LeRobotDataset.create(repo_id, fps=FPS, features=_features(cameras, image_size, video), root=out,
+                                    robot_type="sawyer", use_videos=video,
+                                    image_writer_threads=WRITER_THREADS)
+    record = {"suite": SUITE, "fps": FPS, "image_size": image_size, "cameras": list(cameras),
+              "max_steps": max_steps, "eval_seed_start": EVAL_SEED_START, "tasks": {}}
+    bar = tqdm(total=len(tasks) * episodes, desc="demos", unit="ep", disable=not progress)
+    try:
+        for task in tasks:
+            entry = record["tasks"][task] = {"instruction": INSTRUCTIONS[task], "seeds": [], "episode_index": [],
+                                             "steps": [], "rejected_seeds": []}
+            expert = ExpertPolicy(task)
+            for seed in range(seed_start, seed_start + max_tries):
+                if len(entry["seeds"]) == episodes:
+                    break
+                if seed >= EVAL_SEED_START > seed_start:
+                    raise UserError(f"demo seeds reached {EVAL_SEED_START}, the start of the evaluation seeds")
+                with MetaWorldEnv(task, seed, image_size=image_size, cameras=cameras) as env:
+                    success, steps, frames = rollout(expert, env, max_steps, record=True)
+                if not success:
+                    entry["rejected_seeds"].append(seed)
+                    bar.set_postfix(rejected=sum(len(v["rejected_seeds"]) for v in record["tasks"].values()))
+                    continue
+                for obs, action in frames:
+                    frame = {f"observation.images.{c}": obs[IMAGES][c] for c in cameras}
+                    frame.update({"observation.state": obs[STATE], "observation.environment_state": obs[RAW_OBS].astype(np.float32),
+                                  "action": action.astype(np.float32), "seed": np.array([seed], dtype=np.int64),
+                                  "task": obs[INSTRUCTION]})
+                    dataset.add_frame(frame)
+                dataset.save_episode()
+                entry["episode_index"].append(dataset.meta.total_episodes - 1)
+                entry["seeds"].append(seed)
+                entry["steps"].append(steps)
+                bar.update(1)
+            if len(entry["seeds"]) < episodes:
+                raise UserError(f"the expert solved only {len(entry['seeds'])} of {max_tries} seeds of {task} "
+                                f"(wanted {episodes}); the dataset in {out} is incomplete")
+    finally:
+        bar.close()
+        dataset.finalize()
+        (out / DEMOS_META_FILE).write_text(json.dumps(record, indent=2))
+    return record
+
+
+def _write_mp4(path: Path, frames: list[np.ndarray], fps: int = FPS) -> None:
+    import av
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with av.open(str(path), mode="w") as container:
+        stream = container.add_stream("libx264" if "libx264" in av.codecs_available else "mpeg4", rate=fps)
+        height, width = (n // 2 * 2 for n in frames[0].shape[:2])  # yuv420p needs even sides
+        stream.height, stream.width, stream.pix_fmt = height, width, "yuv420p"
+        for image in frames:
+            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(image[:height, :width]), format="rgb24")
+            container.mux(stream.encode(frame))
+        container.mux(stream.encode())
+
+
+def check_disjoint(tasks: Sequence[str], seeds: Sequence[int], demos: str | Path | dict) -> None:
+    """UserError if any evaluation seed of a task was one of its training demos."""
+    used = demo_seeds(demos)
+    for task in tasks:
+        overlap = sorted(set(seeds) & set(used.get(task, [])))
+        if overlap:
+            raise UserError(f"evaluation seeds {overlap[:5]} of {task} were training demos; "
+                            f"use seeds from {EVAL_SEED_START} upward")
+
+
+def eval_seeds(episodes: int, seed_start: int = EVAL_SEED_START) -> list[int]:
+    return list(range(seed_start, seed_start + episodes))
+
+
+def run(policy, tasks: str | Sequence[str], episodes: int, seeds: Sequence[int] | None = None,
+        out_dir: str | Path = "runs/eval-metaworld", *, max_steps: int = DEFAULT_MAX_STEPS,
+        image_size: int = DEFAULT_IMAGE_SIZE, cameras: Sequence[str] | None = None, video: bool = False,
+        demos: str | Path | dict | None = None, meta: dict | None = None, progress: bool = True) -> dict:
+    """Evaluate ``policy`` on ``episodes`` seeded episodes of each task; return the summary.
+
+    ``policy`` has ``reset()`` and ``act(obs)``, or is a callable ``task -> policy`` (for
+    per-task policies such as ``ExpertPolicy``). Episode i of every task uses ``seeds[i]``
+    (default ``EVAL_SEED_START + i``). Episodes already in ``out_dir``'s log are skipped.
+    ``cameras`` default to ``policy.cameras`` if it has them, else ``DEFAULT_CAMERAS``.
+    ``demos`` (a demo dataset folder or a task -> seeds dict) makes overlapping seeds an error.
+    """
+    from tqdm import tqdm
+
+    tasks = check_tasks(tasks)
+    seeds = list(seeds) if seeds is not None else eval_seeds(episodes)
+    if len(seeds) < episodes:
+        raise UserError(f"{episodes} episodes need {episodes} seeds, got {len(seeds)}")
+    seeds = seeds[:episodes]
+    check_max_steps(max_steps)
+    if demos is not None:
+        check_disjoint(tasks, seeds, demos)
+    is_factory = isinstance(policy, type) or not hasattr(policy, "act")  # a class is a factory too
+    make_policy: Callable = policy if is_factory else (lambda task: policy)
+    if cameras is None:
+        cameras = getattr(make_policy(tasks[0]), "cameras", None)
+        cameras = DEFAULT_CAMERAS if cameras is None else cameras
+    cameras = camera_names(cameras)
+    render_cameras = cameras or (DEFAULT_CAMERAS if video else ())
+
+    log = EpisodeLog(out_dir)
+    finished = {r.key: r for r in log.read()}
+    todo = []
+    for task in tasks:
+        for episode, seed in enumerate(seeds):
+            done = finished.get((SUITE, task, episode))
+            if done is not None and done.seed != seed:
+                raise UserError(f"{out_dir} already holds {task} episode {episode} with seed {done.seed}, "
+                                f"not {seed}; use another output folder")
+            if done is None:
+                todo.append((task, episode, seed))
+
+    bar = tqdm(todo, desc=f"eval {SUITE}", unit="ep", disable=not progress)
+    current_task, task_policy = None, None
+    for task, episode, seed in bar:
+        if task != current_task:
+            current_task, task_policy = task, make_policy(task)
+        counters = {k: getattr(task_policy, k) for k in POLICY_COUNTERS if hasattr(task_policy, k)}
+        with MetaWorldEnv(task, seed, image_size=image_size, cameras=render_cameras) as env:
+            success, steps, frames = rollout(task_policy, env, max_steps, record=video)
+            extra = {"instruction": INSTRUCTIONS[task], "max_steps": max_steps}
+            extra.update({k: getattr(task_policy, k) - v for k, v in counters.items()})
+            if video:
+                name = f"videos/{task}_ep{episode:03d}_seed{seed}_{'ok' if success else 'fail'}.mp4"
+                images = [np.concatenate([obs[IMAGES][c] for c in render_cameras], axis=1) for obs, _ in frames]
+                images.append(np.concatenate(list(env.render().values()), axis=1))  # the final state
+                _write_mp4(Path(out_dir) / name, images)
+                extra["video"] = name
+        log.append(EpisodeResult(SUITE, task, episode, seed, success, steps, extra))
+        bar.set_postfix(task=task, success=success)
+    meta = {"suite": SUITE, "max_steps": max_steps, "image_size": image_size, "cameras": list(cameras), **(meta or {})}
+    return write_results(out_dir, log.read(), meta=meta)

@@ -1,0 +1,246 @@
+"""Meta-World: seeding, upright images, the demo dataset, the runner and its resume, the CLI.
+
+Real simulator, small images and few short episodes, so the module runs in well under a minute.
+"""
+
+import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch is imported (ENV.md's thread trap)
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("metaworld")
+
+from vla0.cli import main
+from vla0.errors import UserError
+from vla0.policy_base import ZeroPolicy
+from vla0.sim import metaworld as mw
+from vla0.sim.results import EpisodeLog
+
+pytestmark = pytest.mark.filterwarnings("ignore:Constant.*may be too high:UserWarning")  # the experts say it
+
+REPO_ID = "vla0/metaworld-demos"
+SIZE = 64
+
+
+def assert_upright_corner(image):
+    """The corner camera looks over the table at the robot. Upright, the table top (wood) is in
+    the lower half and the robot (red) stands in the right half; the raw render has both
+    the other way round (turned 180 degrees), a mirror image would put the robot left."""
+    im = np.asarray(image).astype(int)
+    r, g, b = im[..., 0], im[..., 1], im[..., 2]
+    wood = (r > g) & (g > b) & (r - b > 30) & (r - g < 60) & (g > 40)
+    red = (r > 90) & (r > 2 * g) & (r > 2 * b)
+    assert wood.mean() > 0.1 and red.mean() > 0.03, "the corner view should show the table and the robot"
+    assert np.nonzero(wood)[0].mean() / im.shape[0] > 0.6, "table top not in the lower part: upside down"
+    assert np.nonzero(red)[1].mean() / im.shape[1] > 0.6, "robot not on the right: mirrored"
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    """Two reach-v3 demos at 64 px, made through the CLI."""
+    out = tmp_path_factory.mktemp("demos") / "reach"
+    rc = main(["demos", "metaworld", "--tasks", "reach-v3", "--episodes", "2", "--out", str(out),
+               "--image-size", str(SIZE), "--seed-start", "3"])
+    assert rc == 0
+    return out
+
+
+def test_unknown_task_is_a_user_error_that_lists_valid_tasks(capsys):
+    with pytest.raises(UserError, match="reach-v4.*valid: .*reach-v3"):
+        mw.check_tasks("reach-v3,reach-v4")
+    with pytest.raises(UserError, match="button-press-topdown-v3"):
+        mw.MetaWorldEnv("push", 0)
+    assert main(["eval", "metaworld", "--policy", "zero", "--tasks", "nope-v3", "--episodes", "1",
+                 "--out", "unused"]) == 2
+    assert "nope-v3" in capsys.readouterr().err
+    with pytest.raises(UserError, match="gripperPOV"):
+        mw.MetaWorldEnv("reach-v3", 0, cameras=("nocam",))
+
+
+def test_every_expert_task_has_an_instruction():
+    from metaworld.policies import ENV_POLICY_MAP
+
+    assert set(mw.INSTRUCTIONS) == set(ENV_POLICY_MAP)
+    assert len(set(mw.INSTRUCTIONS.values())) == len(mw.INSTRUCTIONS)  # tasks are told apart by text
+
+
+def test_the_seed_an_env_is_built_with_fixes_the_episode():
+    def first_obs(seed, resets=1):
+        with mw.MetaWorldEnv("reach-v3", seed, cameras=()) as env:
+            for _ in range(resets):
+                obs = env.reset()
+            return obs[mw.RAW_OBS]
+
+    a = first_obs(7)
+    np.testing.assert_array_equal(a, first_obs(7))
+    np.testing.assert_array_equal(a, first_obs(7, resets=3))  # resets do not move the goal
+    assert np.abs(a[-3:] - first_obs(8)[-3:]).max() > 1e-3  # another seed, another goal
+
+
+def test_observation_images_are_upright_and_state_is_proprioception():
+    for task in ("reach-v3", "drawer-open-v3"):
+        with mw.MetaWorldEnv(task, 10_000, image_size=SIZE) as env:
+            obs = env.reset()
+            assert obs["instruction"] == mw.INSTRUCTIONS[task]
+            assert set(obs["images"]) == {"corner", "gripperPOV"}
+            for image in obs["images"].values():
+                assert image.shape == (SIZE, SIZE, 3) and image.dtype == np.uint8
+            assert_upright_corner(obs["images"]["corner"])
+            np.testing.assert_allclose(obs["state"], obs[mw.RAW_OBS][:4])
+            assert obs["state"].shape == (mw.STATE_DIM,)
+
+
+def test_demo_dataset_reloads_with_seeds_instruction_and_upright_images(demos):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    record = json.loads((demos / mw.DEMOS_META_FILE).read_text())
+    entry = record["tasks"]["reach-v3"]
+    assert entry["seeds"] == [3, 4] and entry["rejected_seeds"] == [] and entry["episode_index"] == [0, 1]
+    assert mw.demo_seeds(demos) == {"reach-v3": [3, 4]}
+
+    ds = LeRobotDataset(REPO_ID, root=demos)
+    assert ds.num_episodes == 2 and len(ds) == sum(entry["steps"])
+    shapes = {k: tuple(v["shape"]) for k, v in ds.features.items()}
+    assert shapes["observation.images.corner"] == shapes["observation.images.gripperPOV"] == (SIZE, SIZE, 3)
+    assert shapes["observation.state"] == (4,) and shapes["action"] == (4,) and shapes["seed"] == (1,)
+    assert shapes["observation.environment_state"] == (39,)
+
+    frame = ds[len(ds) - 1]
+    assert frame["task"] == mw.INSTRUCTIONS["reach-v3"]
+    assert int(frame["seed"]) == 4 and int(frame["episode_index"]) == 1
+    corner = (frame["observation.images.corner"].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+    assert_upright_corner(corner)
+    actions = np.stack([ds[i]["action"].numpy() for i in range(len(ds))])
+    assert np.abs(actions).max() <= 1.0
+
+
+def test_demo_actions_replayed_in_their_seed_succeed_on_the_last_frame(demos):
+    """Only successful episodes are kept, and a recorded seed reproduces its episode exactly."""
+    for demo, seed in enumerate(mw.demo_seeds(demos)["reach-v3"]):
+        replay = mw.goal_blind_policy(demos, "reach-v3", demo=demo)
+        with mw.MetaWorldEnv("reach-v3", seed, cameras=()) as env:
+            success, steps, _ = mw.rollout(replay, env, max_steps=len(replay.actions))
+        assert success and steps == len(replay.actions)
+
+
+def test_failed_seeds_are_rejected_and_listed(tmp_path, monkeypatch):
+    real = mw.rollout
+
+    def fail_seed_0(policy, env, max_steps, record=False):
+        success, steps, frames = real(policy, env, max_steps, record)
+        return success and env.seed != 0, steps, frames
+
+    monkeypatch.setattr(mw, "rollout", fail_seed_0)
+    record = mw.generate_demos(["button-press-topdown-v3"], 1, tmp_path / "d", image_size=32,
+                               cameras=["corner"], progress=False)
+    assert record["tasks"]["button-press-topdown-v3"]["seeds"] == [1]
+    assert record["tasks"]["button-press-topdown-v3"]["rejected_seeds"] == [0]
+    with pytest.raises(UserError, match="solved only 0 of 2"):
+        mw.generate_demos(["reach-v3"], 1, tmp_path / "e", image_size=32, cameras=["corner"], max_steps=3,
+                          max_tries=2, progress=False)
+    assert json.loads((tmp_path / "e" / mw.DEMOS_META_FILE).read_text())["tasks"]["reach-v3"]["rejected_seeds"] == [0, 1]
+    with pytest.raises(UserError, match="not empty"):
+        mw.generate_demos(["reach-v3"], 1, tmp_path / "e", progress=False)
+
+
+def test_expert_solves_held_out_seeds(tmp_path):
+    summary = mw.run(mw.ExpertPolicy, ["reach-v3", "button-press-topdown-v3"], 4, out_dir=tmp_path, progress=False)
+    tasks = summary["suites"]["metaworld"]["tasks"]
+    assert set(tasks) == {"reach-v3", "button-press-topdown-v3"}
+    assert all(t["episodes"] == 4 and t["success_rate"] >= 0.9 for t in tasks.values())
+    seeds = sorted({r.seed for r in EpisodeLog(tmp_path).read()})
+    assert seeds == [10_000, 10_001, 10_002, 10_003]
+    assert (tmp_path / "results.md").read_text().count("reach-v3") == 1
+
+
+class CountingZero(ZeroPolicy):
+    def __init__(self):
+        super().__init__(mw.ACTION_DIM)
+        self.resets = 0
+
+    def reset(self):
+        super().reset()
+        self.resets += 1
+
+
+def test_zero_policy_fails_and_a_rerun_skips_finished_episodes(tmp_path):
+    kwargs = {"out_dir": tmp_path, "max_steps": 20, "image_size": 32, "cameras": ["corner"], "progress": False}
+    policy = CountingZero()
+    summary = mw.run(policy, ["reach-v3", "drawer-open-v3"], 2, **kwargs)
+    assert policy.resets == 4 and summary["episodes"] == 4 and summary["mean_success_rate"] == 0.0
+
+    log = EpisodeLog(tmp_path)
+    lines = log.path.read_text().splitlines()
+    log.path.write_text("\n".join(lines[:-1]) + "\n" + lines[-1][:15])  # killed while writing the last one
+    again = CountingZero()
+    summary = mw.run(again, ["reach-v3", "drawer-open-v3"], 2, **kwargs)
+    assert again.resets == 1  # only the lost episode ran again
+    assert summary["episodes"] == 4 and len(log.read()) == 4
+    assert summary["suites"]["metaworld"]["tasks"]["drawer-open-v3"]["episodes"] == 2
+
+    summary = mw.run(again, ["reach-v3", "drawer-open-v3"], 2, **kwargs)
+    assert again.resets == 1 and summary["episodes"] == 4
+    with pytest.raises(UserError, match="seed 10000"):
+        mw.run(again, ["reach-v3"], 1, seeds=[5], **kwargs)
+
+
+def test_evaluation_seeds_that_were_demos_are_rejected(demos, tmp_path, capsys):
+    with pytest.raises(UserError, match=r"\[4\] of reach-v3"):
+        mw.run(mw.ExpertPolicy, ["reach-v3"], 2, seeds=[0, 4], out_dir=tmp_path, demos=demos, progress=False)
+    with pytest.raises(UserError, match="were training demos"):
+        mw.check_disjoint(["push-v3"], [1, 2], {"push-v3": [2]})
+    mw.check_disjoint(["push-v3"], [1, 2], {"reach-v3": [1, 2]})  # other tasks' seeds are other episodes
+    argv = ["eval", "metaworld", "--policy", "expert", "--tasks", "reach-v3", "--episodes", "2", "--out",
+            str(tmp_path / "cli"), "--demos", str(demos)]
+    assert main(argv + ["--seed-start", "3"]) == 2
+    assert "training demos" in capsys.readouterr().err
+    assert main(argv) == 0
+    assert "| metaworld | reach-v3 | 2 | 100.0 |" in capsys.readouterr().out
+
+
+def test_goal_blind_policy_replays_a_demo_then_holds_still(demos):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset(REPO_ID, root=demos, episodes=[0])
+    expected = np.stack([ds[i]["action"].numpy() for i in range(len(ds))])
+    policy = mw.goal_blind_policy(demos, "reach-v3")
+    policy.reset()
+    played = np.stack([policy.act({}) for _ in range(len(expected) + 2)])
+    np.testing.assert_allclose(played[: len(expected)], expected, atol=1e-6)
+    np.testing.assert_allclose(played[-1], [0, 0, 0, expected[-1, -1]], atol=1e-6)
+    policy.reset()
+    np.testing.assert_allclose(policy.act({}), expected[0], atol=1e-6)
+    with pytest.raises(UserError, match="no episode of push-v3"):
+        mw.goal_blind_policy(demos, "push-v3")
+
+
+def test_videos_are_written_and_decode(tmp_path):
+    import av
+
+    mw.run(ZeroPolicy(mw.ACTION_DIM), ["reach-v3"], 1, out_dir=tmp_path, max_steps=5, image_size=32,
+           cameras=["corner", "gripperPOV"], video=True, progress=False)
+    (result,) = EpisodeLog(tmp_path).read()
+    with av.open(str(tmp_path / result.extra["video"])) as container:
+        frames = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
+    assert len(frames) == 6 and frames[0].shape == (32, 64, 3)  # 5 actions + the final state
+
+
+def test_a_tiny_vla0_policy_runs_in_the_runner(tiny_model_dir, tmp_path):
+    """The real model stack behind the runner: camera names, 4-D actions, ensembling."""
+    from conftest import make_policy_config
+
+    from vla0.model import VLA0Model
+    from vla0.policy import Policy
+
+    config = make_policy_config(tiny_model_dir, cameras=("observation.images.corner", "gripperPOV"), dims=4)
+    policy = Policy(VLA0Model.from_pretrained(str(tiny_model_dir), config))
+    summary = mw.run(policy, ["reach-v3"], 1, out_dir=tmp_path, max_steps=2, image_size=SIZE, progress=False)
+    assert summary["episodes"] == 1 and policy.calls == 2
+    (result,) = EpisodeLog(tmp_path).read()
+    assert result.extra["calls"] == 2 and 0 <= result.extra["failed_calls"] <= 2  # random weights: text is junk
+    assert json.loads((tmp_path / "results.json").read_text())["meta"]["cameras"] == ["corner", "gripperPOV"]

@@ -1,0 +1,88 @@
+"""The tiny-model builder (both vocabularies) and the config flags of the command line."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from conftest import make_policy_config, random_sample
+
+from vla0.errors import UserError
+
+
+def test_small_vocabulary_model_keeps_qwen_tokenization_rules(tmp_path):
+    from transformers import AutoModelForImageTextToText, AutoProcessor
+
+    from vla0.chat import ChatFormat
+    from vla0.model import VLA0Model
+    from vla0.tiny import TinyModelConfig, count_parameters, make_tiny_model
+
+    out = make_tiny_model(tmp_path / "small", TinyModelConfig(vocab_size=512))
+    proc = AutoProcessor.from_pretrained(out)
+    tok = proc.tokenizer
+    assert len(tok) <= 512
+    text = "7 0 1000 42"
+    assert [tok.decode([i]) for i in tok.encode(text, add_special_tokens=False)] == list(text)
+    assert tok.eos_token == "<|im_end|>" and tok.pad_token == "<|endoftext|>"
+    fmt = ChatFormat.from_processor(proc)
+    assert fmt.end_of_turn_id == tok.convert_tokens_to_ids("<|im_end|>")
+    vlm = AutoModelForImageTextToText.from_pretrained(out)
+    assert vlm.get_input_embeddings().weight.shape[0] >= len(tok)
+    assert count_parameters(out) == count_parameters(vlm) < 2_000_000
+    model = VLA0Model.from_pretrained(str(out), make_policy_config(out))
+    batch = model.collate([model.encode(random_sample(np.random.default_rng(0)))])
+    loss = model.loss(batch)
+    loss.backward()
+    assert torch.isfinite(loss)
+
+
+def test_tiny_config_rejects_bad_sizes():
+    from vla0.tiny import TinyModelConfig
+
+    with pytest.raises(UserError, match="head size"):
+        TinyModelConfig(hidden_size=64, num_heads=3)
+    with pytest.raises(UserError, match="vocab_size"):
+        TinyModelConfig(vocab_size=100)
+
+
+def test_make_tiny_model_cli(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "vla0.cli", "make-tiny-model", str(tmp_path / "m"), "--hidden-size",
+                        "32", "--num-layers", "1"], capture_output=True, text=True)  # fmt: skip
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "M parameters" in r.stdout
+    cfg = json.loads((tmp_path / "m" / "config.json").read_text())
+    assert cfg["text_config"]["hidden_size"] == 32 and cfg["text_config"]["num_hidden_layers"] == 1
+
+
+def test_config_flags_override_presets_and_validate():
+    import argparse
+
+    from vla0.cliconfig import add_config_flags, apply_flags
+    from vla0.train import RunConfig, libero_run
+
+    p = argparse.ArgumentParser()
+    add_config_flags(p, RunConfig)
+    args = p.parse_args(["--policy.images.size", "112", "--train.lr=1e-4", "--policy.masking.enabled", "false",
+                         "--train.betas", "0.9,0.95", "--train.steps", "none"])  # fmt: skip
+    cfg = apply_flags(libero_run(), args)
+    assert cfg.policy.images.size == 112 and cfg.train.lr == 1e-4 and cfg.policy.masking.enabled is False
+    assert cfg.train.betas == [0.9, 0.95] and cfg.train.steps is None
+    assert cfg.policy.action.bins == 1000 and cfg.train.epochs == 24  # untouched preset values
+    with pytest.raises(UserError, match="multiple of 28"):
+        apply_flags(libero_run(), p.parse_args(["--policy.images.size", "100"]))
+    with pytest.raises(UserError, match="true or false"):
+        apply_flags(libero_run(), p.parse_args(["--policy.images.tile", "maybe"]))
+
+
+def test_train_print_config_shows_the_paper_recipe():
+    r = subprocess.run([sys.executable, "-m", "vla0.cli", "train", "--preset", "libero", "--print-config"],
+                       capture_output=True, text=True)  # fmt: skip
+    assert r.returncode == 0, r.stderr[-2000:]
+    cfg = json.loads(r.stdout)
+    assert cfg["policy"]["model"] == "Qwen/Qwen2.5-VL-3B-Instruct"
+    assert cfg["policy"]["action"]["horizon"] == 8 and cfg["policy"]["action"]["bins"] == 1000
+    assert cfg["policy"]["images"]["size"] == 224 and cfg["policy"]["images"]["tile"] is True
+    assert cfg["policy"]["masking"]["max_fraction"] == 0.4 and cfg["train"]["lr"] == 5e-6
+    assert cfg["data"]["dataset"] == "lerobot/libero"
