@@ -54,7 +54,8 @@ class RenderTwiceEncoder:
         labels = np.full_like(ids, IGNORE)
         end = prompt_len + len(action_text) + 1  # action characters + <|im_end|>
         labels[prompt_len:end] = ids[prompt_len:end]
-        mask_action_tokens(ids, labels, prompt_len, len(action_text), e.chat.mask_id, e.config.masking, rng)
+        if train:
+            mask_action_tokens(ids, labels, prompt_len, len(action_text), e.chat.mask_id, e.config.masking, rng)
         n = len(ids)
         extras = {k: v[0] for k, v in enc.items() if v.ndim == 2 and v.shape == (1, n)}
         return {"input_ids": ids, "labels": labels, "token_extras": extras,
@@ -92,7 +93,9 @@ def main():
     # Both encoders must produce the same tokens and labels (checked on the clean path).
     s0 = to_sample(frames[0], info)
     a, b = model.encoder.encode(s0), encoders["render twice per sample"].encode(s0)
-    assert np.array_equal(a["input_ids"], b["input_ids"]) and np.array_equal(a["labels"], b["labels"])
+    if not (np.array_equal(a["input_ids"], b["input_ids"]) and np.array_equal(a["labels"], b["labels"])):
+        print(len(a["input_ids"]), len(b["input_ids"]), a["input_ids"][-70:], b["input_ids"][-70:])
+        raise SystemExit("the two encoders disagree")
     rows = []
     for name, enc in encoders.items():
         load_t = encode_t = model_t = 0.0

@@ -1,0 +1,228 @@
+"""The built-in quickstart: the whole VLA-0 recipe on Meta-World, on a CPU, in minutes.
+
+1. build a tiny random-weight Qwen2.5-VL (or take ``--model``),
+2. record scripted-expert demonstrations (LeRobot dataset),
+3. train with the VLA-0 recipe (integer action text, masked augmentation),
+4. evaluate closed loop on held-out seeds: the trained policy, the same model untrained,
+   a goal-blind replay of a training demo, and the scripted expert,
+5. print one table per task and save results, rollout videos and a PNG plot.
+
+Everything lands in ``out``; a finished step is not redone when the command is run again.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from vla0.config import ActionConfig, MaskingConfig, PolicyConfig
+from vla0.ensemble import EnsembleConfig
+from vla0.errors import UserError
+from vla0.images import ImageConfig
+
+TINY = {"vocab_size": 512, "hidden_size": 128, "num_layers": 3, "num_heads": 4, "num_kv_heads": 2,
+        "intermediate_size": 256, "vision_hidden_size": 96, "vision_depth": 2, "vision_heads": 4,
+        "vision_intermediate_size": 192}  # fmt: skip
+
+
+@dataclass
+class QuickstartConfig:
+    out: str = "quickstart"
+    model: str = ""  # "" = a tiny model built here; or a hub id / folder (e.g. Qwen/Qwen2.5-VL-3B-Instruct)
+    tasks: list[str] = field(default_factory=lambda: ["button-press-topdown-v3", "drawer-open-v3"])
+    demos: int = 40  # expert demonstrations per task
+    episodes: int = 20  # evaluation episodes per task and policy (held-out seeds)
+    untrained_episodes: int = 10  # the untrained model runs every episode to max_steps: the slowest row
+    cameras: list[str] = field(default_factory=lambda: ["corner", "topview"])
+    image_size: int = 112
+    horizon: int = 4
+    bins: int = 100
+    steps: int = 1500
+    batch_size: int = 32
+    lr: float = 1e-3
+    warmup_steps: int = 100
+    num_workers: int = 1  # data loading beside the model on a 2-core machine
+    ensemble: str = "v1"
+    action_horizon: int = 2
+    max_steps: int = 200  # per evaluation episode (the experts need 40-120)
+    videos: int = 2  # rollout videos of the trained policy per task
+    use_state: bool = False  # proprioception as text in the prompt (off in the paper)
+    threads: int = 1
+
+    def __post_init__(self):
+        if self.demos < 2:
+            raise UserError("--demos must be at least 2 (one is held out for validation)")
+        if self.episodes < 1 or self.steps < 1:
+            raise UserError("--episodes and --steps must be positive")
+
+
+def _log(msg: str) -> None:
+    print(f"[quickstart {time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+def build_model(cfg: QuickstartConfig, out: Path) -> str:
+    if cfg.model:
+        return cfg.model
+    from vla0.tiny import TinyModelConfig, count_parameters, make_tiny_model
+
+    folder = out / "base-model"
+    if not (folder / "model.safetensors").is_file():
+        make_tiny_model(folder, TinyModelConfig(**TINY))
+    _log(f"tiny Qwen2.5-VL: {count_parameters(folder) / 1e6:.2f}M parameters ({folder})")
+    return str(folder)
+
+
+def make_demos(cfg: QuickstartConfig, out: Path) -> Path:
+    from vla0.sim import metaworld as mw
+
+    folder = out / "demos"
+    if (folder / mw.DEMOS_META_FILE).is_file():
+        return folder
+    if folder.exists():
+        import shutil
+
+        shutil.rmtree(folder)  # an unfinished dataset from an interrupted run
+    _log(f"recording {cfg.demos} expert demonstrations per task: {', '.join(cfg.tasks)}")
+    mw.generate_demos(cfg.tasks, cfg.demos, folder, image_size=cfg.image_size, cameras=cfg.cameras)
+    return folder
+
+
+def train_policy(cfg: QuickstartConfig, model: str, demos: Path, out: Path) -> Path:
+    from vla0.dataset import DataConfig
+    from vla0.train import RunConfig, TrainConfig, last_checkpoint, train
+
+    run_dir = out / "train"
+    policy = PolicyConfig(
+        model=model,
+        action=ActionConfig(horizon=cfg.horizon, bins=cfg.bins),
+        images=ImageConfig(cameras=[f"observation.images.{c}" for c in cfg.cameras], size=cfg.image_size,
+                           tile=True),  # fmt: skip
+        masking=MaskingConfig(),
+        ensemble=EnsembleConfig(mode=cfg.ensemble, action_horizon=cfg.action_horizon),
+    )
+    policy.prompt.use_state = cfg.use_state
+    run = RunConfig(
+        policy=policy,
+        data=DataConfig(dataset=str(demos), val_episodes=len(cfg.tasks), num_workers=cfg.num_workers),
+        train=TrainConfig(out=str(run_dir), steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr,
+                          schedule="cosine", warmup_steps=cfg.warmup_steps, save_every=max(1, cfg.steps // 4),
+                          keep_last=1, log_every=max(1, min(25, cfg.steps // 10)), val_samples=32,
+                          threads=cfg.threads, seed=0),  # fmt: skip
+    )
+    done = last_checkpoint(run_dir)
+    if done is not None and done.name == f"step_{cfg.steps:06d}":
+        return done
+    _log(f"training {cfg.steps} steps at batch {cfg.batch_size} (lr {cfg.lr}, H={cfg.horizon}, B={cfg.bins})")
+    return train(run, resume=done is not None)
+
+
+def evaluate_all(cfg: QuickstartConfig, ckpt: Path, model: str, demos: Path, out: Path) -> dict[str, dict]:
+    from vla0.model import VLA0Model
+    from vla0.policy import Policy
+    from vla0.sim import metaworld as mw
+
+    trained = Policy.from_pretrained(ckpt, device="cpu")
+    untrained_cfg = PolicyConfig.from_dict(trained.config.to_dict())
+    untrained = Policy(VLA0Model.from_pretrained(model, untrained_cfg))
+    policies = {
+        "trained": trained,
+        "untrained": untrained,
+        "goal-blind": lambda task: mw.goal_blind_policy(demos, task),
+        "expert": mw.ExpertPolicy,
+    }
+    common = dict(tasks=cfg.tasks, episodes=cfg.episodes, max_steps=cfg.max_steps, image_size=cfg.image_size,
+                  cameras=cfg.cameras, demos=demos, progress=True)  # fmt: skip
+    summaries = {}
+    for name, policy in policies.items():
+        n = min(cfg.episodes, cfg.untrained_episodes) if name == "untrained" else cfg.episodes
+        _log(f"evaluating {name} on {n} held-out seeds per task")
+        summaries[name] = mw.run(policy, out_dir=out / "eval" / name, **{**common, "episodes": n})
+    if cfg.videos:
+        mw.run(trained, out_dir=out / "videos", **{**common, "episodes": min(cfg.videos, cfg.episodes)},
+               video=True)  # fmt: skip
+    return summaries
+
+
+def validation_metrics(run_dir: Path) -> dict:
+    rows = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    val = [r for r in rows if "val/l1" in r]
+    return val[-1] if val else {}
+
+
+def tables(cfg: QuickstartConfig, summaries: dict[str, dict], val: dict, out: Path) -> str:
+    from vla0.sim import metaworld as mw
+
+    lines = []
+    for task in cfg.tasks:
+        lines += [f"\n### {task} (held-out seeds from {mw.EVAL_SEED_START})\n", "| policy | success | mean steps | repaired outputs |",
+                  "|---|---|---|---|"]  # fmt: skip
+        for name, s in summaries.items():
+            t = s["suites"]["metaworld"]["tasks"][task]
+            repaired = "-"
+            if name in ("trained", "untrained"):
+                eps = [json.loads(x) for x in (out / "eval" / name / "episodes.jsonl").read_text().splitlines()]
+                calls = sum(e["extra"].get("calls", 0) for e in eps if e["task"] == task)
+                rep = sum(e["extra"].get("repaired_calls", 0) for e in eps if e["task"] == task)
+                repaired = f"{100 * rep / max(1, calls):.1f}% of {calls}"
+            lines.append(f"| {name} | {t['successes']}/{t['episodes']} ({100 * t['success_rate']:.0f}%) | "
+                         f"{t['mean_steps']:.0f} | {repaired} |")  # fmt: skip
+    if val:
+        lines.append(f"\nHeld-out demo frames ({val['val/samples']}): action L1 {val['val/l1']:.4f} "
+                     f"({val['val/l1_bins']:.2f} bins), repaired outputs {100 * val['val/repair_rate']:.1f}%, "
+                     f"failed {100 * val['val/failure_rate']:.1f}%.")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def plot(cfg: QuickstartConfig, summaries: dict[str, dict], run_dir: Path, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    losses = sorted({r["step"]: r["loss"] for r in rows if "loss" in r}.items())
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+    ax1.plot([s for s, _ in losses], [v for _, v in losses])
+    ax1.set(xlabel="step", ylabel="training loss", yscale="log", title="VLA-0 training loss")
+    names = list(summaries)
+    width = 0.8 / len(names)
+    for i, name in enumerate(names):
+        rates = [100 * summaries[name]["suites"]["metaworld"]["tasks"][t]["success_rate"] for t in cfg.tasks]
+        ax2.bar(np.arange(len(cfg.tasks)) + i * width, rates, width, label=name)
+    ax2.set_xticks(np.arange(len(cfg.tasks)) + width * (len(names) - 1) / 2, cfg.tasks, fontsize=8)
+    ax2.set(ylabel="success %", ylim=(0, 105), title=f"held-out seeds ({cfg.episodes} per task)")
+    ax2.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def quickstart(cfg: QuickstartConfig) -> str:
+    import torch
+
+    from vla0.sim import metaworld as mw
+
+    torch.set_num_threads(cfg.threads)
+    mw.check_tasks(cfg.tasks)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "quickstart_config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
+    t0 = time.time()
+    model = build_model(cfg, out)
+    demos = make_demos(cfg, out)
+    t_demo = time.time()
+    ckpt = train_policy(cfg, model, demos, out)
+    t_train = time.time()
+    summaries = evaluate_all(cfg, ckpt, model, demos, out)
+    t_eval = time.time()
+    text = tables(cfg, summaries, validation_metrics(out / "train"), out)
+    text += (f"\nTimes: setup + demos {t_demo - t0:.0f} s, training {t_train - t_demo:.0f} s, "
+             f"evaluation {t_eval - t_train:.0f} s, total {t_eval - t0:.0f} s. Checkpoint: {ckpt}\n")  # fmt: skip
+    (out / "results.md").write_text("# vla0 quickstart\n" + text)
+    plot(cfg, summaries, out / "train", out / "quickstart.png")
+    return text
