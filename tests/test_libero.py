@@ -166,7 +166,7 @@ def test_real_env_images_and_fast_render():
         env.seed(L.SEED)
         env.reset()
         obs = L.observation(env.set_init_state(L.init_states(task)[0]), task.instruction)
-        assert {k: v.shape for k, v in obs["images"].items()} == {k: (256, 256, 3) for k in L.CAMERAS}
+        assert {k: v.shape for k, v in obs["images"].items()} == dict.fromkeys(L.CAMERAS, (256, 256, 3))
         assert obs["images"]["image"].dtype == np.uint8 and obs["state"].shape == (8,)
         L.fast_render(env)
         ctx = env.sim._render_context_offscreen

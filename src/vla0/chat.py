@@ -43,7 +43,7 @@ class ChatFormat:
         return sorted(set(self.char_ids.values()) | {self.end_of_turn_id})
 
     @classmethod
-    def from_processor(cls, processor) -> "ChatFormat":
+    def from_processor(cls, processor) -> ChatFormat:
         tok = _tokenizer(processor)
         if getattr(processor, "chat_template", None) is None and getattr(tok, "chat_template", None) is None:
             raise UserError("the processor has no chat template; vla0 needs a chat VLM")

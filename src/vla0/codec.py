@@ -163,5 +163,5 @@ class ActionCodec:
         return {"low": self.low.tolist(), "high": self.high.tolist(), "bins": self.bins}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "ActionCodec":
+    def from_dict(cls, d: dict) -> ActionCodec:
         return cls(d["low"], d["high"], bins=d["bins"])

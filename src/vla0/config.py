@@ -85,7 +85,7 @@ class PolicyConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "PolicyConfig":
+    def from_dict(cls, d: dict) -> PolicyConfig:
         return from_dict(cls, d)
 
     def save(self, folder: str | Path) -> None:
@@ -97,7 +97,7 @@ class PolicyConfig:
         tmp.replace(path)
 
     @classmethod
-    def load(cls, folder: str | Path) -> "PolicyConfig":
+    def load(cls, folder: str | Path) -> PolicyConfig:
         from vla0.keys import CONFIG_FILE
 
         path = Path(folder) / CONFIG_FILE

@@ -95,7 +95,7 @@ class VLA0Model:
         self.logits_processor = AllowedTokens(self.chat.allowed_ids)
 
     @classmethod
-    def from_pretrained(cls, name_or_path: str, config: PolicyConfig, dtype=None, device=None) -> "VLA0Model":
+    def from_pretrained(cls, name_or_path: str, config: PolicyConfig, dtype=None, device=None) -> VLA0Model:
         vlm, processor = load_vlm(name_or_path, dtype=dtype, device=device)
         return cls(vlm, processor, config)
 

@@ -38,7 +38,7 @@ class Policy(ChunkPolicy):
     @classmethod
     def from_pretrained(
         cls, folder: str | Path, ensemble: EnsembleConfig | None = None, device: str | None = None, dtype=None
-    ) -> "Policy":
+    ) -> Policy:
         folder = Path(folder).expanduser()
         if not folder.is_dir():
             raise UserError(f"checkpoint folder {folder} does not exist")
@@ -66,7 +66,7 @@ class Policy(ChunkPolicy):
     def cameras(self) -> list[str]:
         return list(self.config.images.cameras)
 
-    def with_ensemble(self, **changes) -> "Policy":
+    def with_ensemble(self, **changes) -> Policy:
         """The same model with other ensembling settings (shares the weights)."""
         return Policy(self.model, dataclasses.replace(self.ensembler.config, **changes))
 

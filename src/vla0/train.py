@@ -345,7 +345,7 @@ def train(cfg: RunConfig, resume: bool = False) -> Path:
     return last_checkpoint(out)
 
 
-def _save(accelerator, model: "VLA0Model", out: Path, step: int, keep_last: int) -> None:
+def _save(accelerator, model, out: Path, step: int, keep_last: int) -> None:
     ckpts = checkpoint_dir(out)
     final = ckpts / f"step_{step:06d}"
     tmp = ckpts / f".tmp-step_{step:06d}"

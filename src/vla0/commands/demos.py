@@ -2,17 +2,12 @@
 
   vla0 demos metaworld --tasks reach-v3,button-press-topdown-v3 --episodes 50 --out data/mw
 
-Each simulator is a sub-command; ``vla0.commands.demos_libero`` adds ``libero`` when it is
-installed. The work is done in ``vla0.sim.<simulator>``.
+Each simulator is a sub-command; the work is done in ``vla0.sim.<simulator>``.
 """
 
 from __future__ import annotations
 
-import importlib
-
 from vla0.errors import UserError
-
-OTHER_SIMULATORS = ["vla0.commands.demos_libero"]  # each defines add_parser(demos_subparsers)
 
 
 def add_parser(subparsers) -> None:
@@ -20,14 +15,6 @@ def add_parser(subparsers) -> None:
                                    description=__doc__.split("\n")[0].replace("``", ""))
     simulators = parser.add_subparsers(dest="simulator", required=True, metavar="SIMULATOR")
     add_metaworld_parser(simulators)
-    for module in OTHER_SIMULATORS:
-        try:
-            mod = importlib.import_module(module)
-        except ModuleNotFoundError as e:
-            if e.name == module:
-                continue  # that simulator's command is not part of this build
-            raise
-        mod.add_parser(simulators)
 
 
 def add_metaworld_parser(simulators) -> None:

@@ -5,17 +5,15 @@
 ``--policy`` is a checkpoint folder or a baseline: ``expert`` (the scripted expert),
 ``zero`` (no-op actions) or ``blind`` (replays a training demo of ``--demos``, goal-blind).
 A rerun with the same ``--out`` skips finished episodes. ``vla0.commands.eval_libero`` adds
-more sub-commands (``libero``, ``merge``) when it is present.
+``libero`` and ``merge``.
 """
 
 from __future__ import annotations
 
-import importlib
 from pathlib import Path
 
 from vla0.errors import UserError
 
-OTHER_SIMULATORS = ["vla0.commands.eval_libero"]  # each defines add_parser(eval_subparsers)
 BASELINES = ("expert", "zero", "blind")
 
 
@@ -23,14 +21,9 @@ def add_parser(subparsers) -> None:
     parser = subparsers.add_parser("eval", help="evaluate a policy in a simulator", description=__doc__.split("\n")[0].replace("``", ""))
     simulators = parser.add_subparsers(dest="simulator", required=True, metavar="SIMULATOR")
     add_metaworld_parser(simulators)
-    for module in OTHER_SIMULATORS:
-        try:
-            mod = importlib.import_module(module)
-        except ModuleNotFoundError as e:
-            if e.name == module:
-                continue  # that command is not part of this build
-            raise
-        mod.add_parser(simulators)
+    from vla0.commands import eval_libero
+
+    eval_libero.add_parser(simulators)  # libero, merge
 
 
 def add_metaworld_parser(simulators) -> None:
