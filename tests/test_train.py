@@ -205,3 +205,24 @@ def test_cli_bad_input_is_one_clear_line(dataset, tiny_model_dir, tmp_path):
     r = subprocess.run(_train_cmd(dataset, tiny_model_dir, tmp_path / "y", 2, ["--train.lr", "fast"]),
                        env=ENV, capture_output=True, text=True)  # fmt: skip
     assert r.returncode == 2 and "--train.lr" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_lora_with_gradient_checkpointing_saves_a_merged_policy(dataset, tiny_model_dir, tmp_path):
+    from safetensors import safe_open
+
+    out = tmp_path / "lora"
+    r = subprocess.run(_train_cmd(dataset, tiny_model_dir, out, 2, ["--train.lora-rank", "4",
+                       "--train.gradient-checkpointing", "true"]), env=ENV, capture_output=True, text=True)  # fmt: skip
+    assert r.returncode == 0, r.stderr[-3000:]
+    last = out / "checkpoints" / "last"
+    with safe_open(str(last / "model.safetensors"), "pt") as f, \
+            safe_open(str(tiny_model_dir / "model.safetensors"), "pt") as g:  # fmt: skip
+        keys = list(f.keys())
+        assert not any("lora" in k for k in keys) and set(keys) == set(g.keys())
+        name = next(k for k in keys if k.endswith("self_attn.q_proj.weight") and "visual" not in k)
+        assert not np.allclose(f.get_tensor(name).numpy(), g.get_tensor(name).numpy())  # the adapters are merged
+        emb = next(k for k in keys if "embed_tokens" in k)
+        assert np.array_equal(f.get_tensor(emb).numpy(), g.get_tensor(emb).numpy())  # frozen outside LoRA
+    from vla0.policy import Policy
+
+    assert Policy.from_pretrained(last, device="cpu").action_dim == 4

@@ -75,8 +75,10 @@ class SupervisedLoss(torch.nn.Module):
         targets = labels[:, 1:]
         keep = targets != IGNORE
         if self.fast:
-            hidden = self.vlm.model(**batch, use_cache=False).last_hidden_state[:, :-1]  # [B, L-1, Hd]
-            logits = self.vlm.get_output_embeddings()(hidden[keep])  # [N, V]
+            # A peft model wraps the VLM; its LoRA layers sit inside the base model's modules.
+            core = self.vlm.get_base_model() if hasattr(self.vlm, "get_base_model") else self.vlm
+            hidden = core.model(**batch, use_cache=False).last_hidden_state[:, :-1]  # [B, L-1, Hd]
+            logits = core.get_output_embeddings()(hidden[keep])  # [N, V]
         else:
             logits = self.vlm(**batch, use_cache=False).logits[:, :-1][keep]
         return F.cross_entropy(logits.float(), targets[keep], reduction=reduction)
