@@ -183,16 +183,19 @@ def test_sigkill_and_resume_reproduces_the_losses(dataset, tiny_model_dir, tmp_p
 def test_two_gloo_processes_see_disjoint_shards(dataset, tiny_model_dir, tmp_path):
     out = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29533",
-           "-m", "vla0.cli", *_train_cmd(dataset, tiny_model_dir, out, 3, ["--train.record-samples", "true"])[3:]]  # fmt: skip
+           "-m", "vla0.cli", *_train_cmd(dataset, tiny_model_dir, out, 3, ["--train.record-samples", "true",
+                                                                             "--train.grad-accum", "2"])[3:]]  # fmt: skip
     r = subprocess.run(cmd, env=ENV, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     seen = {}
     for rank in (0, 1):
         rows = [json.loads(x) for x in (out / f"samples_rank{rank}.jsonl").read_text().splitlines()]
         seen[rank] = [tuple(row["indices"]) for row in rows]
-    assert len(seen[0]) == len(seen[1]) == 3
+    assert len(seen[0]) == len(seen[1]) == 3 * 2  # 3 steps x 2 accumulated micro-batches
     for s0, s1 in zip(seen[0], seen[1]):
         assert not set(s0) & set(s1)
+    everything = [i for rank in (0, 1) for batch in seen[rank] for i in batch]
+    assert len(everything) == len(set(everything)) == 3 * 2 * 2 * 2  # no frame twice within the epoch
     assert (out / "checkpoints" / "last" / "model.safetensors").is_file()
 
 

@@ -37,19 +37,21 @@ class QuickstartConfig:
     tasks: list[str] = field(default_factory=lambda: ["button-press-topdown-v3", "drawer-open-v3"])
     demos: int = 40  # expert demonstrations per task
     episodes: int = 20  # evaluation episodes per task and policy (held-out seeds)
-    untrained_episodes: int = 10  # the untrained model runs every episode to max_steps: the slowest row
+    untrained_episodes: int = 5  # the untrained model runs every episode to max_steps: the slowest row
     cameras: list[str] = field(default_factory=lambda: ["corner", "topview"])
     image_size: int = 112
+    crop_scale: float = 1.0  # no crop: at 112 px the paper's 0.875 random crop hurt (docs/benchmarks.md)
+    jitter: bool = True  # colour jitter in training
     horizon: int = 4
     bins: int = 100
-    steps: int = 1500
+    steps: int = 1000
     batch_size: int = 32
     lr: float = 1e-3
     warmup_steps: int = 100
     num_workers: int = 1  # data loading beside the model on a 2-core machine
     ensemble: str = "v1"
     action_horizon: int = 2
-    max_steps: int = 200  # per evaluation episode (the experts need 40-120)
+    max_steps: int = 150  # per evaluation episode (the experts need 40-120 steps)
     videos: int = 2  # rollout videos of the trained policy per task
     use_state: bool = False  # proprioception as text in the prompt (off in the paper)
     threads: int = 1
@@ -101,7 +103,7 @@ def train_policy(cfg: QuickstartConfig, model: str, demos: Path, out: Path) -> P
         model=model,
         action=ActionConfig(horizon=cfg.horizon, bins=cfg.bins),
         images=ImageConfig(cameras=[f"observation.images.{c}" for c in cfg.cameras], size=cfg.image_size,
-                           tile=True),  # fmt: skip
+                           crop_scale=cfg.crop_scale, jitter=cfg.jitter, tile=True),  # fmt: skip
         masking=MaskingConfig(),
         ensemble=EnsembleConfig(mode=cfg.ensemble, action_horizon=cfg.action_horizon),
     )
