@@ -7,14 +7,14 @@ VENV=${VENV:-.venv}
 EXTRAS=${VLA0_EXTRAS:-metaworld,libero,dev}
 
 find_python() {
-  for cand in "${PYTHON:-}" python3.13 python3.12 python3; do
+  for cand in "${PYTHON:-}" python3.12 python3.13 python3; do  # 3.12: what lerobot is measured on here
     [ -n "$cand" ] || continue
     if command -v "$cand" >/dev/null 2>&1 && "$cand" -c 'import sys; sys.exit(sys.version_info < (3, 12))' 2>/dev/null; then
       echo "$cand"; return 0
     fi
   done
   if command -v pyenv >/dev/null 2>&1; then  # pyenv installs whose version is not the global one
-    for v in $(pyenv versions --bare 2>/dev/null | grep -E '^3\.(1[2-9])' | sort -rV); do
+    for v in $(pyenv versions --bare 2>/dev/null | grep -E '^3\.12\.'; pyenv versions --bare 2>/dev/null | grep -E '^3\.1[3-9]\.'); do
       p="$(pyenv prefix "$v")/bin/python"
       [ -x "$p" ] && { echo "$p"; return 0; }
     done

@@ -99,6 +99,8 @@ def test_nan_constant_and_short_episodes_rejected(tmp_path):
     const = make_dataset(tmp_path / "const", episodes=1, length=5, dims=2, action_fn=lambda e, t: [t, 0.25])
     with pytest.raises(UserError, match=r"dimension\(s\) \[1\] .* are constant"):
         open_dataset(DataConfig(dataset=str(const)), None, horizon=2)
+    _, info = open_dataset(DataConfig(dataset=str(const), allow_constant_dims=True), None, horizon=2)
+    np.testing.assert_allclose([info.action_low[1], info.action_high[1]], [-0.75, 1.25])  # 0.25 -+ 1: encodes as B/2
     short = make_dataset(tmp_path / "short", lengths=[6, 2, 6], dims=2)
     with pytest.raises(UserError, match="shorter than the horizon H=4 .*episode 1: 2 frames"):
         open_dataset(DataConfig(dataset=str(short)), None, horizon=4)

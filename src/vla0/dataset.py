@@ -45,6 +45,7 @@ class DataConfig:
     state_key: str | None = None  # default from the preset ("observation.state"); "" = no state
     val_episodes: int = 0  # the last N episodes are held out for validation
     drop_short_episodes: bool = False  # skip episodes shorter than the horizon instead of failing
+    allow_constant_dims: bool = False  # a constant action dimension gets the range value +- 1 instead of an error
     video_backend: str = "pyav"
     num_workers: int = 0  # DataLoader worker processes
 
@@ -150,11 +151,14 @@ def open_dataset(cfg: DataConfig, cameras: list[str] | None, horizon: int, with_
         )
     low, high = actions.min(axis=0), actions.max(axis=0)
     flat = np.flatnonzero(high <= low)
-    if flat.size:
+    if flat.size and not cfg.allow_constant_dims:
         raise UserError(
             f"action dimension(s) {flat.tolist()} of {action_key!r} are constant ({low[flat].tolist()}); "
-            "VLA-0 maps each dimension's min..max to 0..B, so a constant one cannot be encoded: drop it from the data"
+            "VLA-0 maps each dimension's min..max to 0..B, so a constant one cannot be encoded: drop it from the "
+            "data, or pass --data.allow-constant-dims true to give it the range value +- 1 (it then encodes as B/2)"
         )
+    low[flat] -= 1.0
+    high[flat] += 1.0
     state_low = state_high = None
     if with_state:
         if state_key is None:

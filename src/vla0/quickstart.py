@@ -110,7 +110,9 @@ def train_policy(cfg: QuickstartConfig, model: str, demos: Path, out: Path) -> P
     policy.prompt.use_state = cfg.use_state
     run = RunConfig(
         policy=policy,
-        data=DataConfig(dataset=str(demos), val_episodes=len(cfg.tasks), num_workers=cfg.num_workers),
+        # Some experts never move a dimension (button-press keeps the gripper closed).
+        data=DataConfig(dataset=str(demos), val_episodes=len(cfg.tasks), num_workers=cfg.num_workers,
+                        allow_constant_dims=True),  # fmt: skip
         train=TrainConfig(out=str(run_dir), steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr,
                           schedule="cosine", warmup_steps=cfg.warmup_steps, save_every=max(1, cfg.steps // 4),
                           keep_last=1, log_every=max(1, min(25, cfg.steps // 10)), val_samples=32,
