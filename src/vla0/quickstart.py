@@ -145,7 +145,8 @@ def evaluate_all(cfg: QuickstartConfig, ckpt: Path, model: str, demos: Path, out
     for name, policy in policies.items():
         n = min(cfg.episodes, cfg.untrained_episodes) if name == "untrained" else cfg.episodes
         _log(f"evaluating {name} on {n} held-out seeds per task")
-        summaries[name] = mw.run(policy, out_dir=out / "eval" / name, **{**common, "episodes": n})
+        cams = cfg.cameras if isinstance(policy, Policy) else ()  # the baselines need no images
+        summaries[name] = mw.run(policy, out_dir=out / "eval" / name, **{**common, "episodes": n, "cameras": cams})
     if cfg.videos:
         mw.run(trained, out_dir=out / "videos", **{**common, "episodes": min(cfg.videos, cfg.episodes)},
                video=True)  # fmt: skip
@@ -199,8 +200,9 @@ def plot(cfg: QuickstartConfig, summaries: dict[str, dict], run_dir: Path, path:
         rates = [100 * summaries[name]["suites"]["metaworld"]["tasks"][t]["success_rate"] for t in cfg.tasks]
         ax2.bar(np.arange(len(cfg.tasks)) + i * width, rates, width, label=name)
     ax2.set_xticks(np.arange(len(cfg.tasks)) + width * (len(names) - 1) / 2, cfg.tasks, fontsize=8)
-    ax2.set(ylabel="success %", ylim=(0, 105), title=f"held-out seeds ({cfg.episodes} per task)")
-    ax2.legend(fontsize=8)
+    untrained = min(cfg.episodes, cfg.untrained_episodes)
+    ax2.set(ylabel="success %", ylim=(0, 125), title=f"held-out seeds ({cfg.episodes} per task, untrained {untrained})")
+    ax2.legend(fontsize=8, ncol=len(names), loc="upper center")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
