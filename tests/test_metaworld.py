@@ -10,10 +10,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import json
 
+import metaworld  # noqa: E402,F401  (installed by the set-up: fail, never skip)
 import numpy as np
 import pytest
-
-pytest.importorskip("metaworld")
 
 from vla0.cli import main
 from vla0.errors import UserError
