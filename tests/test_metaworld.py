@@ -152,8 +152,12 @@ def test_expert_solves_held_out_seeds(tmp_path):
     tasks = summary["suites"]["metaworld"]["tasks"]
     assert set(tasks) == {"reach-v3", "button-press-topdown-v3"}
     assert all(t["episodes"] == 4 and t["success_rate"] >= 0.9 for t in tasks.values())
-    seeds = sorted({r.seed for r in EpisodeLog(tmp_path).read()})
+    records = EpisodeLog(tmp_path).read()
+    seeds = sorted({r.seed for r in records})
     assert seeds == [10_000, 10_001, 10_002, 10_003]
+    # reach succeeds within 5 cm of the goal: the closest distance recorded says so
+    reach = [r.extra["min_target_distance"] for r in records if r.task == "reach-v3" and r.success]
+    assert reach and all(0.0 <= d <= 0.05 for d in reach)
     assert (tmp_path / "results.md").read_text().count("reach-v3") == 1
 
 
@@ -172,6 +176,8 @@ def test_zero_policy_fails_and_a_rerun_skips_finished_episodes(tmp_path):
     policy = CountingZero()
     summary = mw.run(policy, ["reach-v3", "drawer-open-v3"], 2, **kwargs)
     assert policy.resets == 4 and summary["episodes"] == 4 and summary["mean_success_rate"] == 0.0
+    # standing still leaves the hand where it starts, well away from reach's goal
+    assert all(r.extra["min_target_distance"] > 0.05 for r in EpisodeLog(tmp_path).read() if r.task == "reach-v3")
 
     log = EpisodeLog(tmp_path)
     lines = log.path.read_text().splitlines()

@@ -156,12 +156,16 @@ class MetaWorldEnv:
             self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         self._raw = None
         self._rotate: dict[str, bool] = {}
+        # Meta-World's own task distance (reach: hand to goal; push: puck to goal), the
+        # closest this episode came: how near a failed episode got
+        self.min_target_distance: float | None = None
 
     def reset(self) -> dict:
         raw, _ = self.env.reset()
         # decided once per episode, so a tracking camera never flips mid-episode
         self._rotate = {c: self.env.data.cam(c).xmat.reshape(3, 3)[2, 1] < 0 for c in self.cameras}
         self._raw = raw
+        self.min_target_distance = None
         return self._obs()
 
     def step(self, action) -> tuple[dict, bool]:
@@ -170,6 +174,9 @@ class MetaWorldEnv:
         if action.shape != (ACTION_DIM,):
             raise ValueError(f"Meta-World actions have {ACTION_DIM} numbers, got shape {action.shape}")
         self._raw, _, _, _, info = self.env.step(action)
+        if "obj_to_target" in info:
+            d = float(info["obj_to_target"])
+            self.min_target_distance = d if self.min_target_distance is None else min(d, self.min_target_distance)
         return self._obs(), bool(info["success"])
 
     def render(self) -> dict[str, np.ndarray]:
@@ -456,7 +463,8 @@ def run(policy, tasks: str | Sequence[str], episodes: int, seeds: Sequence[int] 
         counters = {k: getattr(task_policy, k) for k in POLICY_COUNTERS if hasattr(task_policy, k)}
         with MetaWorldEnv(task, seed, image_size=image_size, cameras=render_cameras) as env:
             success, steps, frames = rollout(task_policy, env, max_steps, record=video)
-            extra = {"instruction": INSTRUCTIONS[task], "max_steps": max_steps}
+            extra = {"instruction": INSTRUCTIONS[task], "max_steps": max_steps,
+                     "min_target_distance": env.min_target_distance}
             extra.update({k: getattr(task_policy, k) - v for k, v in counters.items()})
             if video:
                 name = f"videos/{task}_ep{episode:03d}_seed{seed}_{'ok' if success else 'fail'}.mp4"
