@@ -249,3 +249,41 @@ def test_a_tiny_vla0_policy_runs_in_the_runner(tiny_model_dir, tmp_path):
     (result,) = EpisodeLog(tmp_path).read()
     assert result.extra["calls"] == 2 and 0 <= result.extra["failed_calls"] <= 2  # random weights: text is junk
     assert json.loads((tmp_path / "results.json").read_text())["meta"]["cameras"] == ["corner", "gripperPOV"]
+
+
+class StateRecorder(ZeroPolicy):
+    def __init__(self):
+        super().__init__(mw.ACTION_DIM)
+        self.states = []
+
+    def act(self, obs):
+        self.states.append((obs["state"], obs[mw.RAW_OBS]))
+        return super().act(obs)
+
+
+def test_full_state_gives_the_policy_all_39_numbers_and_the_cli_checks_the_checkpoint(tiny_model_dir, tmp_path, capsys):
+    """``--state full``: the privileged diagnostic (goal included) a state-prompted policy can be trained on."""
+    from conftest import make_policy_config
+
+    from vla0.model import VLA0Model
+
+    kwargs = {"max_steps": 2, "image_size": 32, "cameras": (), "progress": False}
+    for full, dim in ((False, mw.STATE_DIM), (True, mw.FULL_STATE_DIM)):
+        policy = StateRecorder()
+        mw.run(policy, ["reach-v3"], 1, out_dir=tmp_path / str(full), full_state=full, **kwargs)
+        meta = json.loads((tmp_path / str(full) / "results.json").read_text())["meta"]
+        assert meta["state"] == ("full" if full else "proprio")
+        state, raw = policy.states[0]
+        assert state.shape == (dim,) and np.allclose(state, raw[:dim])
+    assert not np.allclose(raw[36:39], 0)  # reach's goal position is in the full state
+
+    config = make_policy_config(tiny_model_dir, cameras=("corner", "topview"), dims=4)
+    config.prompt.use_state = True
+    config.prompt.state_low, config.prompt.state_high = [-1.0] * mw.FULL_STATE_DIM, [1.0] * mw.FULL_STATE_DIM
+    VLA0Model.from_pretrained(str(tiny_model_dir), config).save_pretrained(tmp_path / "ckpt")
+    argv = ["eval", "metaworld", "--policy", str(tmp_path / "ckpt"), "--tasks", "reach-v3", "--episodes", "1",
+            "--max-steps", "1", "--image-size", "32", "--out", str(tmp_path / "eval")]
+    assert main(argv) == 2
+    assert "39-D state in its prompt; --state proprio gives 4: use --state full" in capsys.readouterr().err
+    assert main([*argv, "--state", "full"]) == 0
+    assert json.loads((tmp_path / "eval" / "results.json").read_text())["meta"]["state"] == "full"

@@ -34,6 +34,17 @@ def test_shrunk_quickstart_writes_table_plot_and_videos(tmp_path):
     # a second run reuses what is done (no new demos or training) and gives the same table
     assert quickstart(cfg).split("Times:")[0] == text.split("Times:")[0]
 
+    # --demos-dataset reuses a recorded dataset, if it fits the run
+    from vla0.quickstart import make_demos
+
+    reuse = QuickstartConfig(out=str(tmp_path / "qs2"), tasks=cfg.tasks, demos_dataset=str(out / "demos"))
+    assert make_demos(reuse, tmp_path / "qs2") == out / "demos" and not (tmp_path / "qs2" / "demos").exists()
+    for change, match in ((dict(tasks=["drawer-open-v3"]), "no demos of drawer-open-v3"),
+                          (dict(image_size=64), "rendered at 112 px"), (dict(cameras=["gripperPOV"]), "no camera"),
+                          (dict(demos_dataset=str(tmp_path)), "not a vla0 Meta-World demo dataset")):  # fmt: skip
+        with pytest.raises(UserError, match=match):
+            make_demos(QuickstartConfig(**{**vars(reuse), **change}), tmp_path / "qs2")
+
 
 def test_quickstart_rejects_bad_settings():
     with pytest.raises(UserError):

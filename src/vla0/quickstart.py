@@ -36,6 +36,7 @@ class QuickstartConfig:
     model: str = ""  # "" = a tiny model built here; or a hub id / folder (e.g. Qwen/Qwen2.5-VL-3B-Instruct)
     tasks: list[str] = field(default_factory=lambda: ["button-press-topdown-v3", "drawer-open-v3"])
     demos: int = 40  # expert demonstrations per task
+    demos_dataset: str = ""  # an existing `vla0 demos metaworld` dataset to use instead of recording new demos
     episodes: int = 20  # evaluation episodes per task and policy (held-out seeds)
     untrained_episodes: int = 5  # the untrained model runs every episode to max_steps: the slowest row
     cameras: list[str] = field(default_factory=lambda: ["corner", "topview"])
@@ -82,6 +83,8 @@ def build_model(cfg: QuickstartConfig, out: Path) -> str:
 def make_demos(cfg: QuickstartConfig, out: Path) -> Path:
     from vla0.sim import metaworld as mw
 
+    if cfg.demos_dataset:
+        return check_demos_dataset(cfg)
     folder = out / "demos"
     if (folder / mw.DEMOS_META_FILE).is_file():
         return folder
@@ -91,6 +94,26 @@ def make_demos(cfg: QuickstartConfig, out: Path) -> Path:
         shutil.rmtree(folder)  # an unfinished dataset from an interrupted run
     _log(f"recording {cfg.demos} expert demonstrations per task: {', '.join(cfg.tasks)}")
     mw.generate_demos(cfg.tasks, cfg.demos, folder, image_size=cfg.image_size, cameras=cfg.cameras)
+    return folder
+
+
+def check_demos_dataset(cfg: QuickstartConfig) -> Path:
+    """``--demos-dataset``: it must hold every task, at the image size and cameras evaluated."""
+    from vla0.sim import metaworld as mw
+
+    folder = Path(cfg.demos_dataset)
+    meta = mw.load_demos_meta(folder)
+    missing = [t for t in cfg.tasks if t not in meta["tasks"]]
+    if missing:
+        raise UserError(f"--demos-dataset {folder} has no demos of {', '.join(missing)} "
+                        f"(it holds {', '.join(meta['tasks'])})")  # fmt: skip
+    if meta["image_size"] != cfg.image_size:
+        raise UserError(f"--demos-dataset {folder} was rendered at {meta['image_size']} px but --image-size is "
+                        f"{cfg.image_size}: evaluation renders at --image-size, so give the same")  # fmt: skip
+    cams = [c for c in cfg.cameras if c not in meta["cameras"]]
+    if cams:
+        raise UserError(f"--demos-dataset {folder} has no camera {', '.join(cams)} (it has {', '.join(meta['cameras'])})")
+    _log(f"using the demonstrations in {folder}")
     return folder
 
 

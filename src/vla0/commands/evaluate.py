@@ -47,6 +47,10 @@ def add_metaworld_parser(simulators) -> None:
     p.add_argument("--image-size", type=int, default=None, help="rendered image side (default: that of --demos, else 224)")
     p.add_argument("--cameras", default=None, help="comma-separated cameras (default: the policy's)")
     p.add_argument("--video", action="store_true", help="write an mp4 of every episode under OUT/videos")
+    p.add_argument("--state", choices=("proprio", "full"), default="proprio",
+                   help="what obs['state'] holds for a policy trained with the state in its prompt: proprio "
+                        f"({mw.STATE_DIM} numbers, the demos' observation.state; default) or full ({mw.FULL_STATE_DIM}, "
+                        "goal included, observation.environment_state: a privileged diagnostic)")
     p.set_defaults(func=run_metaworld)
 
 
@@ -95,13 +99,20 @@ def run_metaworld(args) -> int:
     # render as the training demos were rendered, so the policy's own crop and resize match
     image_size = args.image_size or demos_size or mw.DEFAULT_IMAGE_SIZE
     cameras = mw.camera_names(args.cameras) if args.cameras else None
+    prompt = policy.config.prompt if hasattr(policy, "config") else None
+    if prompt is not None and prompt.use_state:
+        trained, dim = len(prompt.state_low), mw.FULL_STATE_DIM if args.state == "full" else mw.STATE_DIM
+        if trained != dim:
+            hint = {mw.STATE_DIM: "proprio", mw.FULL_STATE_DIM: "full"}.get(trained)
+            raise UserError(f"{args.policy} was trained with a {trained}-D state in its prompt; --state "
+                            f"{args.state} gives {dim}" + (f": use --state {hint}" if hint else ""))
     meta = {"policy": args.policy, "demos": args.demos}
     if hasattr(policy, "ensembler"):
         config = policy.ensembler.config
         meta.update(ensemble=config.mode, action_horizon=config.action_horizon, max_chunks=config.max_chunks)
     summary = mw.run(policy, tasks, args.episodes, seeds, args.out,
                      max_steps=args.max_steps, image_size=image_size, cameras=cameras, video=args.video,
-                     demos=args.demos, meta=meta)
+                     demos=args.demos, meta=meta, full_state=args.state == "full")
     print(markdown_table(summary))
     print(f"results written to {args.out}")
     return 0

@@ -38,6 +38,7 @@ SUITE = "metaworld"
 FPS = 80  # Meta-World's control rate
 ACTION_DIM = 4  # dx, dy, dz (hand), gripper effort (-1 open .. 1 close)
 STATE_DIM = 4  # hand xyz, gripper opening
+FULL_STATE_DIM = 39  # Meta-World's whole observation: hand, gripper, objects, goal (privileged)
 RAW_OBS = "metaworld_obs"  # extra obs key: Meta-World's full 39-D vector
 DEFAULT_CAMERAS = ("corner", "gripperPOV")
 DEFAULT_IMAGE_SIZE = 224
@@ -133,7 +134,7 @@ class MetaWorldEnv:
     """
 
     def __init__(self, task: str, seed: int, *, image_size: int = DEFAULT_IMAGE_SIZE,
-                 cameras: Sequence[str] = DEFAULT_CAMERAS):
+                 cameras: Sequence[str] = DEFAULT_CAMERAS, full_state: bool = False):
         import mujoco
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
 
@@ -156,6 +157,7 @@ class MetaWorldEnv:
             self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         self._raw = None
         self._rotate: dict[str, bool] = {}
+        self.full_state = full_state  # obs["state"] = all 39 numbers (with the goal) instead of proprioception
         # Meta-World's own task distance (reach: hand to goal; push: puck to goal), the
         # closest this episode came: how near a failed episode got
         self.min_target_distance: float | None = None
@@ -191,7 +193,7 @@ class MetaWorldEnv:
         return {
             IMAGES: self.render(),
             INSTRUCTION: self.instruction,
-            STATE: self._raw[:STATE_DIM].astype(np.float32),
+            STATE: self._raw[: FULL_STATE_DIM if self.full_state else STATE_DIM].astype(np.float32),
             RAW_OBS: self._raw.copy(),  # float64, as the experts were written for
         }
 
@@ -416,7 +418,8 @@ def eval_seeds(episodes: int, seed_start: int = EVAL_SEED_START) -> list[int]:
 def run(policy, tasks: str | Sequence[str], episodes: int, seeds: Sequence[int] | None = None,
         out_dir: str | Path = "runs/eval-metaworld", *, max_steps: int = DEFAULT_MAX_STEPS,
         image_size: int = DEFAULT_IMAGE_SIZE, cameras: Sequence[str] | None = None, video: bool = False,
-        demos: str | Path | dict | None = None, meta: dict | None = None, progress: bool = True) -> dict:
+        demos: str | Path | dict | None = None, meta: dict | None = None, progress: bool = True,
+        full_state: bool = False) -> dict:
     """Evaluate ``policy`` on ``episodes`` seeded episodes of each task; return the summary.
 
     ``policy`` has ``reset()`` and ``act(obs)``, or is a callable ``task -> policy`` (for
@@ -424,6 +427,8 @@ def run(policy, tasks: str | Sequence[str], episodes: int, seeds: Sequence[int] 
     (default ``EVAL_SEED_START + i``). Episodes already in ``out_dir``'s log are skipped.
     ``cameras`` default to ``policy.cameras`` if it has them, else ``DEFAULT_CAMERAS``.
     ``demos`` (a demo dataset folder or a task -> seeds dict) makes overlapping seeds an error.
+    ``full_state`` gives the policy all 39 observation numbers, goal included, as ``obs["state"]``
+    (a privileged diagnostic, the demos' ``observation.environment_state``).
     """
     from tqdm import tqdm
 
@@ -461,7 +466,7 @@ def run(policy, tasks: str | Sequence[str], episodes: int, seeds: Sequence[int] 
         if task != current_task:
             current_task, task_policy = task, make_policy(task)
         counters = {k: getattr(task_policy, k) for k in POLICY_COUNTERS if hasattr(task_policy, k)}
-        with MetaWorldEnv(task, seed, image_size=image_size, cameras=render_cameras) as env:
+        with MetaWorldEnv(task, seed, image_size=image_size, cameras=render_cameras, full_state=full_state) as env:
             success, steps, frames = rollout(task_policy, env, max_steps, record=video)
             extra = {"instruction": INSTRUCTIONS[task], "max_steps": max_steps,
                      "min_target_distance": env.min_target_distance}
@@ -474,5 +479,6 @@ def run(policy, tasks: str | Sequence[str], episodes: int, seeds: Sequence[int] 
                 extra["video"] = name
         log.append(EpisodeResult(SUITE, task, episode, seed, success, steps, extra))
         bar.set_postfix(task=task, success=success)
-    meta = {"suite": SUITE, "max_steps": max_steps, "image_size": image_size, "cameras": list(cameras), **(meta or {})}
+    meta = {"suite": SUITE, "max_steps": max_steps, "image_size": image_size, "cameras": list(cameras),
+            "state": "full" if full_state else "proprio", **(meta or {})}
     return write_results(out_dir, log.read(), meta=meta)
