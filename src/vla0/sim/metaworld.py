@@ -157,7 +157,7 @@ class MetaWorldEnv:
             self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         self._raw = None
         self._rotate: dict[str, bool] = {}
-        self.full_state = full_state  # obs["state"] = all 39 numbers (with the goal) instead of proprioception
+        self.state_dim = FULL_STATE_DIM if full_state else STATE_DIM  # obs["state"]: all 39 (goal included) or proprioception
         # Meta-World's own task distance (reach: hand to goal; push: puck to goal), the
         # closest this episode came: how near a failed episode got
         self.min_target_distance: float | None = None
@@ -193,7 +193,7 @@ class MetaWorldEnv:
         return {
             IMAGES: self.render(),
             INSTRUCTION: self.instruction,
-            STATE: self._raw[: FULL_STATE_DIM if self.full_state else STATE_DIM].astype(np.float32),
+            STATE: self._raw[: self.state_dim].astype(np.float32),
             RAW_OBS: self._raw.copy(),  # float64, as the experts were written for
         }
 
