@@ -4,7 +4,7 @@ export OMP_WAIT_POLICY := PASSIVE
 export MUJOCO_GL ?= egl
 export HF_HUB_OFFLINE ?= 1
 
-.PHONY: venv quickstart test
+.PHONY: venv quickstart test test-fast
 
 venv:
 	@bash scripts/setup-venv.sh
@@ -14,3 +14,6 @@ quickstart: venv
 
 test: venv
 	.venv/bin/python -m pytest -q tests
+
+test-fast: venv
+	.venv/bin/python -m pytest -q -m "not slow" tests

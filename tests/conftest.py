@@ -1,4 +1,12 @@
-"""Shared fixtures: the real Qwen2 tokenizer and a tiny random Qwen2.5-VL, built once."""
+"""Shared fixtures, built once per session.
+
+``tiny_model_dir`` / ``tiny_model``: a tiny random Qwen2.5-VL with a small byte-level vocabulary
+(512 rows, Qwen2's pre-tokenisation: digits and spaces single): fast, for every behaviour
+that does not depend on real token ids. ``qwen_model_dir`` / ``processor`` / ``tokenizer``:
+the same model with the real Qwen2 vocabulary (151,936 rows), for token ids and the chat
+template. Tests that run simulators or several processes are marked ``slow``
+(``make test-fast`` leaves them out; ``make test`` runs everything).
+"""
 
 import os
 
@@ -13,18 +21,30 @@ import torch  # noqa: E402
 torch.set_num_threads(1)
 
 
+SMALL_VOCAB = 512
+
+
 @pytest.fixture(scope="session")
 def tiny_model_dir(tmp_path_factory):
+    """Small vocabulary: fast."""
     from vla0.tiny import TinyModelConfig, make_tiny_model
 
-    return make_tiny_model(tmp_path_factory.mktemp("tiny"), TinyModelConfig())
+    return make_tiny_model(tmp_path_factory.mktemp("tiny"), TinyModelConfig(vocab_size=SMALL_VOCAB))
 
 
 @pytest.fixture(scope="session")
-def processor(tiny_model_dir):
+def qwen_model_dir(tmp_path_factory):
+    """The real Qwen2 vocabulary: for token ids and the chat template."""
+    from vla0.tiny import TinyModelConfig, make_tiny_model
+
+    return make_tiny_model(tmp_path_factory.mktemp("tiny-qwen"), TinyModelConfig())
+
+
+@pytest.fixture(scope="session")
+def processor(qwen_model_dir):
     from transformers import AutoProcessor
 
-    return AutoProcessor.from_pretrained(tiny_model_dir)
+    return AutoProcessor.from_pretrained(qwen_model_dir)
 
 
 @pytest.fixture(scope="session")

@@ -8,8 +8,8 @@ def chunk(values):
     return np.array(values, dtype=float)[:, None]  # [H, 1]
 
 
-def test_v1_action_horizon_1_by_hand():
-    ens = ActionEnsembler(EnsembleConfig(mode="v1", action_horizon=1, max_chunks=8))
+def test_v1_execute_steps_1_by_hand():
+    ens = ActionEnsembler(EnsembleConfig(mode="v1", execute_steps=1, max_chunks=8))
     assert ens.add(chunk([1, 2, 3])).tolist() == [[1.0]]
     # chunk A now [2, 3]; new B [10, 20, 30]: step 0 = (1*10 + 0.5*2) / 1.5
     np.testing.assert_allclose(ens.add(chunk([10, 20, 30])), [[(10 + 0.5 * 2) / 1.5]])
@@ -21,29 +21,29 @@ def test_v1_action_horizon_1_by_hand():
 
 
 def test_v2_weights_decay_with_age():
-    ens = ActionEnsembler(EnsembleConfig(mode="v2", action_horizon=1, decay=0.5))
+    ens = ActionEnsembler(EnsembleConfig(mode="v2", execute_steps=1, decay=0.5))
     ens.add(chunk([0, 0, 0, 0]))
     ens.add(chunk([4, 4, 4, 4]))
     out = ens.add(chunk([8, 8, 8, 8]))
     np.testing.assert_allclose(out, [[(8 * 1 + 4 * 0.5 + 0 * 0.25) / 1.75]])
 
 
-def test_action_horizon_greater_than_one_returns_several_steps():
-    ens = ActionEnsembler(EnsembleConfig(mode="v1", action_horizon=2))
+def test_execute_steps_greater_than_one_returns_several_steps():
+    ens = ActionEnsembler(EnsembleConfig(mode="v1", execute_steps=2))
     np.testing.assert_allclose(ens.add(chunk([1, 2, 3, 4])), [[1], [2]])
     # old chunk drops 2 steps -> [3, 4]; new [10, 20, 30, 40]
     np.testing.assert_allclose(ens.add(chunk([10, 20, 30, 40])), [[(10 + 1.5) / 1.5], [(20 + 2) / 1.5]])
 
 
-def test_action_horizon_at_least_h_means_no_ensembling():
-    ens = ActionEnsembler(EnsembleConfig(mode="v1", action_horizon=3))
+def test_execute_steps_at_least_h_means_no_ensembling():
+    ens = ActionEnsembler(EnsembleConfig(mode="v1", execute_steps=3))
     ens.add(chunk([1, 2, 3]))
     np.testing.assert_allclose(ens.add(chunk([10, 20, 30])), [[10], [20], [30]])
     assert len(ens.chunks) == 1
 
 
 def test_max_chunks_keeps_only_the_newest():
-    ens = ActionEnsembler(EnsembleConfig(mode="v1", action_horizon=1, max_chunks=2))
+    ens = ActionEnsembler(EnsembleConfig(mode="v1", execute_steps=1, max_chunks=2))
     for v in (100, 10, 1):
         out = ens.add(chunk([v] * 8))
     assert len(ens.chunks) == 2
@@ -51,13 +51,13 @@ def test_max_chunks_keeps_only_the_newest():
 
 
 def test_fewer_than_e_chunks_averages_what_is_there():
-    ens = ActionEnsembler(EnsembleConfig(mode="v1", action_horizon=1, max_chunks=8))
+    ens = ActionEnsembler(EnsembleConfig(mode="v1", execute_steps=1, max_chunks=8))
     ens.add(chunk([2, 2, 2, 2, 2, 2, 2, 2]))
     np.testing.assert_allclose(ens.add(chunk([5] * 8)), [[(5 + 1) / 1.5]])
 
 
 def test_act_weights_favour_the_oldest():
-    ens = ActionEnsembler(EnsembleConfig(mode="act", action_horizon=1, act_k=0.5))
+    ens = ActionEnsembler(EnsembleConfig(mode="act", execute_steps=1, act_k=0.5))
     ens.add(chunk([0, 0, 0]))
     out = ens.add(chunk([1, 1, 1]))
     w_old, w_new = 1.0, np.exp(-0.5)
@@ -76,4 +76,4 @@ def test_bad_config_rejected():
     with pytest.raises(ValueError, match="mode"):
         EnsembleConfig(mode="mean")
     with pytest.raises(ValueError):
-        EnsembleConfig(action_horizon=0)
+        EnsembleConfig(execute_steps=0)

@@ -89,11 +89,11 @@ def reference_supervised(model, sample):
     [(("image",), True, 4), (("image", "wrist_image"), False, 8), (("image", "wrist_image"), True, 8)],
     ids=["one-image", "two-images", "tiled"],
 )
-def test_label_mask_is_exactly_action_text_plus_end_of_turn(tiny_model_dir, cameras, tile, vision_tokens):
+def test_label_mask_is_exactly_action_text_plus_end_of_turn(qwen_model_dir, cameras, tile, vision_tokens):
     from vla0.model import VLA0Model
 
-    cfg = make_policy_config(tiny_model_dir, tile=tile, cameras=cameras, size=56)
-    model = VLA0Model.from_pretrained(str(tiny_model_dir), cfg)
+    cfg = make_policy_config(qwen_model_dir, tile=tile, cameras=cameras, size=56)
+    model = VLA0Model.from_pretrained(str(qwen_model_dir), cfg)
     rng = np.random.default_rng(1)
     samples = [random_sample(rng, cameras), random_sample(rng, cameras)]
     samples[1]["instruction"] = "a much longer instruction so that the batch needs padding on one row"

@@ -106,10 +106,15 @@ class PolicyConfig:
         return cls.from_dict(json.loads(path.read_text()))
 
 
+# Fields renamed since a checkpoint could have been written: (class, old name) -> new name.
+RENAMED_FIELDS = {("EnsembleConfig", "action_horizon"): "execute_steps"}
+
+
 def from_dict(cls, d: dict):
     """Build a (nested) dataclass from a dict, rejecting unknown keys by name."""
     if not isinstance(d, dict):
         raise UserError(f"expected a mapping for {cls.__name__}, got {type(d).__name__}")
+    d = {RENAMED_FIELDS.get((cls.__name__, k), k): v for k, v in d.items()}
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(d) - set(fields))
     if unknown:
@@ -136,7 +141,7 @@ def libero_policy() -> PolicyConfig:
         action=ActionConfig(horizon=8, bins=1000),
         images=ImageConfig(cameras=["image", "wrist_image"], size=224, crop_scale=0.875, tile=True),
         masking=MaskingConfig(enabled=True, p_unmasked=0.1, max_fraction=0.4),
-        ensemble=EnsembleConfig(mode="v1", action_horizon=1, max_chunks=8),
+        ensemble=EnsembleConfig(mode="v1", execute_steps=1, max_chunks=8),
     )
 
 
@@ -146,7 +151,7 @@ def debug_policy(model: str = "") -> PolicyConfig:
         model=model,
         action=ActionConfig(horizon=4, bins=100),
         images=ImageConfig(cameras=["image", "wrist_image"], size=56, crop_scale=0.875, tile=True),
-        ensemble=EnsembleConfig(mode="v1", action_horizon=1, max_chunks=4),
+        ensemble=EnsembleConfig(mode="v1", execute_steps=1, max_chunks=4),
     )
 
 

@@ -1,7 +1,7 @@
 """Temporal ensembling of predicted action chunks. Pure numpy.
 
-The policy predicts a chunk of H actions every ``action_horizon`` steps. Before each
-new chunk is added, every older chunk drops its first ``action_horizon`` steps (a chunk
+The policy predicts a chunk of H actions every ``execute_steps`` steps. Before each
+new chunk is added, every older chunk drops its first ``execute_steps`` steps (a chunk
 left empty is discarded) and only the newest ``max_chunks`` are kept. The executed
 actions are, per step, the weighted mean of the chunks that cover that step.
 
@@ -24,7 +24,7 @@ MODES = ("none", "v1", "v2", "act")
 @dataclass
 class EnsembleConfig:
     mode: str = "v1"
-    action_horizon: int = 1  # steps executed per model call
+    execute_steps: int = 1  # steps executed per model call
     max_chunks: int = 8  # E: chunks kept at most
     decay: float = 0.5  # w for "v2"
     act_k: float = 0.01  # k for "act"
@@ -32,8 +32,8 @@ class EnsembleConfig:
     def __post_init__(self):
         if self.mode not in MODES:
             raise ValueError(f"ensemble mode must be one of {', '.join(MODES)}; got {self.mode!r}")
-        if self.action_horizon < 1:
-            raise ValueError(f"action_horizon must be >= 1, got {self.action_horizon}")
+        if self.execute_steps < 1:
+            raise ValueError(f"execute_steps must be >= 1, got {self.execute_steps}")
         if self.max_chunks < 1:
             raise ValueError(f"max_chunks must be >= 1, got {self.max_chunks}")
         if not 0 < self.decay <= 1:
@@ -61,13 +61,13 @@ class ActionEnsembler:
         return np.exp(-self.config.act_k * np.arange(n, dtype=np.float64))
 
     def add(self, chunk) -> np.ndarray:
-        """Add a new chunk ``[H, D]``; return the next ``action_horizon`` actions to run."""
+        """Add a new chunk ``[H, D]``; return the next ``execute_steps`` actions to run."""
         chunk = np.asarray(chunk, dtype=np.float64)
         if chunk.ndim != 2 or chunk.shape[0] == 0:
             raise ValueError(f"chunk must have shape [H, D] with H >= 1, got {chunk.shape}")
         if self.chunks and chunk.shape[1] != self.chunks[0].shape[1]:
             raise ValueError(f"chunk has {chunk.shape[1]} dims, earlier chunks {self.chunks[0].shape[1]}")
-        step = self.config.action_horizon
+        step = self.config.execute_steps
         if self.config.mode == "none":
             self.chunks = []
         self.chunks = [c[step:] for c in self.chunks if len(c) > step]

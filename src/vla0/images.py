@@ -31,6 +31,9 @@ class ImageConfig:
     contrast: float = 0.2
     saturation: float = 0.2
     hue: float = 0.05
+    # [height, width] of the camera frames the policy was trained on (set from the dataset by
+    # `vla0 train`); runners render at this size so evaluation sees what training saw
+    camera_shape: list[int] | None = None
 
     def __post_init__(self):
         if isinstance(self.cameras, str):

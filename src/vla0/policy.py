@@ -2,7 +2,7 @@
 
     policy = Policy.from_pretrained("runs/x/checkpoints/last")
     policy.reset()
-    action = policy.act(obs)            # [D], ensembled, model called every action_horizon steps
+    action = policy.act(obs)            # [D], ensembled, model called every execute_steps steps
     chunk = policy.predict_chunk(obs)   # [H, D], one model call
 
 The checkpoint folder holds the weights, the processor and ``vla0_config.json`` (codec

@@ -17,7 +17,7 @@ from vla0.ensemble import ActionEnsembler, EnsembleConfig
 
 class ChunkPolicy:
     """Base class: subclasses implement ``predict_chunk``; ``act`` runs the chunks with
-    temporal ensembling, calling the model every ``action_horizon`` steps."""
+    temporal ensembling, calling the model every ``execute_steps`` steps."""
 
     def __init__(self, ensemble: EnsembleConfig | None = None):
         self.ensembler = ActionEnsembler(ensemble or EnsembleConfig())

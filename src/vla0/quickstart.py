@@ -128,7 +128,7 @@ def train_policy(cfg: QuickstartConfig, model: str, demos: Path, out: Path) -> P
         images=ImageConfig(cameras=[f"observation.images.{c}" for c in cfg.cameras], size=cfg.image_size,
                            crop_scale=cfg.crop_scale, jitter=cfg.jitter, tile=True),  # fmt: skip
         masking=MaskingConfig(),
-        ensemble=EnsembleConfig(mode=cfg.ensemble, action_horizon=cfg.action_horizon),
+        ensemble=EnsembleConfig(mode=cfg.ensemble, execute_steps=cfg.action_horizon),
     )
     policy.prompt.use_state = cfg.use_state
     run = RunConfig(

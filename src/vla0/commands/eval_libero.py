@@ -45,7 +45,7 @@ def load_policy(args: argparse.Namespace):
     from vla0.ensemble import EnsembleConfig
 
     try:
-        ensemble = EnsembleConfig(mode=args.ensemble, action_horizon=args.action_horizon, max_chunks=args.max_chunks)
+        ensemble = EnsembleConfig(mode=args.ensemble, execute_steps=args.action_horizon, max_chunks=args.max_chunks)
     except ValueError as e:
         raise UserError(str(e)) from None
     if args.policy == "zero":
@@ -64,7 +64,7 @@ def load_policy(args: argparse.Namespace):
     config = PolicyConfig.load(path)  # refuse a checkpoint that cannot run LIBERO before loading weights
     check_policy(SimpleNamespace(action_dim=config.action.action_dim, cameras=config.images.cameras))
     policy = Policy.from_pretrained(path, ensemble=ensemble, device=args.device)
-    meta = {"policy": str(path.resolve()), "ensemble": ensemble.mode, "action_horizon": ensemble.action_horizon}
+    meta = {"policy": str(path.resolve()), "ensemble": ensemble.mode, "execute_steps": ensemble.execute_steps}
     meta["max_chunks"] = ensemble.max_chunks
     return policy, meta
 

@@ -72,7 +72,7 @@ def load_policy(spec: str, ensemble: str | None, action_horizon: int | None, dem
     from vla0.policy import Policy  # the model stack, loaded only for a real checkpoint
 
     policy = Policy.from_pretrained(spec)  # ensembling as the checkpoint says, unless overridden
-    options = {k: v for k, v in (("mode", ensemble), ("action_horizon", action_horizon)) if v is not None}
+    options = {k: v for k, v in (("mode", ensemble), ("execute_steps", action_horizon)) if v is not None}
     if options:
         try:
             policy = policy.with_ensemble(**options)
@@ -109,7 +109,7 @@ def run_metaworld(args) -> int:
     meta = {"policy": args.policy, "demos": args.demos}
     if hasattr(policy, "ensembler"):
         config = policy.ensembler.config
-        meta.update(ensemble=config.mode, action_horizon=config.action_horizon, max_chunks=config.max_chunks)
+        meta.update(ensemble=config.mode, execute_steps=config.execute_steps, max_chunks=config.max_chunks)
     summary = mw.run(policy, tasks, args.episodes, seeds, args.out,
                      max_steps=args.max_steps, image_size=image_size, cameras=cameras, video=args.video,
                      demos=args.demos, meta=meta, full_state=args.state == "full")
