@@ -51,7 +51,7 @@ class QuickstartConfig:
     warmup_steps: int = 100
     num_workers: int = 1  # data loading beside the model on a 2-core machine
     ensemble: str = "v1"
-    action_horizon: int = 2
+    execute_steps: int = 2  # actions executed per model call (was action_horizon)
     max_steps: int = 150  # per evaluation episode (the experts need 40-120 steps)
     videos: int = 2  # rollout videos of the trained policy per task
     use_state: bool = False  # proprioception as text in the prompt (off in the paper)
@@ -86,13 +86,9 @@ def make_demos(cfg: QuickstartConfig, out: Path) -> Path:
     if cfg.demos_dataset:
         return check_demos_dataset(cfg)
     folder = out / "demos"
-    if (folder / mw.DEMOS_META_FILE).is_file():
-        return folder
-    if folder.exists():
-        import shutil
-
-        shutil.rmtree(folder)  # an unfinished dataset from an interrupted run
-    _log(f"recording {cfg.demos} expert demonstrations per task: {', '.join(cfg.tasks)}")
+    if not (folder / mw.DEMOS_META_FILE).is_file():
+        _log(f"recording {cfg.demos} expert demonstrations per task: {', '.join(cfg.tasks)}")
+    # a finished dataset of these settings is reused, an unfinished one restarted, other settings refused
     mw.generate_demos(cfg.tasks, cfg.demos, folder, image_size=cfg.image_size, cameras=cfg.cameras)
     return folder
 
@@ -128,7 +124,7 @@ def train_policy(cfg: QuickstartConfig, model: str, demos: Path, out: Path) -> P
         images=ImageConfig(cameras=[f"observation.images.{c}" for c in cfg.cameras], size=cfg.image_size,
                            crop_scale=cfg.crop_scale, jitter=cfg.jitter, tile=True),  # fmt: skip
         masking=MaskingConfig(),
-        ensemble=EnsembleConfig(mode=cfg.ensemble, execute_steps=cfg.action_horizon),
+        ensemble=EnsembleConfig(mode=cfg.ensemble, execute_steps=cfg.execute_steps),
     )
     policy.prompt.use_state = cfg.use_state
     run = RunConfig(
@@ -152,6 +148,7 @@ def evaluate_all(cfg: QuickstartConfig, ckpt: Path, model: str, demos: Path, out
     from vla0.model import VLA0Model
     from vla0.policy import Policy
     from vla0.sim import metaworld as mw
+    from vla0.sim.runner import checkpoint_identity
 
     trained = Policy.from_pretrained(ckpt, device="cpu")
     untrained_cfg = PolicyConfig.from_dict(trained.config.to_dict())
@@ -164,15 +161,18 @@ def evaluate_all(cfg: QuickstartConfig, ckpt: Path, model: str, demos: Path, out
     }
     common = dict(tasks=cfg.tasks, episodes=cfg.episodes, max_steps=cfg.max_steps, image_size=cfg.image_size,
                   cameras=cfg.cameras, demos=demos, progress=True)  # fmt: skip
+    names = {"trained": checkpoint_identity(ckpt), "untrained": {**checkpoint_identity(model), "weights": "untrained"},
+             "goal-blind": {"policy": "blind", "demos": str(demos.resolve())}, "expert": {"policy": "expert"}}  # fmt: skip
     summaries = {}
     for name, policy in policies.items():
         n = min(cfg.episodes, cfg.untrained_episodes) if name == "untrained" else cfg.episodes
         _log(f"evaluating {name} on {n} held-out seeds per task")
         cams = cfg.cameras if isinstance(policy, Policy) else ()  # the baselines need no images
-        summaries[name] = mw.run(policy, out_dir=out / "eval" / name, **{**common, "episodes": n, "cameras": cams})
-    if cfg.videos:
-        mw.run(trained, out_dir=out / "videos", **{**common, "episodes": min(cfg.videos, cfg.episodes)},
-               video=True)  # fmt: skip
+        summaries[name] = mw.run(policy, out_dir=out / "eval" / name, meta=names[name],
+                                 **{**common, "episodes": n, "cameras": cams})  # fmt: skip
+    if cfg.videos:  # the log of these runs stays under eval/, the videos themselves in OUT/videos/
+        mw.run(trained, out_dir=out / "eval" / "trained-videos", video_dir=out / "videos", meta=names["trained"],
+               **{**common, "episodes": min(cfg.videos, cfg.episodes)}, video=True)  # fmt: skip
     return summaries
 
 

@@ -3,13 +3,18 @@
 vla0 eval libero --policy runs/x/checkpoints/last --suites libero_spatial,libero_object,libero_goal,libero_10
 vla0 eval libero --policy CKPT --shard 3/16 --out runs/libero/shard03     # one job of an array
 vla0 eval merge runs/libero/shard* --out runs/libero/all
+
+Ensembling follows the checkpoint (``--ensemble``, ``--execute-steps``, ``--max-chunks``
+override it), as in ``vla0 eval metaworld``.
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
+from vla0.commands.evaluate import add_ensemble_flags, load_checkpoint
 from vla0.errors import UserError
 
 FOUR_SUITES = "libero_spatial,libero_object,libero_goal,libero_10"
@@ -28,9 +33,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--fast-render", action="store_true", help="no MSAA, shadows, reflections (~2.5x faster; not faithful)"
     )
     p.add_argument("--max-steps", type=int, default=None, help="replace the per-suite step limit (not the protocol)")
-    p.add_argument("--ensemble", default="v1", help="ensembling mode: v1 (paper), v2, act, none")
-    p.add_argument("--action-horizon", type=int, default=1, help="steps executed per model call (paper: 1)")
-    p.add_argument("--max-chunks", type=int, default=8, help="chunks kept for ensembling (paper: 8)")
+    p.add_argument("--seed-every-episode", action="store_true",
+                   help="env.seed(7) before every episode (default: once per task, when its env is built, as the authors)")
+    add_ensemble_flags(p)
     p.add_argument("--device", default=None, help="torch device for the model (default cuda if available)")
     p.set_defaults(func=run_libero)
 
@@ -41,13 +46,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def load_policy(args: argparse.Namespace):
-    """'zero' or a checkpoint; returns (policy, meta recorded with the results)."""
-    from vla0.ensemble import EnsembleConfig
-
-    try:
-        ensemble = EnsembleConfig(mode=args.ensemble, execute_steps=args.action_horizon, max_chunks=args.max_chunks)
-    except ValueError as e:
-        raise UserError(str(e)) from None
+    """'zero' or a checkpoint; returns (policy, the identity recorded with the results)."""
     if args.policy == "zero":
         from vla0.policy_base import ZeroPolicy
 
@@ -57,16 +56,16 @@ def load_policy(args: argparse.Namespace):
         raise UserError(f"--policy: {path} is not a checkpoint folder (or give 'zero')")
     from types import SimpleNamespace
 
-    from vla0.config import PolicyConfig
-    from vla0.policy import Policy  # the model stack, loaded only for a real checkpoint
-    from vla0.sim.libero import check_policy
+    from vla0.sim.libero import RESOLUTION, check_policy
 
-    config = PolicyConfig.load(path)  # refuse a checkpoint that cannot run LIBERO before loading weights
-    check_policy(SimpleNamespace(action_dim=config.action.action_dim, cameras=config.images.cameras))
-    policy = Policy.from_pretrained(path, ensemble=ensemble, device=args.device)
-    meta = {"policy": str(path.resolve()), "ensemble": ensemble.mode, "execute_steps": ensemble.execute_steps}
-    meta["max_chunks"] = ensemble.max_chunks
-    return policy, meta
+    def check(config):  # refuse a checkpoint that cannot run LIBERO before loading weights
+        check_policy(SimpleNamespace(action_dim=config.action.action_dim, cameras=config.images.cameras))
+        shape = config.images.camera_shape
+        if shape and list(shape) != [RESOLUTION, RESOLUTION]:
+            print(f"warning: {path} was trained on {shape[0]}x{shape[1]} frames; LIBERO's protocol renders "
+                  f"{RESOLUTION}x{RESOLUTION}", file=sys.stderr, flush=True)  # fmt: skip
+
+    return load_checkpoint(path, args, check, device=args.device)
 
 
 def run_libero(args: argparse.Namespace) -> int:
@@ -86,6 +85,7 @@ def run_libero(args: argparse.Namespace) -> int:
         fast_render=args.fast_render,
         max_steps=args.max_steps,
         meta=meta,
+        seed_every_episode=args.seed_every_episode,
     )
     print((Path(args.out) / "results.md").read_text().split("\n\n## Per task")[0])
     print(f"{summary['episodes']} episodes in {args.out} (results.json, results.md)")

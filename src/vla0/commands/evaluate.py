@@ -10,6 +10,7 @@ A rerun with the same ``--out`` skips finished episodes. ``vla0.commands.eval_li
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 from vla0.errors import UserError
@@ -27,7 +28,6 @@ def add_parser(subparsers) -> None:
 
 
 def add_metaworld_parser(simulators) -> None:
-    from vla0.ensemble import MODES
     from vla0.sim import metaworld as mw
 
     p = simulators.add_parser("metaworld", help="Meta-World v3 tasks",
@@ -42,9 +42,9 @@ def add_metaworld_parser(simulators) -> None:
                    help="steps before an episode counts as failed (default %(default)s)")
     p.add_argument("--demos", default=None,
                    help="the training demo dataset: its seeds are refused for evaluation; needed by --policy blind")
-    p.add_argument("--ensemble", choices=MODES, default=None, help="temporal ensembling (default: the policy's)")
-    p.add_argument("--action-horizon", type=int, default=None, help="actions executed per model call")
-    p.add_argument("--image-size", type=int, default=None, help="rendered image side (default: that of --demos, else 224)")
+    add_ensemble_flags(p)
+    p.add_argument("--image-size", type=int, default=None,
+                   help="rendered image side (default: the checkpoint's training frames, else those of --demos, else 224)")
     p.add_argument("--cameras", default=None, help="comma-separated cameras (default: the policy's)")
     p.add_argument("--video", action="store_true", help="write an mp4 of every episode under OUT/videos")
     p.add_argument("--state", choices=("proprio", "full"), default="proprio",
@@ -54,33 +54,71 @@ def add_metaworld_parser(simulators) -> None:
     p.set_defaults(func=run_metaworld)
 
 
-def load_policy(spec: str, ensemble: str | None, action_horizon: int | None, demos: str | None):
-    """A policy object, or a ``task -> policy`` factory for the per-task baselines."""
+def add_ensemble_flags(p) -> None:
+    """One rule for every runner: the checkpoint's ensembling, unless a flag overrides it."""
+    from vla0.ensemble import MODES
+
+    p.add_argument("--ensemble", choices=MODES, default=None,
+                   help="temporal ensembling: none, v1 (the paper's), v2, act (default: the checkpoint's)")
+    p.add_argument("--execute-steps", "--action-horizon", dest="execute_steps", type=int, default=None,
+                   help="actions executed per model call (default: the checkpoint's; the paper's is 1)")
+    p.add_argument("--max-chunks", type=int, default=None,
+                   help="chunks kept for ensembling (default: the checkpoint's; the paper's is 8)")
+
+
+def load_checkpoint(path: str | Path, args, check=None, device: str | None = None):
+    """A checkpoint as a policy, with the ensembling flags of ``args`` over its own, and the
+    identity the runner records: ``(policy, identity)``. ``check(config)`` may refuse the
+    checkpoint before its weights are loaded."""
+    import dataclasses
+
+    from vla0.config import PolicyConfig
+    from vla0.policy import Policy  # the model stack, loaded only for a real checkpoint
+    from vla0.sim.runner import checkpoint_identity, ensemble_identity
+
+    path = Path(path).expanduser()
+    config = PolicyConfig.load(path)
+    if check is not None:
+        check(config)
+    flags = (("mode", args.ensemble), ("execute_steps", args.execute_steps), ("max_chunks", args.max_chunks))
+    try:
+        ensemble = dataclasses.replace(config.ensemble, **{k: v for k, v in flags if v is not None})
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    policy = Policy.from_pretrained(path, ensemble=ensemble, device=device)
+    return policy, {**checkpoint_identity(path), **ensemble_identity(ensemble)}
+
+
+def load_policy(args):
+    """``(policy, identity)``: a policy object, or a ``task -> policy`` factory for the per-task baselines."""
     from vla0.policy_base import ZeroPolicy
     from vla0.sim import metaworld as mw
 
+    spec = args.policy
     if spec == "expert":
-        return mw.ExpertPolicy
+        return mw.ExpertPolicy, {"policy": "expert"}
     if spec == "zero":
-        return ZeroPolicy(mw.ACTION_DIM)
+        return ZeroPolicy(mw.ACTION_DIM), {"policy": "zero"}
     if spec == "blind":
-        if demos is None:
+        if args.demos is None:
             raise UserError("--policy blind replays a training demo: give the dataset with --demos")
-        return lambda task: mw.goal_blind_policy(demos, task)
+        demos = str(Path(args.demos).resolve())
+        return (lambda task: mw.goal_blind_policy(args.demos, task)), {"policy": "blind", "demos": demos}
     if not Path(spec).is_dir():
         raise UserError(f"--policy {spec!r} is neither a checkpoint folder nor one of {', '.join(BASELINES)}")
-    from vla0.policy import Policy  # the model stack, loaded only for a real checkpoint
 
-    policy = Policy.from_pretrained(spec)  # ensembling as the checkpoint says, unless overridden
-    options = {k: v for k, v in (("mode", ensemble), ("execute_steps", action_horizon)) if v is not None}
-    if options:
-        try:
-            policy = policy.with_ensemble(**options)
-        except ValueError as e:
-            raise UserError(str(e)) from None
-    if policy.action_dim != mw.ACTION_DIM:
-        raise UserError(f"{spec} predicts {policy.action_dim}-D actions; Meta-World needs {mw.ACTION_DIM}")
-    return policy
+    def check(config):
+        if config.action.action_dim != mw.ACTION_DIM:
+            raise UserError(f"{spec} predicts {config.action.action_dim}-D actions; Meta-World needs {mw.ACTION_DIM}")
+
+    return load_checkpoint(spec, args, check)
+
+
+def trained_image_size(policy) -> int | None:
+    """The side of the frames the checkpoint was trained on (``images.camera_shape``), if known."""
+    config = getattr(policy, "config", None)
+    shape = getattr(getattr(config, "images", None), "camera_shape", None)
+    return int(shape[0]) if shape else None
 
 
 def run_metaworld(args) -> int:
@@ -95,24 +133,25 @@ def run_metaworld(args) -> int:
     if args.demos:  # checked before a model is loaded
         mw.check_disjoint(tasks, seeds, args.demos)
         demos_size = mw.load_demos_meta(args.demos)["image_size"]
-    policy = load_policy(args.policy, args.ensemble, args.action_horizon, args.demos)
-    # render as the training demos were rendered, so the policy's own crop and resize match
-    image_size = args.image_size or demos_size or mw.DEFAULT_IMAGE_SIZE
+    policy, identity = load_policy(args)
+    # render as the training frames were rendered, so the policy's own crop and resize match
+    checkpoint = hasattr(policy, "config")  # the baselines render only for videos
+    trained = (trained_image_size(policy) or demos_size) if checkpoint else None
+    image_size = args.image_size or trained or demos_size or mw.DEFAULT_IMAGE_SIZE
+    if args.image_size and trained and args.image_size != trained:
+        print(f"warning: rendering at {args.image_size} px, but {args.policy} was trained on {trained} px frames",
+              file=sys.stderr, flush=True)  # fmt: skip
     cameras = mw.camera_names(args.cameras) if args.cameras else None
-    prompt = policy.config.prompt if hasattr(policy, "config") else None
+    prompt = policy.config.prompt if checkpoint else None
     if prompt is not None and prompt.use_state:
         trained, dim = len(prompt.state_low), mw.FULL_STATE_DIM if args.state == "full" else mw.STATE_DIM
         if trained != dim:
             hint = {mw.STATE_DIM: "proprio", mw.FULL_STATE_DIM: "full"}.get(trained)
             raise UserError(f"{args.policy} was trained with a {trained}-D state in its prompt; --state "
                             f"{args.state} gives {dim}" + (f": use --state {hint}" if hint else ""))
-    meta = {"policy": args.policy, "demos": args.demos}
-    if hasattr(policy, "ensembler"):
-        config = policy.ensembler.config
-        meta.update(ensemble=config.mode, execute_steps=config.execute_steps, max_chunks=config.max_chunks)
     summary = mw.run(policy, tasks, args.episodes, seeds, args.out,
                      max_steps=args.max_steps, image_size=image_size, cameras=cameras, video=args.video,
-                     demos=args.demos, meta=meta, full_state=args.state == "full")
+                     demos=args.demos, meta=identity, full_state=args.state == "full")
     print(markdown_table(summary))
     print(f"results written to {args.out}")
     return 0

@@ -16,6 +16,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("quickstart", help="the whole recipe on Meta-World in minutes, on a CPU",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     add_config_flags(p, QuickstartConfig, "quickstart settings")
+    # the field's old name, still accepted
+    p.add_argument("--action-horizon", "--action_horizon", dest="cfg:execute_steps", default=argparse.SUPPRESS,
+                   metavar="V", help=argparse.SUPPRESS)  # fmt: skip
     p.set_defaults(func=run)
 
 

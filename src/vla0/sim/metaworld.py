@@ -23,7 +23,7 @@ metaworld and mujoco are imported inside functions, so importing this module is 
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -31,8 +31,10 @@ import numpy as np
 from vla0.ensemble import EnsembleConfig
 from vla0.errors import UserError
 from vla0.keys import IMAGES, INSTRUCTION, STATE
+from vla0.lock import FolderLock
 from vla0.policy_base import ChunkPolicy
-from vla0.sim.results import EpisodeLog, EpisodeResult, write_results
+from vla0.sim.results import write_results
+from vla0.sim.runner import WorkItem, decode_rates, identity_difference, policy_identity, run_episodes
 
 SUITE = "metaworld"
 FPS = 80  # Meta-World's control rate
@@ -46,7 +48,7 @@ DEFAULT_MAX_STEPS = 300  # env limit is 500; the experts need 30-150 steps
 DEMO_SEED_START = 0
 EVAL_SEED_START = 10_000
 DEMOS_META_FILE = "meta/vla0_demos.json"  # inside a demo dataset: task -> seeds, episodes
-POLICY_COUNTERS = ("calls", "repaired_calls", "failed_calls")  # per-episode model calls and text repairs, if kept
+PARTIAL_SUFFIX = ".partial"  # OUT.partial/dataset: a demo dataset being recorded
 WRITER_THREADS = 2  # PNG encoding overlaps rendering: ~1.6x faster demos on 2 cores
 
 INSTRUCTIONS = {
@@ -256,10 +258,16 @@ class ReplayPolicy(ChunkPolicy):
 
 
 def load_demos_meta(dataset_dir: str | Path) -> dict:
+    """The record of a finished demo dataset; UserError for an unfinished or foreign folder."""
     path = Path(dataset_dir) / DEMOS_META_FILE
     if not path.exists():
-        raise UserError(f"{dataset_dir} is not a vla0 Meta-World demo dataset (no {DEMOS_META_FILE})")
-    return json.loads(path.read_text())
+        hint = f"; an unfinished one is in {partial_folder(dataset_dir)}" if partial_folder(dataset_dir).exists() else ""
+        raise UserError(f"{dataset_dir} is not a vla0 Meta-World demo dataset (no {DEMOS_META_FILE}){hint}")
+    record = json.loads(path.read_text())
+    if record.get("complete") is False:  # datasets of older versions have no such field: finished
+        raise UserError(f"{dataset_dir} is an unfinished demo dataset (complete: false in {DEMOS_META_FILE}): "
+                        "rerun the `vla0 demos` command that made it")  # fmt: skip
+    return record
 
 
 def demo_seeds(demos: str | Path | dict) -> dict[str, list[int]]:
@@ -304,8 +312,8 @@ def check_max_steps(max_steps: int) -> None:
         raise UserError(f"max_steps must be in 1..500 (Meta-World's episode limit), got {max_steps}")
 
 
-def rollout(policy, env: MetaWorldEnv, max_steps: int, record: bool = False):
-    """Run one episode until success or ``max_steps``.
+def rollout(policy, env: MetaWorldEnv, max_steps: int, record: bool = False, on_step=None):
+    """Run one episode until success or ``max_steps``; ``on_step()`` after every step.
     Returns (success, steps, frames): frames are (obs, action) pairs when ``record``."""
     policy.reset()
     obs, frames = env.reset(), []
@@ -314,6 +322,8 @@ def rollout(policy, env: MetaWorldEnv, max_steps: int, record: bool = False):
         if record:
             frames.append((obs, np.clip(action, -1.0, 1.0)))
         obs, success = env.step(action)
+        if on_step is not None:
+            on_step()
         if success:
             return True, step, frames
     return False, max_steps, frames
@@ -328,28 +338,88 @@ def generate_demos(tasks: str | Sequence[str], episodes: int, out_dir: str | Pat
 
     Seeds count up from ``seed_start`` per task; a seed whose episode fails is skipped
     (and listed), at most ``max_tries`` seeds per task (default 2 * episodes + 10).
-    Returns the record also written to ``meta/vla0_demos.json``."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from tqdm import tqdm
+    Returns the record also written to ``meta/vla0_demos.json``.
 
+    All or nothing: the dataset is written into ``OUT.partial/dataset`` (its record says
+    ``complete: false``) and moved to ``out_dir`` when it is finished, so a kill or an
+    error never leaves a half-made ``out_dir``. The same call again restarts an unfinished
+    dataset from scratch, or returns at once when ``out_dir`` is complete; other settings
+    are refused, naming the first that differs."""
     tasks, cameras = check_tasks(tasks), camera_names(cameras)
     if episodes < 1:
         raise UserError(f"--episodes must be >= 1, got {episodes}")
     if not cameras:
         raise UserError("at least one camera is needed")
-    out = Path(out_dir)
-    if out.exists() and any(out.iterdir()):
-        raise UserError(f"{out} already exists and is not empty; choose a new output folder")
-    if out.exists():
-        out.rmdir()  # LeRobotDataset.create wants to make the folder itself
     check_max_steps(max_steps)
     max_tries = max_tries or 2 * episodes + 10
-    dataset = LeRobotDataset.create(repo_id, fps=FPS, features=_features(cameras, image_size, video), root=out,
-                                    robot_type="sawyer", use_videos=video,
-                                    image_writer_threads=WRITER_THREADS)
+    out = Path(out_dir)
+    settings = {"tasks": tasks, "episodes": episodes, "seed_start": seed_start, "image_size": image_size,
+                "cameras": list(cameras), "video": video, "max_steps": max_steps, "max_tries": max_tries,
+                "repo_id": repo_id}  # fmt: skip
+    if _finished_demos(out, settings) is not None:  # before the lock: a finished folder needs none
+        return _finished_demos(out, settings)
+    work = partial_folder(out)
+    with FolderLock(work, "vla0 demos metaworld"):
+        record = _finished_demos(out, settings)  # another process may have finished it meanwhile
+        if record is None:
+            record = _record_demos(tasks, episodes, work / "dataset", settings, progress)
+            if out.exists():
+                out.rmdir()  # empty (checked): the finished dataset takes its place
+            (work / "dataset").rename(out)
+    import shutil
+
+    shutil.rmtree(work, ignore_errors=True)
+    return record
+
+
+def partial_folder(out: str | Path) -> Path:
+    """Where ``generate_demos`` builds ``out`` (the dataset itself is its ``dataset/``)."""
+    return Path(f"{Path(out)}{PARTIAL_SUFFIX}")
+
+
+def _finished_demos(out: Path, settings: dict) -> dict | None:
+    """The record of a complete dataset made with ``settings`` in ``out``; None if ``out``
+    is missing or empty; UserError for anything else there."""
+    if not out.exists() or (out.is_dir() and not any(out.iterdir())):
+        return None
+    meta = out / DEMOS_META_FILE
+    record = json.loads(meta.read_text()) if meta.is_file() else {}
+    if "settings" not in record:
+        raise UserError(f"{out} already exists and is not empty (and is no dataset of this vla0 version); "
+                        "choose a new output folder")  # fmt: skip
+    diff = identity_difference(record["settings"], settings)
+    if diff:
+        raise UserError(f"{out} holds demos recorded with other settings: {diff}; choose a new output folder")
+    return record
+
+
+def _record_demos(tasks: list[str], episodes: int, staging: Path, settings: dict, progress: bool) -> dict:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from tqdm import tqdm
+
+    if staging.exists():  # an unfinished run: the same settings start over, others are refused
+        meta = staging / DEMOS_META_FILE
+        old = json.loads(meta.read_text()).get("settings", {}) if meta.is_file() else None
+        if old is not None and identity_difference(old, settings):
+            raise UserError(f"{staging.parent} holds an unfinished demo dataset recorded with other settings: "
+                            f"{identity_difference(old, settings)}; rerun with its settings, or delete "
+                            f"{staging.parent} to start over")  # fmt: skip
+        if old is None and not (staging / "meta" / "info.json").is_file():
+            raise UserError(f"{staging} is not an unfinished vla0 demo dataset; delete it or choose another --out")
+        import shutil
+
+        shutil.rmtree(staging)
+    s = settings
+    image_size, cameras, max_steps, max_tries = s["image_size"], s["cameras"], s["max_steps"], s["max_tries"]
+    dataset = LeRobotDataset.create(s["repo_id"], fps=FPS, features=_features(cameras, image_size, s["video"]),
+                                    root=staging, robot_type="sawyer", use_videos=s["video"],
+                                    image_writer_threads=WRITER_THREADS, video_backend="pyav")  # fmt: skip
     record = {"suite": SUITE, "fps": FPS, "image_size": image_size, "cameras": list(cameras),
-              "max_steps": max_steps, "eval_seed_start": EVAL_SEED_START, "tasks": {}}
+              "max_steps": max_steps, "eval_seed_start": EVAL_SEED_START, "settings": settings,
+              "complete": False, "tasks": {}}  # fmt: skip
+    _write_record(staging, record)
     bar = tqdm(total=len(tasks) * episodes, desc="demos", unit="ep", disable=not progress)
+    seed_start = s["seed_start"]
     try:
         for task in tasks:
             entry = record["tasks"][task] = {"instruction": INSTRUCTIONS[task], "seeds": [], "episode_index": [],
@@ -379,26 +449,22 @@ def generate_demos(tasks: str | Sequence[str], episodes: int, out_dir: str | Pat
                 bar.update(1)
             if len(entry["seeds"]) < episodes:
                 raise UserError(f"the expert solved only {len(entry['seeds'])} of {max_tries} seeds of {task} "
-                                f"(wanted {episodes}); the dataset in {out} is incomplete")
+                                f"(wanted {episodes}); the unfinished dataset is in {staging}")
     finally:
         bar.close()
         dataset.finalize()
-        (out / DEMOS_META_FILE).write_text(json.dumps(record, indent=2))
+        _write_record(staging, record)
+    record["complete"] = True
+    _write_record(staging, record)
     return record
 
 
-def _write_mp4(path: Path, frames: list[np.ndarray], fps: int = FPS) -> None:
-    import av
-
+def _write_record(dataset_dir: Path, record: dict) -> None:
+    path = dataset_dir / DEMOS_META_FILE
     path.parent.mkdir(parents=True, exist_ok=True)
-    with av.open(str(path), mode="w") as container:
-        stream = container.add_stream("libx264" if "libx264" in av.codecs_available else "mpeg4", rate=fps)
-        height, width = (n // 2 * 2 for n in frames[0].shape[:2])  # yuv420p needs even sides
-        stream.height, stream.width, stream.pix_fmt = height, width, "yuv420p"
-        for image in frames:
-            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(image[:height, :width]), format="rgb24")
-            container.mux(stream.encode(frame))
-        container.mux(stream.encode())
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(record, indent=2))
+    tmp.replace(path)
 
 
 def check_disjoint(tasks: Sequence[str], seeds: Sequence[int], demos: str | Path | dict) -> None:
@@ -415,11 +481,37 @@ def eval_seeds(episodes: int, seed_start: int = EVAL_SEED_START) -> list[int]:
     return list(range(seed_start, seed_start + episodes))
 
 
+class MetaWorldSim:
+    """The ``vla0.sim.runner.Simulator`` of Meta-World: one fresh env per episode (its seed
+    fixes the goal and objects), rendered at ``image_size``; videos show the cameras side by side."""
+
+    fps = FPS
+
+    def __init__(self, image_size: int, cameras: Sequence[str], full_state: bool):
+        self.image_size, self.cameras, self.full_state = image_size, tuple(cameras), full_state
+
+    def make_env(self, item: WorkItem) -> MetaWorldEnv:
+        return MetaWorldEnv(item.task, item.seed, image_size=self.image_size, cameras=self.cameras,
+                            full_state=self.full_state)  # fmt: skip
+
+    def play(self, env: MetaWorldEnv, policy, item: WorkItem, on_step, frames):
+        success, steps, pairs = rollout(policy, env, item.max_steps, record=frames is not None, on_step=on_step)
+        if frames is not None:
+            frames += [np.concatenate([obs[IMAGES][c] for c in self.cameras], axis=1) for obs, _ in pairs]
+            frames.append(np.concatenate(list(env.render().values()), axis=1))  # the final state
+        extra = {"instruction": INSTRUCTIONS[item.task], "max_steps": item.max_steps,
+                 "min_target_distance": env.min_target_distance}  # fmt: skip
+        return success, steps, extra
+
+    def video_name(self, item: WorkItem, success: bool) -> str:
+        return f"{item.task}_ep{item.episode:03d}_seed{item.seed}_{'ok' if success else 'fail'}.mp4"
+
+
 def run(policy, tasks: str | Sequence[str], episodes: int, seeds: Sequence[int] | None = None,
         out_dir: str | Path = "runs/eval-metaworld", *, max_steps: int = DEFAULT_MAX_STEPS,
         image_size: int = DEFAULT_IMAGE_SIZE, cameras: Sequence[str] | None = None, video: bool = False,
         demos: str | Path | dict | None = None, meta: dict | None = None, progress: bool = True,
-        full_state: bool = False) -> dict:
+        full_state: bool = False, video_dir: str | Path | None = None) -> dict:
     """Evaluate ``policy`` on ``episodes`` seeded episodes of each task; return the summary.
 
     ``policy`` has ``reset()`` and ``act(obs)``, or is a callable ``task -> policy`` (for
@@ -429,9 +521,10 @@ def run(policy, tasks: str | Sequence[str], episodes: int, seeds: Sequence[int] 
     ``demos`` (a demo dataset folder or a task -> seeds dict) makes overlapping seeds an error.
     ``full_state`` gives the policy all 39 observation numbers, goal included, as ``obs["state"]``
     (a privileged diagnostic, the demos' ``observation.environment_state``).
+    ``meta`` names the policy (``{"policy": ..., "policy_digest": ...}``) and joins the
+    folder's identity: a folder made by another policy or other settings is refused.
+    Videos go to ``video_dir`` (default ``out_dir/videos``).
     """
-    from tqdm import tqdm
-
     tasks = check_tasks(tasks)
     seeds = list(seeds) if seeds is not None else eval_seeds(episodes)
     if len(seeds) < episodes:
@@ -440,45 +533,25 @@ def run(policy, tasks: str | Sequence[str], episodes: int, seeds: Sequence[int] 
     check_max_steps(max_steps)
     if demos is not None:
         check_disjoint(tasks, seeds, demos)
-    is_factory = isinstance(policy, type) or not hasattr(policy, "act")  # a class is a factory too
-    make_policy: Callable = policy if is_factory else (lambda task: policy)
+    is_factory = isinstance(policy, type) or not hasattr(policy, "act")
+    probe = policy(tasks[0]) if is_factory else policy
     if cameras is None:
-        cameras = getattr(make_policy(tasks[0]), "cameras", None)
+        cameras = getattr(probe, "cameras", None)
         cameras = DEFAULT_CAMERAS if cameras is None else cameras
     cameras = camera_names(cameras)
     render_cameras = cameras or (DEFAULT_CAMERAS if video else ())
+    name = policy_identity(policy if is_factory else probe)
+    if is_factory:
+        name.update({k: v for k, v in policy_identity(probe).items() if k != "policy"})
+    identity = {**name, **(meta or {}), "suite": SUITE, "max_steps": max_steps,
+                "image_size": image_size if cameras else None, "cameras": list(cameras),
+                "state": "full" if full_state else "proprio"}  # fmt: skip
+    items = [WorkItem(SUITE, task, episode, seed, max_steps, (task, seed))
+             for task in tasks for episode, seed in enumerate(seeds)]  # fmt: skip
 
-    log = EpisodeLog(out_dir)
-    finished = {r.key: r for r in log.read()}
-    todo = []
-    for task in tasks:
-        for episode, seed in enumerate(seeds):
-            done = finished.get((SUITE, task, episode))
-            if done is not None and done.seed != seed:
-                raise UserError(f"{out_dir} already holds {task} episode {episode} with seed {done.seed}, "
-                                f"not {seed}; use another output folder")
-            if done is None:
-                todo.append((task, episode, seed))
+    def write(results):
+        return write_results(out_dir, results, meta={**identity, "decode": decode_rates(results)})
 
-    bar = tqdm(todo, desc=f"eval {SUITE}", unit="ep", disable=not progress)
-    current_task, task_policy = None, None
-    for task, episode, seed in bar:
-        if task != current_task:
-            current_task, task_policy = task, make_policy(task)
-        counters = {k: getattr(task_policy, k) for k in POLICY_COUNTERS if hasattr(task_policy, k)}
-        with MetaWorldEnv(task, seed, image_size=image_size, cameras=render_cameras, full_state=full_state) as env:
-            success, steps, frames = rollout(task_policy, env, max_steps, record=video)
-            extra = {"instruction": INSTRUCTIONS[task], "max_steps": max_steps,
-                     "min_target_distance": env.min_target_distance}
-            extra.update({k: getattr(task_policy, k) - v for k, v in counters.items()})
-            if video:
-                name = f"videos/{task}_ep{episode:03d}_seed{seed}_{'ok' if success else 'fail'}.mp4"
-                images = [np.concatenate([obs[IMAGES][c] for c in render_cameras], axis=1) for obs, _ in frames]
-                images.append(np.concatenate(list(env.render().values()), axis=1))  # the final state
-                _write_mp4(Path(out_dir) / name, images)
-                extra["video"] = name
-        log.append(EpisodeResult(SUITE, task, episode, seed, success, steps, extra))
-        bar.set_postfix(task=task, success=success)
-    meta = {"suite": SUITE, "max_steps": max_steps, "image_size": image_size, "cameras": list(cameras),
-            "state": "full" if full_state else "proprio", **(meta or {})}
-    return write_results(out_dir, log.read(), meta=meta)
+    return run_episodes(MetaWorldSim(image_size, render_cameras, full_state), policy, items, out_dir, identity,
+                        what="vla0 eval metaworld", write=write, video=video, video_dir=video_dir,
+                        progress=progress)  # fmt: skip

@@ -5,6 +5,11 @@ simulator, not the method: ``policy`` is anything with ``reset()`` and ``act(obs
 (see ``vla0.policy``). Every finished episode is appended at once, as one JSON line, to
 ``episodes.jsonl`` in the output folder, so that a killed run started again skips what is
 done (``EpisodeLog.done``) and shards can be merged by concatenating their logs.
+
+The log is read strictly: only a torn last line (a kill while it was being written) is
+forgiven. Any other line that does not parse or fit ``EpisodeResult`` is an error naming
+the file and line, because skipping it would silently run (and overwrite) finished work.
+The episode loop that writes the log is ``vla0.sim.runner``.
 """
 
 from __future__ import annotations
@@ -13,6 +18,8 @@ import json
 import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+
+from vla0.errors import UserError
 
 EPISODES_FILE = "episodes.jsonl"
 RESULTS_FILE = "results.json"
@@ -44,14 +51,33 @@ class EpisodeLog:
     def read(self) -> list[EpisodeResult]:
         if not self.path.exists():
             return []
+        data = self.path.read_bytes()
+        lines = data.split(b"\n")
+        torn = lines.pop()  # b"" when the file ends with a newline, else a line cut short by a kill
         results = {}
-        for line in self.path.read_text().splitlines():
-            try:
-                r = EpisodeResult(**json.loads(line))
-            except (json.JSONDecodeError, TypeError):
-                continue  # a line cut short by a crash: that episode is simply run again
+        for number, line in enumerate(lines, start=1):
+            r = self._parse(line, number)
             results[r.key] = r  # a duplicate (re-run) replaces, never double-counts
+        if torn:
+            try:
+                r = EpisodeResult(**json.loads(torn))
+            except (json.JSONDecodeError, UnicodeDecodeError, TypeError):
+                pass  # torn by a kill: that episode is simply run again
+            else:
+                results[r.key] = r  # complete, only its newline is missing
         return list(results.values())
+
+    def _parse(self, line: bytes, number: int) -> EpisodeResult:
+        try:
+            record = json.loads(line)
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            raise UserError(f"{self.path} line {number} is not JSON ({line[:60]!r}); only the last line may be "
+                            "torn by a kill: repair or delete that line") from None  # fmt: skip
+        try:
+            return EpisodeResult(**record)
+        except TypeError as e:
+            keys = ", ".join(record) if isinstance(record, dict) else type(record).__name__
+            raise UserError(f"{self.path} line {number} is not an episode record ({e}; it has {keys})") from None
 
     def done(self) -> set[tuple[str, str, int]]:
         return {r.key for r in self.read()}
@@ -59,10 +85,18 @@ class EpisodeLog:
     def append(self, result: EpisodeResult) -> None:
         with open(self.path, "a+b") as f:
             f.seek(0, os.SEEK_END)
-            if f.tell():  # a line cut short by a crash must not swallow this record
+            if f.tell():
                 f.seek(-1, os.SEEK_END)
                 if f.read(1) != b"\n":
-                    f.write(b"\n")
+                    f.seek(0)
+                    data = f.read()
+                    start = data.rfind(b"\n") + 1
+                    try:
+                        EpisodeResult(**json.loads(data[start:]))
+                        f.write(b"\n")  # a complete record that only lacks its newline stays
+                    except (json.JSONDecodeError, UnicodeDecodeError, TypeError):
+                        f.truncate(start)  # a torn line goes, so that it never becomes a middle line
+                        f.seek(0, os.SEEK_END)
             f.write((json.dumps(asdict(result)) + "\n").encode())
             f.flush()
             os.fsync(f.fileno())
