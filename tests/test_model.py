@@ -125,11 +125,24 @@ def test_missing_camera_and_bad_checkpoint_are_clear_errors(tiny_model, tmp_path
         Policy.from_pretrained(tmp_path / "empty")
 
 
-def test_checkpoint_loads_with_plain_transformers(tiny_model_dir):
+def test_checkpoint_loads_with_plain_transformers(overfit, tmp_path):
+    """A vla0 checkpoint is a transformers model folder: plain from_pretrained gives the same weights and logits."""
     from transformers import AutoModelForImageTextToText, AutoProcessor
 
-    model = AutoModelForImageTextToText.from_pretrained(tiny_model_dir)
-    processor = AutoProcessor.from_pretrained(tiny_model_dir)
-    assert type(model).__name__ == "Qwen2_5_VLForConditionalGeneration"
-    assert type(processor).__name__ == "Qwen2_5_VLProcessor"
-    assert model.get_input_embeddings().weight.shape[0] == 151936
+    model, samples, _ = overfit
+    model.save_pretrained(tmp_path / "ckpt")
+    plain, info = AutoModelForImageTextToText.from_pretrained(tmp_path / "ckpt", output_loading_info=True)
+    processor = AutoProcessor.from_pretrained(tmp_path / "ckpt")
+    assert not info["missing_keys"] and not info["unexpected_keys"] and not info["mismatched_keys"]
+    assert type(plain).__name__ == type(model.vlm).__name__ and type(processor).__name__ == "Qwen2_5_VLProcessor"
+    ours = model.vlm.state_dict()
+    theirs = plain.state_dict()
+    assert ours.keys() == theirs.keys()
+    assert all(torch.equal(ours[k], theirs[k]) for k in ours)
+    assert not torch.equal(ours["lm_head.weight"], AutoModelForImageTextToText.from_pretrained(
+        model.config.model).state_dict()["lm_head.weight"])  # the trained weights were saved, not the base  # fmt: skip
+    batch = model.collate([model.encode({**s, "actions": None}) for s in samples], padding_side="left")
+    batch.pop("labels", None)
+    plain.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(plain(**batch).logits, model.vlm(**batch).logits, rtol=0, atol=0)

@@ -1,8 +1,6 @@
 """The tiny-model builder (both vocabularies) and the config flags of the command line."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -12,14 +10,14 @@ from conftest import make_policy_config, random_sample
 from vla0.errors import UserError
 
 
-def test_small_vocabulary_model_keeps_qwen_tokenization_rules(tmp_path):
+def test_small_vocabulary_model_keeps_qwen_tokenization_rules(tiny_model_dir):
     from transformers import AutoModelForImageTextToText, AutoProcessor
 
     from vla0.chat import ChatFormat
     from vla0.model import VLA0Model
-    from vla0.tiny import TinyModelConfig, count_parameters, make_tiny_model
+    from vla0.tiny import count_parameters
 
-    out = make_tiny_model(tmp_path / "small", TinyModelConfig(vocab_size=512))
+    out = tiny_model_dir  # TinyModelConfig(vocab_size=512)
     proc = AutoProcessor.from_pretrained(out)
     tok = proc.tokenizer
     assert len(tok) <= 512
@@ -47,11 +45,12 @@ def test_tiny_config_rejects_bad_sizes():
         TinyModelConfig(vocab_size=100)
 
 
-def test_make_tiny_model_cli(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "vla0.cli", "make-tiny-model", str(tmp_path / "m"), "--hidden-size",
-                        "32", "--num-layers", "1"], capture_output=True, text=True)  # fmt: skip
-    assert r.returncode == 0, r.stderr[-2000:]
-    assert "M parameters" in r.stdout
+def test_make_tiny_model_cli(tmp_path, capsys):
+    from vla0.cli import main
+
+    assert main(["make-tiny-model", str(tmp_path / "m"), "--hidden-size", "32", "--num-layers", "1",
+                 "--vocab-size", "512"]) == 0  # fmt: skip
+    assert "M parameters" in capsys.readouterr().out
     cfg = json.loads((tmp_path / "m" / "config.json").read_text())
     assert cfg["text_config"]["hidden_size"] == 32 and cfg["text_config"]["num_hidden_layers"] == 1
 
@@ -70,17 +69,17 @@ def test_config_flags_override_presets_and_validate():
     assert cfg.policy.images.size == 112 and cfg.train.lr == 1e-4 and cfg.policy.masking.enabled is False
     assert cfg.train.betas == [0.9, 0.95] and cfg.train.steps is None
     assert cfg.policy.action.bins == 1000 and cfg.train.epochs == 24  # untouched preset values
-    with pytest.raises(UserError, match="multiple of 28"):
-        apply_flags(libero_run(), p.parse_args(["--policy.images.size", "100"]))
+    with pytest.raises(UserError, match="max_fraction must be in"):
+        apply_flags(libero_run(), p.parse_args(["--policy.masking.max_fraction", "1.5"]))
     with pytest.raises(UserError, match="true or false"):
         apply_flags(libero_run(), p.parse_args(["--policy.images.tile", "maybe"]))
 
 
-def test_train_print_config_shows_the_paper_recipe():
-    r = subprocess.run([sys.executable, "-m", "vla0.cli", "train", "--preset", "libero", "--print-config"],
-                       capture_output=True, text=True)  # fmt: skip
-    assert r.returncode == 0, r.stderr[-2000:]
-    cfg = json.loads(r.stdout)
+def test_train_print_config_shows_the_paper_recipe(capsys):
+    from vla0.cli import main
+
+    assert main(["train", "--preset", "libero", "--print-config"]) == 0
+    cfg = json.loads(capsys.readouterr().out)
     assert cfg["policy"]["model"] == "Qwen/Qwen2.5-VL-3B-Instruct"
     assert cfg["policy"]["action"]["horizon"] == 8 and cfg["policy"]["action"]["bins"] == 1000
     assert cfg["policy"]["images"]["size"] == 224 and cfg["policy"]["images"]["tile"] is True

@@ -21,6 +21,7 @@ from vla0.prompt import build_messages
 IGNORE = -100  # label of tokens outside the loss
 _SENTINEL = "SENTINEL"
 _ACTION_CHARS = "0123456789 "
+_PROBE_ACTION = "0 12 345 1000 7 99"  # numbers of 1-4 digits, as the codec writes them
 
 
 def _tokenizer(processor):
@@ -70,6 +71,17 @@ class ChatFormat:
             if len(t) != 1:
                 raise UserError(f"the tokenizer splits {c!r} into {len(t)} tokens; VLA-0 needs one token each")
             char_ids[c] = t[0]
+        # Single characters are not enough: a BPE that merges digits (GPT-2's) encodes " 345" as one
+        # token that constrained decoding forbids, so the trained text could never be written.
+        got = ids(_PROBE_ACTION)
+        want = [char_ids[c] for c in _PROBE_ACTION]
+        if got != want:
+            pieces = [tok.decode([t]) for t in got]
+            raise UserError(
+                f"the tokenizer writes the action text {_PROBE_ACTION!r} as {pieces}, not one token per character; "
+                "VLA-0 needs a tokenizer with single-digit pre-tokenisation, e.g. Qwen2's or SmolVLM's "
+                "(digits and spaces split before BPE)"
+            )
         pad = tok.pad_token_id if tok.pad_token_id is not None else after_ids[ends[0]]
         fmt = cls(ids(lead), after_ids[:k], after_ids[k:], after_ids[ends[0]], {c: char_ids[c] for c in _ACTION_CHARS},
                   char_ids["?"], pad)  # fmt: skip

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import types
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -103,27 +105,78 @@ class PolicyConfig:
         path = Path(folder) / CONFIG_FILE
         if not path.is_file():
             raise UserError(f"{folder} is not a vla0 checkpoint: {CONFIG_FILE} is missing")
-        return cls.from_dict(json.loads(path.read_text()))
+        try:
+            data = json.loads(path.read_text())
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise UserError(f"{path} is not valid JSON: {e}") from e
+        try:
+            return cls.from_dict(data)
+        except UserError as e:
+            raise UserError(f"{path}: {e}") from e
 
 
 # Fields renamed since a checkpoint could have been written: (class, old name) -> new name.
 RENAMED_FIELDS = {("EnsembleConfig", "action_horizon"): "execute_steps"}
 
 
-def from_dict(cls, d: dict):
-    """Build a (nested) dataclass from a dict, rejecting unknown keys by name."""
+def from_dict(cls, d: dict, where: str = ""):
+    """Build a (nested) dataclass from a dict, rejecting unknown keys and wrong types by name."""
+    where = where or cls.__name__
     if not isinstance(d, dict):
-        raise UserError(f"expected a mapping for {cls.__name__}, got {type(d).__name__}")
+        raise UserError(f"{where} must be a mapping, got {type(d).__name__}")
     d = {RENAMED_FIELDS.get((cls.__name__, k), k): v for k, v in d.items()}
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(d) - set(fields))
     if unknown:
         raise UserError(f"unknown {cls.__name__} field(s) {unknown}; known: {sorted(fields)}")
+    hints = typing.get_type_hints(cls)
     kwargs = {}
     for name, value in d.items():
         sub = _dataclass_type(fields[name])
-        kwargs[name] = from_dict(sub, value) if sub is not None and isinstance(value, dict) else value
-    return cls(**kwargs)
+        if sub is not None:
+            kwargs[name] = from_dict(sub, value, f"{where}.{name}")
+            continue
+        if not _matches(value, hints[name]):
+            raise UserError(f"{where}.{name} must be {_describe(hints[name])}, got {value!r}")
+        kwargs[name] = value
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as e:  # a value the dataclass itself rejects (UserError passes through)
+        if isinstance(e, UserError):
+            raise
+        raise UserError(f"{where}: {e}") from e
+
+
+def _matches(value, hint) -> bool:
+    """Does a JSON value fit a field annotation (int, float, bool, str, list[X], X | None)?"""
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        return any(_matches(value, h) for h in typing.get_args(hint))
+    if hint is type(None):
+        return value is None
+    if origin is list:
+        (item,) = typing.get_args(hint) or (typing.Any,)
+        return isinstance(value, list) and all(_matches(v, item) for v in value)
+    if hint is typing.Any:
+        return True
+    if hint is bool:
+        return isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    return isinstance(value, hint) if isinstance(hint, type) else True
+
+
+def _describe(hint) -> str:
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_describe(h) for h in typing.get_args(hint))
+    if hint is type(None):
+        return "null"
+    if origin is list:
+        return f"a list of {_describe(typing.get_args(hint)[0])}" if typing.get_args(hint) else "a list"
+    return {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(hint, str(hint))
 
 
 def _dataclass_type(f: dataclasses.Field):
@@ -140,6 +193,7 @@ def libero_policy() -> PolicyConfig:
         model=DEFAULT_MODEL,
         action=ActionConfig(horizon=8, bins=1000),
         images=ImageConfig(cameras=["image", "wrist_image"], size=224, crop_scale=0.875, tile=True),
+        prompt=PromptConfig(add_vision_id=True),  # the authors label even the single tiled image "Picture 1:"
         masking=MaskingConfig(enabled=True, p_unmasked=0.1, max_fraction=0.4),
         ensemble=EnsembleConfig(mode="v1", execute_steps=1, max_chunks=8),
     )

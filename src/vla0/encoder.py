@@ -17,30 +17,26 @@ from vla0.errors import UserError
 from vla0.images import prepare_images
 from vla0.keys import IMAGES, INSTRUCTION, STATE
 from vla0.masking import mask_action_tokens
+from vla0.pinning import pin_image_size
 from vla0.prompt import build_messages, system_prompt
 
-
-def pin_image_size(processor, height: int, width: int) -> None:
-    """Fix the processor's resize to exactly ``height x width`` pixels (min = max pixels)."""
-    ip = processor.image_processor
-    size = getattr(ip, "size", None)
-    if isinstance(size, dict) and "shortest_edge" in size:  # Qwen2-VL style: a pixel budget
-        ip.size = {"shortest_edge": height * width, "longest_edge": height * width}
-        for attr in ("min_pixels", "max_pixels"):
-            if hasattr(ip, attr):
-                setattr(ip, attr, height * width)
+# A VLA-0 prompt is a few hundred tokens; a prompt past this is a mistake even where the model has more positions.
+MAX_SEQUENCE_TOKENS = 8192
 
 
 class SampleEncoder:
-    def __init__(self, processor, config: PolicyConfig):
+    def __init__(self, processor, config: PolicyConfig, max_positions: int | None = None):
         self.processor = processor
+        # the model's positions (text_config.max_position_embeddings), capped at a sane bound
+        self.max_tokens = min(max_positions or MAX_SEQUENCE_TOKENS, MAX_SEQUENCE_TOKENS)
         self.config = config
         self.tokenizer = getattr(processor, "tokenizer", processor)
         if not config.images.cameras:
             raise UserError("the policy config names no camera")
         self.chat = ChatFormat.from_processor(processor)
         self.codec: ActionCodec = config.action.codec()
-        pin_image_size(processor, *config.images.image_shape)
+        pin_image_size(processor, *config.images.image_shape)  # the size rule is the processor's: a UserError
+        self.max_new_tokens = self.codec.max_text_tokens(config.action.horizon) + len(self.chat.end_ids)
         self.system = system_prompt(config.action.horizon, self.codec.action_dim, config.action.bins)
         vid = config.prompt.add_vision_id
         self.add_vision_id = config.images.num_images > 1 if vid is None else vid
@@ -55,7 +51,11 @@ class SampleEncoder:
         if self.state_codec is not None:
             if state is None:
                 raise UserError("this policy was trained with the state in the prompt: obs['state'] is required")
-            state_text = "State: " + self.state_codec.encode(np.asarray(state, np.float64).reshape(1, -1))
+            state = np.asarray(state, np.float64).reshape(-1)
+            want = self.state_codec.action_dim
+            if state.size != want:
+                raise UserError(f"obs['state'] has {state.size} values; this policy was trained with states of {want}")
+            state_text = "State: " + self.state_codec.encode(state.reshape(1, -1))
         msgs = build_messages(self.system, self.config.images.num_images, instruction, state_text)
         return render(self.processor, msgs, generation_prompt=True, add_vision_id=self.add_vision_id)
 
@@ -72,6 +72,9 @@ class SampleEncoder:
         prompt_ids = enc.pop("input_ids")[0].tolist()
         enc.pop("attention_mask", None)
         n = len(prompt_ids)
+        if n + self.max_new_tokens > self.max_tokens:
+            raise UserError(f"the prompt is {n} tokens (instruction of {len(sample[INSTRUCTION])} characters); with "
+                            f"{self.max_new_tokens} action tokens that exceeds the limit of {self.max_tokens}")  # fmt: skip
         token_extras = {k: v[0] for k, v in enc.items() if v.ndim == 2 and v.shape == (1, n)}
         feat = {"vision": {k: v for k, v in enc.items() if k not in token_extras}, "token_extras": token_extras}
         if sample.get("actions") is None:

@@ -23,7 +23,7 @@ from vla0.errors import UserError
 @dataclass
 class ImageConfig:
     cameras: list[str] = field(default_factory=lambda: ["image", "wrist_image"])  # in prompt order; [] = all
-    size: int = 224  # side of each camera image fed to the model (multiple of 28)
+    size: int = 224  # side of each camera image fed to the model (the processor sets the multiple)
     crop_scale: float = 0.875  # crop this fraction of each side (random in training, centre at eval)
     tile: bool = True  # one image, cameras side by side (paper); False: separate images
     jitter: bool = True  # colour jitter in training
@@ -40,8 +40,9 @@ class ImageConfig:
             self.cameras = [c for c in self.cameras.split(",") if c]
         if len(set(self.cameras)) != len(self.cameras):
             raise UserError(f"cameras listed twice: {self.cameras}")
-        if self.size < 28 or self.size % 28:
-            raise UserError(f"image size must be a multiple of 28 (the vision patch grid), got {self.size}")
+        # Which sizes a model accepts (Qwen2-VL: multiples of 28) is the processor's rule: SampleEncoder checks it.
+        if not isinstance(self.size, int) or self.size < 1:
+            raise UserError(f"image size must be a positive integer, got {self.size!r}")
         if not 0 < self.crop_scale <= 1:
             raise UserError(f"crop_scale must be in (0, 1], got {self.crop_scale}")
 
@@ -65,21 +66,55 @@ def find_camera(images: dict, name: str):
     raise UserError(f"camera {name!r} not in the observation; it has {sorted(images)}")
 
 
-def _to_tensor(img) -> torch.Tensor:
-    """HWC uint8 (numpy, PIL or CHW tensor) -> CHW uint8 tensor."""
+_FLOAT_TOLERANCE = 1e-3  # float frames a little outside [0, 1] from resampling are still fine
+_FLOAT_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
+
+
+def _as_tensor(img) -> torch.Tensor:
     if isinstance(img, torch.Tensor):
-        t = img
-        if t.ndim == 3 and t.shape[-1] == 3 and t.shape[0] != 3:
-            t = t.permute(2, 0, 1)
-        if t.dtype != torch.uint8:  # lerobot gives float images in [0, 1]
-            t = (t.float().clamp(0, 1) * 255).round().to(torch.uint8)
-        return t.contiguous()
+        return img.detach().cpu()
+    if isinstance(img, Image.Image):
+        return torch.from_numpy(np.asarray(img.convert("RGB")).copy())
     arr = np.asarray(img)
-    if arr.ndim != 3 or arr.shape[-1] != 3:
-        raise UserError(f"camera images must be HxWx3, got shape {arr.shape}")
-    if arr.dtype != np.uint8:
-        arr = (np.clip(arr.astype(np.float32), 0, 1) * 255).round().astype(np.uint8)
-    return torch.from_numpy(np.ascontiguousarray(arr)).permute(2, 0, 1)
+    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.number) or arr.dtype == np.bool_):
+        raise ValueError(f"not an image array: {type(img).__name__} of dtype {arr.dtype}")
+    if arr.dtype in (np.uint16, np.uint32, np.uint64):  # torch has no such tensors; refused below anyway
+        arr = arr.astype(np.int64)
+    return torch.from_numpy(np.ascontiguousarray(arr))
+
+
+def _to_tensor(img, camera: str = "image") -> torch.Tensor:
+    """One camera frame -> CHW uint8 tensor, or a UserError naming the camera and the problem.
+
+    Accepted: uint8 0-255 (HWC or CHW; numpy, PIL or torch) and float in [0, 1] (HWC or CHW, as
+    LeRobot gives them). A float frame holding 0-255 is refused rather than clipped: clipping
+    turns it almost white.
+    """
+    try:
+        t = _as_tensor(img)
+    except (TypeError, ValueError) as e:
+        raise UserError(f"camera {camera!r}: {e}") from e
+    shape = tuple(t.shape)
+    if t.ndim != 3:
+        raise UserError(f"camera {camera!r}: an image must have 3 dimensions (HxWx3 or 3xHxW), got shape {shape}")
+    if t.shape[-1] == 3:
+        t = t.permute(2, 0, 1)
+    elif t.shape[0] != 3:
+        raise UserError(f"camera {camera!r}: an image needs 3 colour channels (HxWx3 or 3xHxW), got shape {shape}")
+    if t.shape[1] == 0 or t.shape[2] == 0:
+        raise UserError(f"camera {camera!r}: the image is empty (shape {shape})")
+    if t.dtype == torch.uint8:
+        return t.contiguous()
+    if t.dtype not in _FLOAT_DTYPES:
+        raise UserError(f"camera {camera!r}: images must be uint8 (0-255) or float (0-1), got {str(t.dtype).split('.')[-1]}")
+    f = t.float()
+    if not torch.isfinite(f).all():
+        raise UserError(f"camera {camera!r}: the float image holds NaN or infinite values")
+    lo, hi = f.min().item(), f.max().item()
+    if lo < -_FLOAT_TOLERANCE or hi > 1 + _FLOAT_TOLERANCE:
+        raise UserError(f"camera {camera!r}: float images must hold values in [0, 1], got {lo:g}..{hi:g} "
+                        "(give 0-255 images as uint8)")  # fmt: skip
+    return (f.clamp(0, 1) * 255).round().to(torch.uint8).contiguous()
 
 
 def _jitter(t: torch.Tensor, cfg: ImageConfig, rng: np.random.Generator) -> torch.Tensor:
@@ -94,9 +129,11 @@ def _jitter(t: torch.Tensor, cfg: ImageConfig, rng: np.random.Generator) -> torc
     return t
 
 
-def transform_camera(img, cfg: ImageConfig, train: bool, rng: np.random.Generator | None = None) -> torch.Tensor:
+def transform_camera(
+    img, cfg: ImageConfig, train: bool, rng: np.random.Generator | None = None, camera: str = "image"
+) -> torch.Tensor:
     """One camera frame -> ``[3, size, size]`` uint8."""
-    t = _to_tensor(img)
+    t = _to_tensor(img, camera)
     h, w = t.shape[-2:]
     ch, cw = max(1, round(h * cfg.crop_scale)), max(1, round(w * cfg.crop_scale))
     if train:
@@ -114,7 +151,7 @@ def transform_camera(img, cfg: ImageConfig, train: bool, rng: np.random.Generato
 
 def prepare_images(images: dict, cfg: ImageConfig, train: bool, rng: np.random.Generator | None = None) -> list:
     """Named camera frames -> the list of PIL images for the prompt (one if tiled)."""
-    frames = [transform_camera(find_camera(images, c), cfg, train, rng) for c in cfg.cameras]
+    frames = [transform_camera(find_camera(images, c), cfg, train, rng, camera=c) for c in cfg.cameras]
     if cfg.tile:
         frames = [torch.cat(frames, dim=-1)]  # side by side: [3, size, n * size]
     return [Image.fromarray(f.permute(1, 2, 0).numpy()) for f in frames]

@@ -37,8 +37,50 @@ class AllowedTokens:
         return scores + self._mask.to(scores.dtype)
 
 
-def load_vlm(name_or_path: str, dtype=None, device=None):
-    """Any chat VLM that transformers loads, by hub id or folder -> (model, processor)."""
+def _check_folder_files(folder: Path) -> None:
+    """config.json and the safetensors headers readable, or one line naming the broken file."""
+    import json
+
+    from safetensors import safe_open
+
+    cfg = folder / "config.json"
+    if not cfg.is_file():
+        raise UserError(f"{folder} has no config.json: not a transformers model folder")
+    try:
+        data = json.loads(cfg.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise UserError(f"{cfg} is not valid JSON: {e}") from e
+    if not isinstance(data, dict):
+        raise UserError(f"{cfg} must hold a JSON object, got {type(data).__name__}")
+    weights = sorted(folder.glob("*.safetensors"))
+    if not weights:
+        raise UserError(f"{folder} holds no *.safetensors weights")
+    for w in weights:
+        try:
+            with safe_open(str(w), "pt") as f:
+                f.keys()
+        except Exception as e:  # SafetensorError is not exported under a stable name
+            raise UserError(f"{w} is not a readable safetensors file ({e}); it may be truncated or empty") from e
+
+
+def _check_loading_info(name: str, info: dict) -> None:
+    """Every weight of the model came from the checkpoint and every checkpoint weight was used."""
+    problems = []
+    for key, what in (("missing_keys", "missing from the weights"), ("unexpected_keys", "not used by the model"),
+                      ("mismatched_keys", "of the wrong shape")):  # fmt: skip
+        keys = sorted(str(k if isinstance(k, str) else k[0]) for k in info.get(key) or [])
+        if keys:
+            problems.append(f"{len(keys)} weight(s) {what} (e.g. {keys[0]})")
+    if problems:
+        raise UserError(f"the weights in {name} do not match its config.json: {'; '.join(problems)}")
+
+
+def load_vlm(name_or_path: str, dtype=None, device=None, strict: bool | None = None):
+    """Any chat VLM that transformers loads, by hub id or folder -> (model, processor).
+
+    ``strict`` (default: for local folders) refuses weights that do not match the config:
+    without it, transformers initialises what is missing at random and carries on.
+    """
     from transformers import AutoModelForImageTextToText, AutoProcessor
 
     if not name_or_path:
@@ -46,11 +88,20 @@ def load_vlm(name_or_path: str, dtype=None, device=None):
     looks_local = name_or_path.startswith((".", "/", "~")) or Path(name_or_path).exists()
     if looks_local and not Path(name_or_path).expanduser().is_dir():
         raise UserError(f"model folder {name_or_path} does not exist")
+    if looks_local:
+        _check_folder_files(Path(name_or_path).expanduser())
+    strict = looks_local if strict is None else strict
     try:
         processor = AutoProcessor.from_pretrained(name_or_path)
-        vlm = AutoModelForImageTextToText.from_pretrained(name_or_path, dtype=dtype or torch.float32)
-    except (OSError, ValueError) as e:
+        vlm, info = AutoModelForImageTextToText.from_pretrained(
+            name_or_path, dtype=dtype or torch.float32, output_loading_info=True
+        )
+    except (OSError, ValueError, TypeError, KeyError) as e:
         raise UserError(f"cannot load the VLM {name_or_path!r}: {str(e).splitlines()[0]}") from e
+    except RuntimeError as e:  # transformers raises it for weights whose shapes differ from config.json
+        raise UserError(f"the weights in {name_or_path} do not match its config.json (shapes differ)") from e
+    if strict:
+        _check_loading_info(name_or_path, info)
     if not hasattr(processor, "image_processor"):
         raise UserError(f"{name_or_path} has no image processor (transformers loaded only {type(processor).__name__})")
     if device is not None:
@@ -84,12 +135,18 @@ class SupervisedLoss(torch.nn.Module):
         return F.cross_entropy(logits.float(), targets[keep], reduction=reduction)
 
 
+def _max_positions(vlm) -> int | None:
+    cfg = getattr(vlm, "config", None)
+    text = cfg.get_text_config() if hasattr(cfg, "get_text_config") else cfg
+    return getattr(text, "max_position_embeddings", None)
+
+
 class VLA0Model:
     def __init__(self, vlm, processor, config: PolicyConfig):
         self.vlm = vlm
         self.processor = processor
         self.config = config
-        self.encoder = SampleEncoder(processor, config)
+        self.encoder = SampleEncoder(processor, config, max_positions=_max_positions(vlm))
         self.tokenizer = self.encoder.tokenizer
         self.chat = self.encoder.chat
         self.codec: ActionCodec = self.encoder.codec
@@ -97,8 +154,10 @@ class VLA0Model:
         self.logits_processor = AllowedTokens(self.chat.allowed_ids)
 
     @classmethod
-    def from_pretrained(cls, name_or_path: str, config: PolicyConfig, dtype=None, device=None) -> VLA0Model:
-        vlm, processor = load_vlm(name_or_path, dtype=dtype, device=device)
+    def from_pretrained(
+        cls, name_or_path: str, config: PolicyConfig, dtype=None, device=None, strict: bool | None = None
+    ) -> VLA0Model:
+        vlm, processor = load_vlm(name_or_path, dtype=dtype, device=device, strict=strict)
         return cls(vlm, processor, config)
 
     @property

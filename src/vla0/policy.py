@@ -27,7 +27,12 @@ from vla0.policy_base import ChunkPolicy, ZeroPolicy  # noqa: F401  (re-exported
 
 class Policy(ChunkPolicy):
     def __init__(self, model: VLA0Model, ensemble: EnsembleConfig | None = None):
-        super().__init__(ensemble or model.config.ensemble)
+        ensemble = ensemble or model.config.ensemble
+        horizon = model.config.action.horizon
+        if ensemble.execute_steps > horizon:  # the queue would run dry mid-way and repeat the model call
+            raise UserError(f"execute_steps {ensemble.execute_steps} > horizon {horizon}: a chunk has only "
+                            f"{horizon} actions to execute")  # fmt: skip
+        super().__init__(ensemble)
         self.model = model
         self.last_decode: DecodeResult | None = None
         self.last_text: str | None = None
@@ -68,7 +73,11 @@ class Policy(ChunkPolicy):
 
     def with_ensemble(self, **changes) -> Policy:
         """The same model with other ensembling settings (shares the weights)."""
-        return Policy(self.model, dataclasses.replace(self.ensembler.config, **changes))
+        try:
+            ensemble = dataclasses.replace(self.ensembler.config, **changes)
+        except (TypeError, ValueError) as e:
+            raise UserError(f"ensemble settings {changes}: {e}") from e
+        return Policy(self.model, ensemble)
 
     def predict_chunks(self, observations: list[dict]) -> list[np.ndarray]:
         """Batched: one ``[H, D]`` chunk per observation (one generate call)."""
