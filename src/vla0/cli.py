@@ -1,6 +1,12 @@
-"""The ``vla0`` command line. Each command lives in the module that implements it and
-registers itself with ``add_parser(subparsers)``; this file only wires them together and
-turns known errors into one clear line instead of a traceback."""
+"""The ``vla0`` command line: train a VLM into a VLA-0 policy, record demonstrations and
+evaluate policies in simulators.
+
+Each command lives in the module that implements it and registers itself with
+``add_parser(subparsers)``; this file only wires them together and turns known errors into
+one clear line instead of a traceback. ``vla0 --debug <command>`` (or ``VLA0_DEBUG=1``)
+prints the traceback behind such a line as well; an unexpected exception always keeps its
+traceback, since it is a bug.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +14,7 @@ import argparse
 import importlib
 import os
 import sys
+import traceback
 
 from vla0.errors import UserError
 
@@ -19,28 +26,71 @@ COMMANDS = [
     ("eval", "vla0.commands.evaluate"),
     ("quickstart", "vla0.commands.quickstart"),
 ]
+DESCRIPTION = (
+    "Turn a vision-language model into a robot policy by the VLA-0 recipe (actions written as "
+    "integers): train on LeRobot datasets, record demonstrations and evaluate in simulators."
+)
+
+
+class CommandImportError(Exception):
+    """A command's module cannot be imported: the install is broken, not the user's input."""
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="vla0", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="vla0", description=DESCRIPTION)
+    parser.add_argument("--debug", action="store_true",
+                        help="print the full traceback behind an error line (also: VLA0_DEBUG=1)")  # fmt: skip
     sub = parser.add_subparsers(dest="command", required=True)
-    for _, module in COMMANDS:
+    for command, module in COMMANDS:
         try:
             mod = importlib.import_module(module)
-        except ModuleNotFoundError as e:
-            if e.name and e.name.startswith("vla0"):
-                continue  # command not part of this build
-            raise
+        except Exception as e:  # a missing or broken module hides a whole command: say so
+            raise CommandImportError(
+                f"command {command!r} cannot be loaded: importing {module} failed with {type(e).__name__}: "
+                f"{_first_line(e)}"
+            ) from e
         mod.add_parser(sub)
     return parser
 
 
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip()
+    return text.splitlines()[0] if text else "(no message)"
+
+
+def _debug_requested(argv: list[str]) -> bool:
+    if os.environ.get("VLA0_DEBUG", "").lower() in ("1", "true", "yes", "on"):
+        return True
+    for arg in argv:  # options before the command name belong to vla0 itself
+        if not arg.startswith("-"):
+            return False
+        if arg == "--debug":
+            return True
+    return False
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    args = build_parser().parse_args(argv)
+    if not os.environ.get("DISPLAY"):
+        os.environ.setdefault("MUJOCO_GL", "egl")  # headless: MuJoCo's default (glfw) needs an X server
+    from vla0.quiet import quiet
+
+    quiet()
+    debug = _debug_requested(argv)
+    try:
+        parser = build_parser()
+    except CommandImportError as e:
+        if debug:
+            traceback.print_exception(e)
+        print(f"vla0: error: {e}" + ("" if debug else " (vla0 --debug shows the traceback)"), file=sys.stderr)
+        return 2
+    args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
     except UserError as e:
+        if debug:
+            traceback.print_exception(e)  # with its cause chain
         print(f"vla0 {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

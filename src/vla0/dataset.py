@@ -22,32 +22,40 @@ from vla0.errors import UserError
 from vla0.keys import IMAGES, INSTRUCTION, STATE
 
 # Key names of known datasets: cameras (in prompt order), action, state.
+# (`physical-intelligence/libero` is not here: it is format v2.0, which vla0 does not read;
+# `lerobot/libero` is the same data in v3.0.)
 KEY_PRESETS = {
     "lerobot/libero": {
         "cameras": ["observation.images.image", "observation.images.image2"],
         "action_key": "action",
         "state_key": "observation.state",
     },
-    "physical-intelligence/libero": {
-        "cameras": ["image", "wrist_image"],
-        "action_key": "actions",
-        "state_key": "state",
-    },
 }
 LEROBOT_DEFAULTS = {"action_key": "action", "state_key": "observation.state"}
+KEY_CHOICES = ("auto", "lerobot", *KEY_PRESETS)
+VIDEO_BACKENDS = ("pyav", "torchcodec")  # what lerobot's decode_video_frames accepts
 
 
 @dataclass
 class DataConfig:
     dataset: str = ""  # hub id or local folder of a LeRobot dataset (format v3.0)
-    keys: str = "auto"  # key preset: auto (by dataset id), lerobot/libero, physical-intelligence/libero, lerobot
+    keys: str = "auto"  # key preset: auto (by dataset id), lerobot/libero, lerobot (action / observation.state)
     action_key: str | None = None  # default from the preset ("action")
     state_key: str | None = None  # default from the preset ("observation.state"); "" = no state
     val_episodes: int = 0  # the last N episodes are held out for validation
     drop_short_episodes: bool = False  # skip episodes shorter than the horizon instead of failing
     allow_constant_dims: bool = False  # a constant action dimension gets the range value +- 1 instead of an error
-    video_backend: str = "pyav"
+    video_backend: str = "pyav"  # video decoder: pyav | torchcodec (needs FFmpeg's shared libraries)
     num_workers: int = 0  # DataLoader worker processes
+
+    def __post_init__(self):
+        if self.keys not in KEY_CHOICES:
+            raise UserError(f"data.keys must be one of {', '.join(KEY_CHOICES)}, got {self.keys!r}")
+        if self.video_backend not in VIDEO_BACKENDS:
+            raise UserError(f"data.video_backend must be one of {', '.join(VIDEO_BACKENDS)}, got {self.video_backend!r}")
+        for name in ("num_workers", "val_episodes"):
+            if getattr(self, name) < 0:
+                raise UserError(f"data.{name} must be >= 0, got {getattr(self, name)}")
 
 
 @dataclass
@@ -81,26 +89,100 @@ def _resolve_source(name: str) -> tuple[str, Path | None]:
     return name, None
 
 
+def _read_info(root: Path) -> dict:
+    path = root / "meta" / "info.json"
+    try:
+        info = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise UserError(f"{path} is not valid JSON ({e}): the dataset folder is damaged") from e
+    if not isinstance(info, dict):
+        raise UserError(f"{path} is not a LeRobot info file (a JSON object is expected)")
+    return info
+
+
+def _check_files(root: Path) -> None:
+    """Name the damaged file of a local dataset before lerobot fails on it without saying which."""
+    import pyarrow.parquet as pq
+
+    for path in sorted((root / "meta").glob("*.json")):
+        try:
+            json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise UserError(f"{path} is not valid JSON ({e}): the dataset folder is damaged") from e
+    data = sorted((root / "data").rglob("*.parquet"))
+    if not data:
+        raise UserError(f"dataset folder {root} has no data files (data/**/*.parquet)")
+    for path in [root / "meta" / "tasks.parquet", *sorted((root / "meta" / "episodes").rglob("*.parquet")), *data]:
+        if not path.exists():
+            continue  # lerobot names what it misses
+        try:
+            pq.read_metadata(path)  # the footer only: cheap, and what truncation destroys
+        except Exception as e:
+            raise UserError(f"{path} is not a readable parquet file ({type(e).__name__}: {_first_line(e)})") from e
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip()
+    return text.splitlines()[0] if text else "(no message)"
+
+
+def _chain(e: BaseException) -> list[BaseException]:
+    """``e`` and the exceptions behind it (``__cause__``, else ``__context__``), outermost first."""
+    out = [e]
+    while (nxt := out[-1].__cause__ or out[-1].__context__) is not None and nxt not in out:
+        out.append(nxt)
+    return out
+
+
+def _cause_text(e: BaseException) -> str:
+    """``Type: first line`` of ``e``, plus that of its innermost cause where there is one."""
+    inner = _chain(e)[-1]
+    text = f"{type(e).__name__}: {_first_line(e)}"
+    return text + (f" (caused by {type(inner).__name__}: {_first_line(inner)})" if inner is not e else "")
+
+
+def _old_format_message(name: str, version: str) -> str:
+    return (
+        f"dataset {name} is in LeRobot format {version}; vla0 reads v3.0. Convert it with lerobot's converter "
+        "(`python -m lerobot.scripts.convert_dataset_v21_to_v30 --repo-id <id>`; v2.0 data needs lerobot's "
+        "v2.0->v2.1 step first), or use the same data already in v3.0 (LIBERO: `lerobot/libero` is "
+        "physical-intelligence/libero in v3.0)."
+    )
+
+
 def _check_version(info: dict, name: str) -> None:
     version = str(info.get("codebase_version", "?"))
     if not version.startswith("v3"):
-        raise UserError(
-            f"dataset {name} is in LeRobot format {version}; vla0 reads v3.0. Convert it with lerobot's "
-            "`python -m lerobot.scripts.convert_dataset_v21_to_v30 --repo-id <id>` (v2.0 data needs lerobot's "
-            "v2.0->v2.1 step first), or use the same data already in v3.0 (LIBERO: `lerobot/libero`)."
-        )
+        raise UserError(_old_format_message(name, version))
 
 
-def load_lerobot(repo_id: str, root: Path | None, **kwargs):
+_HUB_MODULES = ("huggingface_hub", "requests", "httpx", "httpcore", "urllib3")
+
+
+def load_lerobot(repo_id: str, root: Path | None, name: str | None = None, **kwargs):
+    """``LeRobotDataset(repo_id, root, **kwargs)``; a failure becomes one line that keeps its cause."""
+    import traceback
+
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    name = name or (str(root) if root else repo_id)
     try:
         return LeRobotDataset(repo_id, root=root, **kwargs)
     except UserError:
         raise
-    except Exception as e:  # the hub is unreachable, the id is wrong, files are missing
+    except Exception as e:  # the hub is unreachable, the id is wrong, files are missing or damaged
+        chain = _chain(e)
+        # lerobot refuses pre-v3 data from its version check (for v2.0 with a NotImplementedError)
+        if any("BackwardCompatibilityError" in (f.line or "") for x in chain for f in traceback.extract_tb(x.__traceback__)):
+            raise UserError(_old_format_message(name, "older than v3.0")) from e
+        hub = [x for x in chain if type(x).__module__.startswith(_HUB_MODULES)]
+        if root is None and hub:  # a hub id and a relative path look alike: a mistyped folder ends up here
+            raise UserError(f"dataset {name!r} not found: no such folder (and as a hub id it could not be "
+                            f"fetched: {type(hub[0]).__name__}: {_first_line(hub[0])})") from e  # fmt: skip
         where = f"folder {root}" if root else f"hub id {repo_id}"
-        raise UserError(f"cannot open the LeRobot dataset ({where}): {type(e).__name__}: {e}") from e
+        raise UserError(
+            f"cannot open the LeRobot dataset ({where}): {_cause_text(e)} (vla0 --debug shows the traceback)"
+        ) from e
 
 
 def open_dataset(cfg: DataConfig, cameras: list[str] | None, horizon: int, with_state: bool = False):
@@ -109,7 +191,8 @@ def open_dataset(cfg: DataConfig, cameras: list[str] | None, horizon: int, with_
         raise UserError("no dataset given: pass --dataset (a LeRobot hub id or a local folder)")
     repo_id, root = _resolve_source(cfg.dataset)
     if root is not None:
-        _check_version(json.loads((root / "meta" / "info.json").read_text()), cfg.dataset)
+        _check_version(_read_info(root), cfg.dataset)
+        _check_files(root)
     preset_name = cfg.keys
     if preset_name == "auto":
         preset_name = next((k for k in KEY_PRESETS if cfg.dataset.rstrip("/").endswith(k)), "lerobot")
@@ -119,7 +202,7 @@ def open_dataset(cfg: DataConfig, cameras: list[str] | None, horizon: int, with_
     action_key = cfg.action_key or preset["action_key"]
     state_key = preset["state_key"] if cfg.state_key is None else (cfg.state_key or None)
 
-    ds = load_lerobot(repo_id, root, video_backend=cfg.video_backend)
+    ds = load_lerobot(repo_id, root, cfg.dataset, video_backend=cfg.video_backend)
     _check_version(ds.meta.info, cfg.dataset)
     features = ds.meta.features
     camera_keys = list(ds.meta.camera_keys)
