@@ -5,7 +5,7 @@ LIBERO's interface, so that the bookkeeping is tested in seconds."""
 
 import os
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch/mujoco (ENV.md's thread trap)
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch/mujoco: busy-waiting OpenMP threads stall 2 cores
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import argparse
@@ -101,7 +101,9 @@ def test_one_short_episode_per_suite_real_sim(tmp_path):
     assert summary["episodes"] == 4 and set(summary["suites"]) == set(L.PAPER_SUITES)
     payload = json.loads((out / "results.json").read_text())
     assert set(payload) == {"meta", "summary", "episodes"}
-    assert payload["meta"]["settings"] == {"seed": 7, "settle_steps": 10, "fast_render": True, "max_steps": 3}
+    assert payload["meta"]["settings"] == {"policy": "ZeroPolicy", "ensemble": "none", "execute_steps": 1,
+                                           "max_chunks": 8, "seed": 7, "seed_every_episode": False,
+                                           "settle_steps": 10, "fast_render": True, "max_steps": 3}  # fmt: skip
     assert payload["meta"]["paper"] == L.PAPER_ROW
     assert payload["meta"]["table"] == {
         "Spatial": 0.0,
@@ -137,6 +139,7 @@ def test_one_short_episode_per_suite_real_sim(tmp_path):
     assert again == summary and len(lines(out)) == 4
 
 
+@pytest.mark.slow
 def test_real_env_images_and_fast_render():
     import mujoco
 
@@ -163,7 +166,9 @@ def test_real_env_images_and_fast_render():
 # ---------------------------------------------------------------- the protocol, on a fake env
 
 
-def test_protocol_call_order_rotation_and_gripper_snap(tmp_path):
+@pytest.mark.parametrize("every", [False, True])
+def test_protocol_call_order_rotation_and_gripper_snap(tmp_path, every):
+    """The authors seed a task's env once, when it is built; --seed-every-episode before each episode."""
     envs = []
 
     def factory(task):
@@ -171,18 +176,23 @@ def test_protocol_call_order_rotation_and_gripper_snap(tmp_path):
         return envs[-1]
 
     policy = CountingPolicy(action=[0.1, 0, 0, 0, 0, 0, 0.3])
-    L.run(policy, "libero_goal", tasks="1", episodes=2, out_dir=tmp_path, max_steps=4, env_factory=factory)
+    L.run(policy, "libero_goal", tasks="1", episodes=2, out_dir=tmp_path, max_steps=4, env_factory=factory,
+          seed_every_episode=every, progress=False)  # fmt: skip
     (env,) = envs
     assert env.calls[-1] == ("close",)
+    assert [c for c in env.calls if c[0] == "seed"] == [("seed", 7)] * (2 if every else 1)
+    if not every:
+        assert env.calls[0] == ("seed", 7)  # before the first reset
+    episode_calls = [c for c in env.calls if c[0] != "seed"]
     states = L.init_states(L.suite_tasks("libero_goal")[1])
-    starts = [i for i, c in enumerate(env.calls) if c[0] == "seed"]
+    starts = [i for i, c in enumerate(episode_calls) if c[0] == "reset"]
     logged = {r["episode"]: r for r in map(json.loads, lines(tmp_path))}
-    for episode, (a, b) in enumerate(zip(starts, starts[1:] + [len(env.calls) - 1])):
-        calls = env.calls[a:b]
-        assert [c[0] for c in calls[:3]] == ["seed", "reset", "set_init_state"] and calls[0][1] == 7
-        np.testing.assert_array_equal(calls[2][1], states[episode])
-        assert calls[3 : 3 + L.SETTLE_STEPS] == [("step", L.NOOP)] * L.SETTLE_STEPS
-        acted = calls[3 + L.SETTLE_STEPS :]
+    for episode, (a, b) in enumerate(zip(starts, starts[1:] + [len(episode_calls) - 1])):
+        calls = episode_calls[a:b]
+        assert [c[0] for c in calls[:2]] == ["reset", "set_init_state"]
+        np.testing.assert_array_equal(calls[1][1], states[episode])
+        assert calls[2 : 2 + L.SETTLE_STEPS] == [("step", L.NOOP)] * L.SETTLE_STEPS
+        acted = calls[2 + L.SETTLE_STEPS :]
         assert acted == [("step", [0.1, 0, 0, 0, 0, 0, 1.0])] * len(acted)  # gripper 0.3 -> +1
         assert len(acted) == logged[episode]["steps"] == (2 if logged[episode]["success"] else 4)
     img = policy.seen[0]["images"]
@@ -190,6 +200,10 @@ def test_protocol_call_order_rotation_and_gripper_snap(tmp_path):
     assert img["wrist_image"][-1, -1, 0] == 0 and img["image2"] is img["wrist_image"]
     assert policy.seen[0]["instruction"] == L.suite_tasks("libero_goal")[1].instruction
     assert L.env_action([0, 0, 0, 0, 0, 0, -0.2])[-1] == -1.0 and L.env_action([0] * 7)[-1] == -1.0
+    assert json.loads((tmp_path / "run.json").read_text())["seed_every_episode"] is every
+    with pytest.raises(UserError, match=f"seed_every_episode was {every}, now {not every}"):
+        L.run(policy, "libero_goal", tasks="1", episodes=2, out_dir=tmp_path, max_steps=4, env_factory=factory,
+              seed_every_episode=not every, progress=False)  # fmt: skip
 
 
 def test_resume_after_kill_runs_each_episode_once(tmp_path):
@@ -206,7 +220,7 @@ def test_resume_after_kill_runs_each_episode_once(tmp_path):
     assert summary["episodes"] == 5 and summary["suites"]["libero_spatial"]["episodes"] == 5
     eps = json.loads((tmp_path / "results.json").read_text())["episodes"]
     assert sorted(e["episode"] for e in eps) == [0, 1, 2, 3, 4]
-    with pytest.raises(UserError, match="other settings"):  # resuming with other settings would mix results
+    with pytest.raises(UserError, match="max_steps was 3, now 4"):  # resuming with other settings would mix results
         L.run(second, "libero_spatial", tasks="0", episodes=5, out_dir=tmp_path, max_steps=4, env_factory=FakeEnv)
 
 
@@ -228,7 +242,7 @@ def test_shards_partition_and_merge_equal_one_run(tmp_path):
     assert len(lines(tmp_path / "merged")) == 12
 
     L.run(CountingPolicy(), out_dir=tmp_path / "other", fast_render=False, **{**kw, "max_steps": 2})
-    with pytest.raises(UserError, match="other settings"):
+    with pytest.raises(UserError, match="other settings than .*max_steps was 3, now 2"):
         L.merge([tmp_path / "s0", tmp_path / "other"], tmp_path / "bad")
     with pytest.raises(UserError, match="not a LIBERO output folder"):
         L.merge([tmp_path / "nowhere"], tmp_path / "bad")
@@ -303,7 +317,10 @@ def _parse(argv):
 
 def test_cli_parses_and_rejects_bad_checkpoints(tmp_path):
     args = _parse(["eval", "libero", "--policy", "zero", "--shard", "1/4", "--tasks", "0,3", "--fast-render"])
-    assert (args.episodes, args.shard, args.fast_render, args.ensemble, args.max_chunks) == (50, "1/4", True, "v1", 8)
+    assert (args.episodes, args.shard, args.fast_render, args.seed_every_episode) == (50, "1/4", True, False)
+    assert (args.ensemble, args.execute_steps, args.max_chunks) == (None, None, None)  # the checkpoint's
+    args = _parse(["eval", "libero", "--policy", "zero", "--action-horizon", "3", "--seed-every-episode"])
+    assert args.execute_steps == 3 and args.seed_every_episode
     assert args.suites == "libero_spatial,libero_object,libero_goal,libero_10"
     with pytest.raises(UserError, match="not a checkpoint folder"):
         args.func(_parse(["eval", "libero", "--policy", str(tmp_path / "missing"), "--suites", "libero_goal"]))
@@ -313,8 +330,8 @@ def test_cli_parses_and_rejects_bad_checkpoints(tmp_path):
     PolicyConfig(action=ActionConfig(low=[-1.0] * 6, high=[1.0] * 6)).save(tmp_path)  # a 6-D checkpoint
     with pytest.raises(UserError, match="6-D actions"):
         args.func(_parse(["eval", "libero", "--policy", str(tmp_path), "--suites", "libero_goal"]))
-    with pytest.raises(UserError, match="ensemble mode"):
-        args.func(_parse(["eval", "libero", "--policy", "zero", "--suites", "libero_goal", "--ensemble", "mean"]))
+    with pytest.raises(SystemExit):
+        _parse(["eval", "libero", "--policy", "zero", "--ensemble", "mean"])
 
 
 def test_cli_zero_policy_shards_and_merge(tmp_path, capsys, monkeypatch):
@@ -331,15 +348,32 @@ def test_cli_zero_policy_shards_and_merge(tmp_path, capsys, monkeypatch):
 
 
 def test_cli_runs_a_vla0_checkpoint(tiny_model, tmp_path, monkeypatch, capsys):
-    tiny_model.save_pretrained(tmp_path / "ckpt")  # 7-D actions, cameras image + wrist_image
+    """The checkpoint's own ensembling is used unless a flag overrides it (as in eval metaworld)."""
+    from vla0.ensemble import EnsembleConfig
+
+    saved = tiny_model.config.ensemble
+    tiny_model.config.ensemble = EnsembleConfig(mode="none", execute_steps=2, max_chunks=3)
+    try:
+        tiny_model.save_pretrained(tmp_path / "ckpt")  # 7-D actions, cameras image + wrist_image
+    finally:
+        tiny_model.config.ensemble = saved
     monkeypatch.setattr(L, "make_env", FakeEnv)
-    out = tmp_path / "run"
-    args = _parse(["eval", "libero", "--policy", str(tmp_path / "ckpt"), "--suites", "libero_10", "--tasks", "5"])
-    args.episodes, args.max_steps, args.out, args.device = 1, 2, str(out), "cpu"
-    assert args.func(args) == 0
-    (episode,) = map(json.loads, lines(out))
-    assert episode["steps"] == 2 and episode["extra"]["calls"] == 2  # ensembled: one model call per step
-    settings = json.loads((out / "run.json").read_text())
-    assert settings["policy"] == str((tmp_path / "ckpt").resolve()) and settings["ensemble"] == "v1"
-    long = 100.0 * episode["success"]
-    assert f"| {tmp_path.name}/ckpt | - | - | - | {long:.1f} | - |" in capsys.readouterr().out  # the paper's layout
+    task = L.suite_tasks("libero_10")[5]
+    wins = int(np.abs(L.init_states(task)[0]).sum() * 1e6) % 3 == 0  # FakeEnv's rule: done at policy step 2
+    for name, flags, calls in (("own", [], 1), ("flag", ["--execute-steps", "1", "--ensemble", "v1"], 2)):
+        out = tmp_path / name
+        args = _parse(["eval", "libero", "--policy", str(tmp_path / "ckpt"), "--suites", "libero_10", "--tasks", "5",
+                       *flags])  # fmt: skip
+        args.episodes, args.max_steps, args.out, args.device = 1, 2, str(out), "cpu"
+        assert args.func(args) == 0
+        (episode,) = map(json.loads, lines(out))
+        assert episode["steps"] == 2 and episode["success"] is wins
+        assert episode["extra"]["calls"] == calls  # 2 actions per call, or one call per step
+        settings = json.loads((out / "run.json").read_text())
+        assert settings["policy"] == str((tmp_path / "ckpt").resolve()) and len(settings["policy_digest"]) == 16
+        assert (settings["ensemble"], settings["execute_steps"]) == (("none", 2) if name == "own" else ("v1", 1))
+        assert settings["max_chunks"] == 3 and settings["seed_every_episode"] is False
+        text = capsys.readouterr()
+        cell = "100.0" if wins else "0.0"
+        assert f"| {tmp_path.name}/ckpt | - | - | - | {cell} | - |" in text.out  # the paper's layout
+        assert f"model outputs: {calls} calls" in text.out

@@ -1,11 +1,11 @@
 """Meta-World: seeding, upright images, the demo dataset, the runner and its resume, the CLI.
 
-Real simulator, small images and few short episodes, so the module runs in well under a minute.
+Real simulator, small images and few short episodes; every test that builds an env is ``slow``.
 """
 
 import os
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch is imported (ENV.md's thread trap)
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch: busy-waiting OpenMP threads stall 2 cores
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import json
@@ -49,6 +49,7 @@ def demos(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_unknown_task_is_a_user_error_that_lists_valid_tasks(capsys):
     with pytest.raises(UserError, match="reach-v4.*valid: .*reach-v3"):
         mw.check_tasks("reach-v3,reach-v4")
@@ -68,6 +69,7 @@ def test_every_expert_task_has_an_instruction():
     assert len(set(mw.INSTRUCTIONS.values())) == len(mw.INSTRUCTIONS)  # tasks are told apart by text
 
 
+@pytest.mark.slow
 def test_the_seed_an_env_is_built_with_fixes_the_episode():
     def first_obs(seed, resets=1):
         with mw.MetaWorldEnv("reach-v3", seed, cameras=()) as env:
@@ -81,6 +83,7 @@ def test_the_seed_an_env_is_built_with_fixes_the_episode():
     assert np.abs(a[-3:] - first_obs(8)[-3:]).max() > 1e-3  # another seed, another goal
 
 
+@pytest.mark.slow
 def test_observation_images_are_upright_and_state_is_proprioception():
     for task in ("reach-v3", "drawer-open-v3"):
         with mw.MetaWorldEnv(task, 10_000, image_size=SIZE) as env:
@@ -94,6 +97,7 @@ def test_observation_images_are_upright_and_state_is_proprioception():
             assert obs["state"].shape == (mw.STATE_DIM,)
 
 
+@pytest.mark.slow
 def test_demo_dataset_reloads_with_seeds_instruction_and_upright_images(demos):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -118,6 +122,7 @@ def test_demo_dataset_reloads_with_seeds_instruction_and_upright_images(demos):
     assert np.abs(actions).max() <= 1.0
 
 
+@pytest.mark.slow
 def test_demo_actions_replayed_in_their_seed_succeed_on_the_last_frame(demos):
     """Only successful episodes are kept, and a recorded seed reproduces its episode exactly."""
     for demo, seed in enumerate(mw.demo_seeds(demos)["reach-v3"]):
@@ -127,6 +132,7 @@ def test_demo_actions_replayed_in_their_seed_succeed_on_the_last_frame(demos):
         assert success and steps == len(replay.actions)
 
 
+@pytest.mark.slow
 def test_failed_seeds_are_rejected_and_listed(tmp_path, monkeypatch):
     real = mw.rollout
 
@@ -139,14 +145,61 @@ def test_failed_seeds_are_rejected_and_listed(tmp_path, monkeypatch):
                                cameras=["corner"], progress=False)
     assert record["tasks"]["button-press-topdown-v3"]["seeds"] == [1]
     assert record["tasks"]["button-press-topdown-v3"]["rejected_seeds"] == [0]
+    assert record["complete"] and not mw.partial_folder(tmp_path / "d").exists()
     with pytest.raises(UserError, match="solved only 0 of 2"):
         mw.generate_demos(["reach-v3"], 1, tmp_path / "e", image_size=32, cameras=["corner"], max_steps=3,
                           max_tries=2, progress=False)
-    assert json.loads((tmp_path / "e" / mw.DEMOS_META_FILE).read_text())["tasks"]["reach-v3"]["rejected_seeds"] == [0, 1]
+    assert not (tmp_path / "e").exists()  # nothing half-made where the dataset belongs
+    unfinished = mw.partial_folder(tmp_path / "e") / "dataset"
+    partial = json.loads((unfinished / mw.DEMOS_META_FILE).read_text())
+    assert partial["tasks"]["reach-v3"]["rejected_seeds"] == [0, 1] and partial["complete"] is False
+    with pytest.raises(UserError, match="unfinished demo dataset .*complete: false"):
+        mw.load_demos_meta(unfinished)  # what training or --demos would read
+    with pytest.raises(UserError, match="an unfinished one is in"):
+        mw.load_demos_meta(tmp_path / "e")
+    with pytest.raises(UserError, match="other settings: max_tries was 2, now 3"):
+        mw.generate_demos(["reach-v3"], 1, tmp_path / "e", image_size=32, cameras=["corner"], max_steps=3,
+                          max_tries=3, progress=False)
+    with pytest.raises(UserError, match="other settings: episodes was 1, now 2"):
+        mw.generate_demos(["button-press-topdown-v3"], 2, tmp_path / "d", image_size=32, cameras=["corner"],
+                          progress=False)
+    (tmp_path / "f").mkdir()
+    (tmp_path / "f" / "notes.txt").write_text("mine")
     with pytest.raises(UserError, match="not empty"):
-        mw.generate_demos(["reach-v3"], 1, tmp_path / "e", progress=False)
+        mw.generate_demos(["reach-v3"], 1, tmp_path / "f", progress=False)
 
 
+@pytest.mark.slow
+def test_demos_killed_midway_then_the_same_command_finishes(tmp_path, monkeypatch, capsys):
+    real, calls = mw.rollout, []
+
+    def killed_at_the_third(policy, env, max_steps, record=False):
+        calls.append(env.seed)
+        if len(calls) == 3:
+            raise KeyboardInterrupt  # a kill while the third episode runs
+        return real(policy, env, max_steps, record)
+
+    argv = ["demos", "metaworld", "--tasks", "reach-v3", "--episodes", "3", "--out", str(tmp_path / "d"),
+            "--image-size", "32", "--cameras", "corner"]
+    monkeypatch.setattr(mw, "rollout", killed_at_the_third)
+    assert main(argv) == 130  # interrupted
+    assert not (tmp_path / "d").exists() and mw.partial_folder(tmp_path / "d").exists()
+    assert main([*argv[:-4], "--image-size", "48", "--cameras", "corner"]) == 2  # other settings: refused
+    assert "image_size was 32, now 48" in capsys.readouterr().err
+    monkeypatch.setattr(mw, "rollout", real)
+    assert main(argv) == 0  # the same command: starts over and finishes
+    assert not mw.partial_folder(tmp_path / "d").exists()
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    record = mw.load_demos_meta(tmp_path / "d")
+    assert record["complete"] and record["tasks"]["reach-v3"]["seeds"] == [0, 1, 2]
+    assert LeRobotDataset(REPO_ID, root=tmp_path / "d").num_episodes == 3
+    capsys.readouterr()
+    assert main(argv) == 0  # once more: already complete, nothing is recorded again
+    assert "already" in capsys.readouterr().out
+
+
+@pytest.mark.slow
 def test_expert_solves_held_out_seeds(tmp_path):
     summary = mw.run(mw.ExpertPolicy, ["reach-v3", "button-press-topdown-v3"], 4, out_dir=tmp_path, progress=False)
     tasks = summary["suites"]["metaworld"]["tasks"]
@@ -171,6 +224,7 @@ class CountingZero(ZeroPolicy):
         self.resets += 1
 
 
+@pytest.mark.slow
 def test_zero_policy_fails_and_a_rerun_skips_finished_episodes(tmp_path):
     kwargs = {"out_dir": tmp_path, "max_steps": 20, "image_size": 32, "cameras": ["corner"], "progress": False}
     policy = CountingZero()
@@ -194,6 +248,7 @@ def test_zero_policy_fails_and_a_rerun_skips_finished_episodes(tmp_path):
         mw.run(again, ["reach-v3"], 1, seeds=[5], **kwargs)
 
 
+@pytest.mark.slow
 def test_evaluation_seeds_that_were_demos_are_rejected(demos, tmp_path, capsys):
     with pytest.raises(UserError, match=r"\[4\] of reach-v3"):
         mw.run(mw.ExpertPolicy, ["reach-v3"], 2, seeds=[0, 4], out_dir=tmp_path, demos=demos, progress=False)
@@ -208,6 +263,7 @@ def test_evaluation_seeds_that_were_demos_are_rejected(demos, tmp_path, capsys):
     assert "| metaworld | reach-v3 | 2 | 100.0 |" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_goal_blind_policy_replays_a_demo_then_holds_still(demos):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -224,6 +280,7 @@ def test_goal_blind_policy_replays_a_demo_then_holds_still(demos):
         mw.goal_blind_policy(demos, "push-v3")
 
 
+@pytest.mark.slow
 def test_videos_are_written_and_decode(tmp_path):
     import av
 
@@ -235,6 +292,7 @@ def test_videos_are_written_and_decode(tmp_path):
     assert len(frames) == 6 and frames[0].shape == (32, 64, 3)  # 5 actions + the final state
 
 
+@pytest.mark.slow
 def test_a_tiny_vla0_policy_runs_in_the_runner(tiny_model_dir, tmp_path):
     """The real model stack behind the runner: camera names, 4-D actions, ensembling."""
     from conftest import make_policy_config
@@ -247,7 +305,11 @@ def test_a_tiny_vla0_policy_runs_in_the_runner(tiny_model_dir, tmp_path):
     summary = mw.run(policy, ["reach-v3"], 1, out_dir=tmp_path, max_steps=2, image_size=SIZE, progress=False)
     assert summary["episodes"] == 1 and policy.calls == 2
     (result,) = EpisodeLog(tmp_path).read()
-    assert result.extra["calls"] == 2 and 0 <= result.extra["failed_calls"] <= 2  # random weights: text is junk
+    # the episode's counters are exactly the policy's own (random weights: the text itself is junk)
+    assert (result.extra["calls"], result.extra["repaired_calls"], result.extra["failed_calls"]) == (
+        policy.calls, policy.repaired_calls, policy.failed_calls)  # fmt: skip
+    decode = json.loads((tmp_path / "results.json").read_text())["meta"]["decode"]
+    assert decode["calls"] == 2 and decode["failed_calls"] == policy.failed_calls
     assert json.loads((tmp_path / "results.json").read_text())["meta"]["cameras"] == ["corner", "gripperPOV"]
 
 
@@ -261,6 +323,7 @@ class StateRecorder(ZeroPolicy):
         return super().act(obs)
 
 
+@pytest.mark.slow
 def test_full_state_gives_the_policy_all_39_numbers_and_the_cli_checks_the_checkpoint(tiny_model_dir, tmp_path, capsys):
     """``--state full``: the privileged diagnostic (goal included) a state-prompted policy can be trained on."""
     from conftest import make_policy_config
@@ -278,12 +341,32 @@ def test_full_state_gives_the_policy_all_39_numbers_and_the_cli_checks_the_check
     assert not np.allclose(raw[36:39], 0)  # reach's goal position is in the full state
 
     config = make_policy_config(tiny_model_dir, cameras=("corner", "topview"), dims=4)
+    config.images.camera_shape = [32, 32]  # trained on 32 px frames: eval renders at 32 by default
     config.prompt.use_state = True
     config.prompt.state_low, config.prompt.state_high = [-1.0] * mw.FULL_STATE_DIM, [1.0] * mw.FULL_STATE_DIM
     VLA0Model.from_pretrained(str(tiny_model_dir), config).save_pretrained(tmp_path / "ckpt")
     argv = ["eval", "metaworld", "--policy", str(tmp_path / "ckpt"), "--tasks", "reach-v3", "--episodes", "1",
-            "--max-steps", "1", "--image-size", "32", "--out", str(tmp_path / "eval")]
+            "--max-steps", "1", "--out", str(tmp_path / "eval")]
     assert main(argv) == 2
     assert "39-D state in its prompt; --state proprio gives 4: use --state full" in capsys.readouterr().err
     assert main([*argv, "--state", "full"]) == 0
-    assert json.loads((tmp_path / "eval" / "results.json").read_text())["meta"]["state"] == "full"
+    meta = json.loads((tmp_path / "eval" / "results.json").read_text())["meta"]
+    assert meta["state"] == "full" and meta["image_size"] == 32  # the checkpoint's camera_shape
+    assert "warning" not in capsys.readouterr().err
+    assert main([*argv, "--state", "full", "--image-size", "48", "--out", str(tmp_path / "eval48")]) == 0
+    assert "warning: rendering at 48 px, but" in capsys.readouterr().err
+    assert main([*argv, "--state", "full", "--image-size", "48"]) == 2  # into the 32 px folder: refused
+    assert "image_size was 32, now 48" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_two_policies_never_share_an_output_folder(tmp_path, capsys):
+    argv = ["eval", "metaworld", "--tasks", "reach-v3", "--episodes", "1", "--max-steps", "20",
+            "--out", str(tmp_path)]
+    assert main([*argv, "--policy", "expert"]) == 0
+    capsys.readouterr()
+    assert main([*argv, "--policy", "zero"]) == 2
+    err = capsys.readouterr().err
+    assert "error: " in err and "policy was 'expert', now 'zero'" in err and len(err.strip().splitlines()) == 1
+    assert main([*argv, "--policy", "expert", "--episodes", "2"]) == 0  # the same policy: resumes, adds one
+    assert len(EpisodeLog(tmp_path).read()) == 2

@@ -2,7 +2,9 @@
 
   vla0 demos metaworld --tasks reach-v3,button-press-topdown-v3 --episodes 50 --out data/mw
 
-Each simulator is a sub-command; the work is done in ``vla0.sim.<simulator>``.
+Each simulator is a sub-command; the work is done in ``vla0.sim.<simulator>``. The dataset
+is built in ``OUT.partial/`` and moved to ``OUT`` when it is finished: after a kill or an
+error, run the same command again (it starts over); a finished ``OUT`` is left as it is.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ def add_metaworld_parser(simulators) -> None:
                               "skipped and listed in meta/vla0_demos.json with the kept seeds.")
     p.add_argument("--tasks", required=True, help="comma-separated Meta-World v3 tasks, e.g. reach-v3,push-v3")
     p.add_argument("--episodes", type=int, required=True, help="successful episodes per task")
-    p.add_argument("--out", required=True, help="dataset folder to create (must not exist or be empty)")
+    p.add_argument("--out", required=True, help="dataset folder to create (must not exist or be empty; built in OUT.partial until finished)")
     p.add_argument("--seed-start", type=int, default=mw.DEMO_SEED_START,
                    help=f"first seed (default %(default)s); seeds from {mw.EVAL_SEED_START} up are kept for evaluation")
     p.add_argument("--image-size", type=int, default=mw.DEFAULT_IMAGE_SIZE,
@@ -46,6 +48,9 @@ def run_metaworld(args) -> int:
 
     if args.image_size < 16:
         raise UserError(f"--image-size must be >= 16, got {args.image_size}")
+    from pathlib import Path
+
+    already = (Path(args.out) / mw.DEMOS_META_FILE).is_file()
     record = mw.generate_demos(mw.check_tasks(args.tasks), args.episodes, args.out, seed_start=args.seed_start,
                                image_size=args.image_size, cameras=mw.camera_names(args.cameras),
                                video=args.video, max_steps=args.max_steps, max_tries=args.max_tries,
@@ -54,5 +59,6 @@ def run_metaworld(args) -> int:
         seeds = entry["seeds"]
         print(f"{task}: {len(seeds)} episodes (seeds {seeds[0]}..{seeds[-1]}), "
               f"{len(entry['rejected_seeds'])} seeds rejected, {sum(entry['steps'])} frames")
-    print(f"dataset written to {args.out}")
+    print(f"dataset already complete in {args.out} (same settings): nothing recorded" if already
+          else f"dataset written to {args.out}")  # fmt: skip
     return 0
