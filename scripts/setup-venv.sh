@@ -23,6 +23,28 @@ find_python() {
   return 1
 }
 
+# One install at a time: `make test` and `make quickstart` started together would otherwise
+# run pip into the same .venv at once. The lock lives inside $VENV (ignored by git with it).
+mkdir -p "$VENV"
+lock="$VENV/.vla0-install.lock"
+if command -v flock >/dev/null 2>&1; then  # released by the kernel even if this script is killed
+  exec 9>"$lock"
+  if ! flock -n 9; then
+    echo "waiting for another install into $VENV (lock: $lock)"
+    flock 9
+  fi
+else  # macOS has no flock(1): a lock folder holding the owner's pid; a dead owner's lock is taken over
+  said=""
+  until mkdir "$lock.d" 2>/dev/null; do
+    owner=$(cat "$lock.d/pid" 2>/dev/null || true)
+    if [ -n "$owner" ] && ! kill -0 "$owner" 2>/dev/null; then rm -rf "$lock.d"; continue; fi
+    [ -n "$said" ] || { echo "waiting for another install into $VENV (pid ${owner:-?})"; said=1; }
+    sleep 2
+  done
+  echo $$ > "$lock.d/pid"
+  trap 'rm -rf "$lock.d"' EXIT
+fi
+
 if [ ! -x "$VENV/bin/python" ]; then
   PY=$(find_python)
   echo "creating $VENV with $($PY --version)"
