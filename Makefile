@@ -1,5 +1,6 @@
-# The two commands of the README: `make quickstart` and `make test`.
-# Both create .venv and install what they need on first use.
+# The commands of the README: `make quickstart`, `make test` (the whole suite, what CI runs)
+# and `make test-fast` (without the tests marked slow). Each creates .venv and installs what
+# it needs on first use; scripts/setup-venv.sh lets one install run at a time.
 export OMP_WAIT_POLICY := PASSIVE
 export MUJOCO_GL ?= egl
 export HF_HUB_OFFLINE ?= 1
