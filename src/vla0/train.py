@@ -31,9 +31,11 @@ import torch
 from vla0.config import PolicyConfig, debug_policy, libero_policy
 from vla0.dataset import DataConfig, FrameDataset, ShardedBatchSampler, frames_of, open_dataset, open_frames, to_sample
 from vla0.errors import UserError
+from vla0.lock import FolderLock
 
 STATE_DIR = "training_state"
 TRAINER_STATE = "trainer_state.json"
+ADAPTERS = "adapters.safetensors"  # LoRA runs: the trainable adapter weights, for resume
 
 
 @dataclass
@@ -77,6 +79,17 @@ class TrainConfig:
             raise UserError(f"steps must be >= 1, got {self.steps}")
         if self.epochs is not None and self.epochs <= 0:
             raise UserError(f"epochs must be > 0, got {self.epochs}")
+        if self.steps is not None and self.epochs is not None:
+            raise UserError("give --steps or --epochs, not both")
+        if not self.lr > 0:
+            raise UserError(f"lr must be > 0, got {self.lr}")
+        for name in ("keep_last", "warmup_steps", "val_every", "threads", "lora_rank", "weight_decay", "max_grad_norm"):
+            if getattr(self, name) < 0:
+                raise UserError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.val_samples < 1:
+            raise UserError(f"val_samples must be >= 1, got {self.val_samples}")
+        if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
+            raise UserError(f"betas must be two numbers in [0, 1), got {self.betas}")
 
 
 @dataclass
@@ -190,6 +203,10 @@ def _make_accelerator(cfg: TrainConfig):
     if mp == "auto":
         mp = "bf16" if torch.cuda.is_available() else "no"
     kwargs = {}
+    if cfg.fsdp and not torch.cuda.is_available():
+        # Accelerate keeps a CPU run at plain DDP (it drops the FSDP plugin) and torch's FSDP1
+        # refuses to run without an accelerator device: say so instead of training unsharded.
+        raise UserError("--train.fsdp true needs GPUs (FSDP does not run on the CPU); leave it off here")
     if cfg.fsdp:
         from accelerate import FullyShardedDataParallelPlugin
 
@@ -225,14 +242,28 @@ def validate(model, val_ds, info, frames: np.ndarray, n: int, batch_size: int) -
 
 
 def train(cfg: RunConfig, resume: bool = False) -> Path:
-    """Run (or, with ``resume``, continue) training; return the final checkpoint folder."""
-    from vla0.model import VLA0Model
+    """Run (or, with ``resume``, continue) training; return the final checkpoint folder.
 
+    The main process holds ``FolderLock(out)`` for the whole run: a second writer into the
+    same run folder is refused with the holder's pid and command line.
+    """
     tc = cfg.train
     if tc.threads:
         torch.set_num_threads(tc.threads)
     out = Path(tc.out)
     accelerator = _make_accelerator(tc)
+    lock = FolderLock(out, "vla0 train").acquire() if accelerator.is_main_process else None
+    try:
+        return _train(cfg, resume, accelerator, out)
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def _train(cfg: RunConfig, resume: bool, accelerator, out: Path) -> Path:
+    from vla0.model import VLA0Model
+
+    tc = cfg.train
     main = accelerator.is_main_process
     resume_from = last_checkpoint(out) if resume else None
     if resume and resume_from is None and main:
@@ -244,38 +275,44 @@ def train(cfg: RunConfig, resume: bool = False) -> Path:
     pc = cfg.policy
     ds, info = open_dataset(cfg.data, cameras=pc.images.cameras or None, horizon=pc.action.horizon,
                                  with_state=pc.prompt.use_state)  # fmt: skip
-    pc.images.cameras = info.cameras
-    pc.action.low, pc.action.high = info.action_low.tolist(), info.action_high.tolist()
-    pc.action.__post_init__()
-    if pc.prompt.use_state:
-        pc.prompt.state_low, pc.prompt.state_high = info.state_low.tolist(), info.state_high.tolist()
+    _fill_from_dataset(pc, info, resumed=resume_from is not None)
     frames = frames_of(ds, info.train_episodes)
     val_frames = frames_of(ds, info.val_episodes) if info.val_episodes else np.empty(0, int)
     del ds
+    world, rank = accelerator.num_processes, accelerator.process_index
+    steps_per_epoch = len(frames) // (tc.batch_size * world * tc.grad_accum)
+    if steps_per_epoch == 0:
+        raise UserError(f"{len(frames)} frames cannot fill one step of {tc.batch_size}x{tc.grad_accum}x{world}")
+    total = tc.steps if tc.steps is not None else max(1, round((tc.epochs or 1) * steps_per_epoch))
     model_path = _resolve_model(cfg, out, accelerator)
 
     out.mkdir(parents=True, exist_ok=True)
     if main:
         (out / "run_config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
 
-    model = VLA0Model.from_pretrained(model_path, pc)
+    # A full fine-tune resumes from the policy weights at the checkpoint's root (stored once);
+    # LoRA keeps the base model frozen and resumes its adapters from training_state.
+    full_weights = resume_from if resume_from is not None and not tc.lora_rank else None
+    model = VLA0Model.from_pretrained(str(full_weights or model_path), pc)
     if tc.gradient_checkpointing:
         model.vlm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
     if tc.lora_rank:
         model.vlm = _add_lora(model.vlm, tc.lora_rank)
         model.loss_module.vlm = model.vlm
-
-    world, rank = accelerator.num_processes, accelerator.process_index
-    steps_per_epoch = len(frames) // (tc.batch_size * world * tc.grad_accum)
-    if steps_per_epoch == 0:
-        raise UserError(f"{len(frames)} frames cannot fill one step of {tc.batch_size}x{tc.grad_accum}x{world}")
-    total = tc.steps if tc.steps is not None else max(1, round((tc.epochs or 1) * steps_per_epoch))
+        if resume_from is not None:
+            _load_adapters(model.loss_module, resume_from / STATE_DIR / ADAPTERS)
 
     lr = tc.lr * (world if tc.scale_lr_by_world else 1)
     params = [p for p in model.vlm.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=lr, betas=tuple(tc.betas), weight_decay=tc.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _lr_lambda(tc, total))
-    module, optimizer, scheduler = accelerator.prepare(model.loss_module, optimizer, scheduler)
+    # The scheduler stays out of accelerator.prepare: Accelerate would step it once per process at
+    # every optimizer step (it assumes a prepared loader whose length shrank by the world size).
+    module, optimizer = accelerator.prepare(model.loss_module, optimizer)
+    accelerator.register_for_checkpointing(scheduler)
+    # The weights are not written into training_state (the checkpoint's root holds them).
+    accelerator.register_save_state_pre_hook(lambda models, weights, folder: weights.clear())
+    accelerator.register_load_state_pre_hook(lambda models, folder: models.clear())
 
     step = 0
     if resume_from is not None:
@@ -283,6 +320,8 @@ def train(cfg: RunConfig, resume: bool = False) -> Path:
         step = json.loads((resume_from / STATE_DIR / TRAINER_STATE).read_text())["step"]
         if main:
             print(f"resumed from {resume_from} at step {step}")
+    if main:
+        _truncate_metrics(out / "metrics.jsonl", step)  # the killed run's steps past the checkpoint go
     if step >= total:
         if main:
             print(f"already trained for {step} of {total} steps")
@@ -312,8 +351,9 @@ def train(cfg: RunConfig, resume: bool = False) -> Path:
                 accelerator.backward(loss)
                 if tc.max_grad_norm > 0 and accelerator.sync_gradients:
                     accelerator.clip_grad_norm_(module.parameters(), tc.max_grad_norm)
-                optimizer.step()
-                scheduler.step()
+                optimizer.step()  # a no-op on all but the last micro-batch
+                if accelerator.sync_gradients:
+                    scheduler.step()  # once per optimizer step, whatever the world size
                 optimizer.zero_grad()
             losses.append(loss.detach())
             data_time += t1 - t0
@@ -334,44 +374,182 @@ def train(cfg: RunConfig, resume: bool = False) -> Path:
             t_last, samples_since, data_time, compute_time = now, 0, 0.0, 0.0
         do_val = len(val_frames) and ((tc.val_every and step % tc.val_every == 0) or step == total)
         if do_val:
+            metrics = _validate(accelerator, module, model, model_path, tc, train_ds.ds, info, val_frames)
             if main:
-                logger.log(step, validate(model, train_ds.ds, info, val_frames, tc.val_samples, tc.batch_size))
+                logger.log(step, metrics)
             accelerator.wait_for_everyone()
             module.train()
         if step % tc.save_every == 0 or step == total:
-            _save(accelerator, model, out, step, tc.keep_last)
+            _save(accelerator, module, model, out, step, tc.keep_last, lora=bool(tc.lora_rank))
+            if main:
+                tqdm.write(f"saved {checkpoint_dir(out) / f'step_{step:06d}'}")  # one line per checkpoint
     bar.close()
     logger.close()
     return last_checkpoint(out)
 
 
-def _save(accelerator, model, out: Path, step: int, keep_last: int) -> None:
+def _fill_from_dataset(pc: PolicyConfig, info, resumed: bool) -> None:
+    """Complete the policy config from the dataset (cameras, action/state statistics, frame size).
+
+    A resumed run keeps its own statistics (its codec): a dataset that no longer matches them
+    is refused instead of silently retraining on another codec.
+    """
+    pc.images.cameras = info.cameras
+    low, high = info.action_low.tolist(), info.action_high.tolist()
+    if resumed and pc.action.low is not None:
+        if len(pc.action.low) != len(low):
+            raise UserError(f"the run was trained on {len(pc.action.low)}-D actions but the dataset "
+                            f"{info.repo_id} now has {len(low)}-D ones; resume on the run's data")  # fmt: skip
+        if [pc.action.low, pc.action.high] != [low, high]:
+            raise UserError(f"the action min/max of the dataset {info.repo_id} differ from the run's (the data "
+                            "changed since the run started); resume on the run's data or start a new run")  # fmt: skip
+    pc.action.low, pc.action.high = low, high
+    pc.action.__post_init__()
+    if pc.prompt.use_state and not (resumed and pc.prompt.state_low is not None):
+        pc.prompt.state_low, pc.prompt.state_high = info.state_low.tolist(), info.state_high.tolist()
+    pc.images.camera_shape = _frame_shape(info.features.get(info.cameras[0], {}))
+
+
+def _frame_shape(feature: dict) -> list[int] | None:
+    """[H, W] of a LeRobot image/video feature (its shape is (H, W, 3), or named otherwise)."""
+    shape, names = feature.get("shape"), feature.get("names")
+    if not shape or len(shape) != 3:
+        return None
+    if isinstance(names, list) and "height" in names and "width" in names:
+        return [int(shape[names.index("height")]), int(shape[names.index("width")])]
+    return [int(shape[0]), int(shape[1])]
+
+
+def _truncate_metrics(path: Path, step: int) -> None:
+    """Drop the rows past ``step`` (and a line cut short by a kill) so no step is logged twice."""
+    if not path.is_file():
+        return
+    keep = []
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except ValueError:
+            continue
+        if row.get("step", 0) <= step:
+            keep.append(line + "\n")
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text("".join(keep))
+    os.replace(tmp, path)
+
+
+def _validate(accelerator, module, model, model_path: str, tc: TrainConfig, val_ds, info, frames) -> dict:
+    """Held-out metrics on the main process (other ranks return {}).
+
+    Under FSDP the parameters are sharded, so ``generate`` cannot run on one rank's module:
+    every rank takes part in gathering the full state dict, and the main process validates a
+    fresh copy of the model holding it.
+    """
+    from accelerate.utils import DistributedType
+
+    if accelerator.distributed_type != DistributedType.FSDP:
+        if not accelerator.is_main_process:
+            return {}
+        return validate(model, val_ds, info, frames, tc.val_samples, tc.batch_size)
+    from vla0.model import VLA0Model
+
+    state = accelerator.get_state_dict(module)  # all ranks; the full weights land on the main process
+    if not accelerator.is_main_process:
+        return {}
+    copy = VLA0Model.from_pretrained(model_path, model.config)
+    if tc.lora_rank:
+        copy.vlm = _add_lora(copy.vlm, tc.lora_rank)
+        copy.loss_module.vlm = copy.vlm
+    copy.loss_module.load_state_dict(state)
+    return validate(copy, val_ds, info, frames, tc.val_samples, tc.batch_size)
+
+
+def _save(accelerator, module, model, out: Path, step: int, keep_last: int, lora: bool) -> None:
+    """Write checkpoints/step_NNNNNN: the policy at its root, training_state/ beside it.
+
+    Each weight is stored once: the root holds the policy's weights (merged, for LoRA), which a
+    full fine-tune resumes from; training_state holds the optimizer, scheduler, RNG and data
+    position (and, for LoRA, the adapters). A failed write (a full disk) removes the partial
+    folder and leaves ``last`` on the previous checkpoint.
+    """
     ckpts = checkpoint_dir(out)
     final = ckpts / f"step_{step:06d}"
     tmp = ckpts / f".tmp-step_{step:06d}"
-    if accelerator.is_main_process:
-        if tmp.exists():
-            shutil.rmtree(tmp)
-        tmp.mkdir(parents=True)
+    main = accelerator.is_main_process
+    error = None
+    try:
+        if main:
+            if tmp.exists():
+                shutil.rmtree(tmp)
+            tmp.mkdir(parents=True)
+    except OSError as e:
+        error = e
     accelerator.wait_for_everyone()
-    accelerator.save_state(str(tmp / STATE_DIR))  # optimizer, scheduler, RNG states (all ranks)
-    state_dict = accelerator.get_state_dict(model.loss_module)
-    if accelerator.is_main_process:
-        vlm = accelerator.unwrap_model(model.loss_module).vlm
-        prefix = "vlm."
-        weights = {k[len(prefix) :]: v for k, v in state_dict.items() if k.startswith(prefix)}
-        if hasattr(vlm, "merge_and_unload"):  # LoRA: the policy checkpoint holds merged weights
-            import copy
-
-            vlm = copy.deepcopy(vlm).merge_and_unload()
-            weights = None
-        vlm.save_pretrained(tmp, state_dict=weights)
-        model.processor.save_pretrained(tmp)
-        model.config.save(tmp)
-        (tmp / STATE_DIR / TRAINER_STATE).write_text(json.dumps({"step": step}))
+    state_dict = accelerator.get_state_dict(module)  # the prepared module: FSDP gathers the full weights
+    if error is None:
+        try:
+            accelerator.save_state(str(tmp / STATE_DIR))  # optimizer, scheduler, RNG states (all ranks)
+            if main:
+                _write_policy(accelerator, module, model, state_dict, tmp, lora)
+                (tmp / STATE_DIR / TRAINER_STATE).write_text(json.dumps({"step": step}))
+        except OSError as e:
+            error = e
+    failed = accelerator.reduce(torch.tensor([0 if error is None else 1]), reduction="sum").item()
+    if failed:
+        if main:
+            shutil.rmtree(tmp, ignore_errors=True)
+        kept = last_checkpoint(out)
+        intact = f"the last checkpoint {kept} is intact" if kept else "no earlier checkpoint exists"
+        why = (error.strerror or str(error)) if error is not None else "another process failed to write its part"
+        raise UserError(f"cannot write the checkpoint {tmp}: {why}; {intact} (free space, then --resume)")
+    if main:
         _publish(tmp, final)
         _prune(out, keep_last)
     accelerator.wait_for_everyone()
+
+
+def _write_policy(accelerator, module, model, state_dict: dict, folder: Path, lora: bool) -> None:
+    from safetensors.torch import save_file
+
+    vlm = accelerator.unwrap_model(module).vlm
+    prefix = "vlm."
+    weights = {k[len(prefix) :]: v for k, v in state_dict.items() if k.startswith(prefix)}
+    if lora:  # the policy holds merged weights; the adapters (what resume needs) go to training_state
+        import copy
+
+        trainable = {n for n, p in accelerator.unwrap_model(module).named_parameters() if p.requires_grad}
+        adapters = {k: v.detach().cpu().contiguous() for k, v in state_dict.items() if k in trainable}
+        save_file(adapters, str(folder / STATE_DIR / ADAPTERS))
+        vlm = copy.deepcopy(vlm).merge_and_unload()
+        weights = None
+    vlm.save_pretrained(folder, state_dict=weights)
+    model.processor.save_pretrained(folder)
+    model.config.save(folder)
+
+
+def _load_adapters(loss_module, path: Path) -> None:
+    from safetensors.torch import load_file
+
+    if not path.is_file():
+        raise UserError(f"{path} is missing: this checkpoint cannot resume LoRA training (was it a LoRA run?)")
+    state = load_file(str(path))
+    wanted = {n for n, p in loss_module.named_parameters() if p.requires_grad}
+    if set(state) != wanted:
+        raise UserError(f"the adapters in {path} do not match this model's LoRA layers (--train.lora-rank changed?)")
+    loss_module.load_state_dict(state, strict=False)
+
+
+def lora_targets(vlm) -> list[str]:
+    """The full names of the ``Linear`` layers of the language model: not the vision tower, not
+    the output head. Derived from the model, so any VLM family whose language model transformers
+    exposes through ``get_decoder()`` works."""
+    decoder = vlm.get_decoder()
+    head = vlm.get_output_embeddings()
+    prefix = next(name for name, m in vlm.named_modules() if m is decoder)
+    names = [f"{prefix}.{n}" if prefix else n for n, m in decoder.named_modules()
+             if isinstance(m, torch.nn.Linear) and m is not head]  # fmt: skip
+    if not names:
+        raise UserError(f"found no Linear layers in the language model of {type(vlm).__name__} to put LoRA on")
+    return names
 
 
 def _add_lora(vlm, rank: int):
@@ -379,8 +557,7 @@ def _add_lora(vlm, rank: int):
         from peft import LoraConfig, get_peft_model
     except ImportError as e:
         raise UserError("LoRA needs peft: pip install 'vla0[lora]'") from e
-    targets = ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"]
-    return get_peft_model(vlm, LoraConfig(r=rank, lora_alpha=2 * rank, target_modules=targets))
+    return get_peft_model(vlm, LoraConfig(r=rank, lora_alpha=2 * rank, target_modules=lora_targets(vlm)))
 
 
 class _Logger:

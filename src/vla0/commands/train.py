@@ -1,12 +1,21 @@
-"""vla0 train: fine-tune a VLM into a VLA-0 policy on a LeRobot dataset."""
+"""vla0 train: fine-tune a VLM into a VLA-0 policy on a LeRobot dataset.
+
+``--resume`` continues a run from its own ``run_config.json``: flags given beside it may
+only change the budget and the cadence (``RESUME_MAY_CHANGE``); a flag (or a ``--preset``)
+that would change anything else is refused, naming the fields.
+"""
 
 from __future__ import annotations
 
 import argparse
+import copy
+import dataclasses
 import json
 import os
+from pathlib import Path
 
 from vla0.cliconfig import add_config_flags, apply_flags
+from vla0.errors import UserError
 
 SHORTCUTS = {  # flag -> config field
     "dataset": "data.dataset",
@@ -18,6 +27,21 @@ SHORTCUTS = {  # flag -> config field
     "save_every": "train.save_every",
     "cameras": "policy.images.cameras",
 }
+DEFAULT_PRESET = "debug"
+
+# What a resumed run may change: how long it trains and how often it logs, saves and
+# validates; never what it learns from or how (the data, the policy, the optimisation).
+RESUME_MAY_CHANGE = {
+    "train.out", "train.steps", "train.epochs", "train.log_every", "train.save_every", "train.keep_last",
+    "train.val_every", "train.val_samples", "train.threads", "train.tensorboard", "train.wandb",
+    "train.record_samples", "data.num_workers",
+}  # fmt: skip
+# Left empty by the presets and filled in by `vla0 train` (from the dataset or the built base
+# model): a preset's empty value there is not a change.
+RESOLVED_BY_TRAIN = {
+    "policy.model", "policy.images.cameras", "policy.images.camera_shape", "policy.action.low",
+    "policy.action.high", "policy.prompt.state_low", "policy.prompt.state_high",
+}  # fmt: skip
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -29,8 +53,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         description="Train on one CPU/GPU, or launch with `accelerate launch -m vla0.cli train ...` "
         "or `torchrun --nproc-per-node N -m vla0.cli train ...` for several.",
     )
-    p.add_argument("--preset", choices=sorted(RUN_PRESETS), default="debug",
-                   help="libero: the paper's recipe (Qwen2.5-VL-3B, H 8, B 1000, lr 5e-6, bf16); debug: tiny model")  # fmt: skip
+    p.add_argument("--preset", choices=sorted(RUN_PRESETS), default=None,
+                   help="libero: the paper's recipe (Qwen2.5-VL-3B, H 8, B 1000, lr 5e-6, bf16); "
+                        f"debug: tiny model (default: {DEFAULT_PRESET}; with --resume: the run's own configuration)")  # fmt: skip
     p.add_argument("--dataset", help="LeRobot dataset: hub id or local folder (v3.0)")
     p.add_argument("--model", help="base VLM: hub id or folder (debug preset: a tiny model is built if omitted)")
     p.add_argument("--out", help="run folder")
@@ -39,27 +64,81 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--batch-size", dest="batch_size", help="per device micro-batch")
     p.add_argument("--save-every", dest="save_every", help="checkpoint every N steps")
     p.add_argument("--cameras", help="comma-separated dataset camera keys, in prompt order")
-    p.add_argument("--resume", action="store_true", help="continue from the run folder's last checkpoint")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --out with its own configuration (run_config.json); other flags "
+                        "may only change the budget and cadence (steps/epochs, logging, saving, validation)")  # fmt: skip
     p.add_argument("--print-config", action="store_true", help="print the resolved configuration and exit")
     add_config_flags(p, RunConfig)
     p.set_defaults(func=run)
 
 
+def given_flags(args: argparse.Namespace) -> dict[str, str]:
+    """{config field: text} of the flags the user typed (argparse leaves the others out)."""
+    flags = {k[4:]: v for k, v in vars(args).items() if k.startswith("cfg:")}
+    flags.update({field: getattr(args, flag) for flag, field in SHORTCUTS.items() if getattr(args, flag, None) is not None})
+    return flags
+
+
+def _with_budget(flags: dict[str, str]) -> dict[str, str]:
+    """A run trains for steps or for epochs: the one the user gives clears the preset's other."""
+    given = {k for k in ("train.steps", "train.epochs") if k in flags and str(flags[k]).lower() not in ("none", "null")}
+    if len(given) == 2:
+        raise UserError("give --steps or --epochs, not both")
+    flags = dict(flags)
+    for mine, other in (("train.steps", "train.epochs"), ("train.epochs", "train.steps")):
+        if mine in given and other not in flags:
+            flags[other] = "none"
+    return flags
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _resume_config(args: argparse.Namespace, flags: dict[str, str], run_file: Path):
+    """The run's own configuration, with only the budget/cadence flags applied."""
+    from vla0.config import from_dict
+    from vla0.train import RUN_PRESETS, RunConfig
+
+    saved = from_dict(RunConfig, json.loads(run_file.read_text()))
+    candidate = RUN_PRESETS[args.preset]() if args.preset else copy.deepcopy(saved)
+    apply_flags(candidate, argparse.Namespace(), flags)
+    before, after = _flatten(dataclasses.asdict(saved)), _flatten(dataclasses.asdict(candidate))
+    changed = []
+    for path, old in before.items():
+        new = after.get(path)
+        if path in RESUME_MAY_CHANGE or new == old:
+            continue
+        if path in RESOLVED_BY_TRAIN and path not in flags and new in (None, "", []):
+            continue
+        changed.append(f"{path} ({old!r} -> {new!r})")
+    if changed:
+        what = f"--preset {args.preset} and the flags" if args.preset else "the flags"
+        raise UserError(f"--resume continues {run_file.parent} with its own configuration, but {what} change "
+                        f"{'; '.join(changed)}; only the budget and cadence may change (steps/epochs, logging, "
+                        "saving, validation, threads, keep_last): drop them, or start a new run")  # fmt: skip
+    return apply_flags(saved, argparse.Namespace(), {k: v for k, v in flags.items() if k in RESUME_MAY_CHANGE})
+
+
 def build_config(args: argparse.Namespace):
     from vla0.train import RUN_PRESETS
 
-    cfg = RUN_PRESETS[args.preset]()
-    extra = {field: getattr(args, flag) for flag, field in SHORTCUTS.items() if getattr(args, flag, None) is not None}
-    if args.steps is not None and args.epochs is None:
-        extra["train.epochs"] = "none"
-    if args.epochs is not None and args.steps is None:
-        extra["train.steps"] = "none"
-    return apply_flags(cfg, args, extra)
+    flags = _with_budget(given_flags(args))
+    preset = RUN_PRESETS[args.preset or DEFAULT_PRESET]
+    if getattr(args, "resume", False):
+        run_file = Path(flags.get("train.out") or preset().train.out) / "run_config.json"
+        if run_file.is_file():
+            return _resume_config(args, flags, run_file)
+    return apply_flags(preset(), argparse.Namespace(), flags)
 
 
 def run(args: argparse.Namespace) -> int:
-    import dataclasses
-
     from vla0.train import train
 
     cfg = build_config(args)
