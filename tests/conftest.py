@@ -4,7 +4,7 @@
 (512 rows, Qwen2's pre-tokenisation: digits and spaces single): fast, for every behaviour
 that does not depend on real token ids. ``qwen_model_dir`` / ``processor`` / ``tokenizer``:
 the same model with the real Qwen2 vocabulary (151,936 rows), for token ids and the chat
-template. Tests that run simulators or several processes are marked ``slow``
+template. ``smolvlm_model_dir``: a tiny random SmolVLM2 (another model family, small vocabulary). Tests that run simulators or several processes are marked ``slow``
 (``make test-fast`` leaves them out; ``make test`` runs everything).
 """
 
@@ -38,6 +38,14 @@ def qwen_model_dir(tmp_path_factory):
     from vla0.tiny import TinyModelConfig, make_tiny_model
 
     return make_tiny_model(tmp_path_factory.mktemp("tiny-qwen"), TinyModelConfig())
+
+
+@pytest.fixture(scope="session")
+def smolvlm_model_dir(tmp_path_factory):
+    """A tiny SmolVLM2 (SmolVLMForConditionalGeneration + SmolVLMProcessor), small vocabulary."""
+    from vla0.tiny import TinyModelConfig, make_tiny_model
+
+    return make_tiny_model(tmp_path_factory.mktemp("tiny-smolvlm"), TinyModelConfig(family="smolvlm"))
 
 
 @pytest.fixture(scope="session")

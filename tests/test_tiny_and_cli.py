@@ -53,6 +53,14 @@ def test_make_tiny_model_cli(tmp_path, capsys):
     assert "M parameters" in capsys.readouterr().out
     cfg = json.loads((tmp_path / "m" / "config.json").read_text())
     assert cfg["text_config"]["hidden_size"] == 32 and cfg["text_config"]["num_hidden_layers"] == 1
+    assert cfg["model_type"] == "qwen2_5_vl"  # the default family
+    assert main(["make-tiny-model", str(tmp_path / "s"), "--family", "smolvlm", "--num-layers", "1"]) == 0
+    assert "tiny SmolVLM2" in capsys.readouterr().out
+    cfg = json.loads((tmp_path / "s" / "config.json").read_text())
+    assert cfg["model_type"] == "smolvlm" and cfg["text_config"]["num_hidden_layers"] == 1
+    with pytest.raises(SystemExit):  # argparse: not a family
+        main(["make-tiny-model", str(tmp_path / "x"), "--family", "llava"])
+    assert "invalid choice: 'llava'" in capsys.readouterr().err
 
 
 def test_config_flags_override_presets_and_validate():

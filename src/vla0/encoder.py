@@ -39,7 +39,12 @@ class SampleEncoder:
         self.max_new_tokens = self.codec.max_text_tokens(config.action.horizon) + len(self.chat.end_ids)
         self.system = system_prompt(config.action.horizon, self.codec.action_dim, config.action.bins)
         vid = config.prompt.add_vision_id
-        self.add_vision_id = config.images.num_images > 1 if vid is None else vid
+        template = getattr(processor, "chat_template", None) or getattr(self.tokenizer, "chat_template", None) or ""
+        has_ids = "add_vision_id" in str(template)  # Qwen's templates know "Picture N:" labels; SmolVLM's do not
+        if vid and not has_ids:
+            raise UserError(f"the chat template of {type(processor).__name__} has no vision ids (\"Picture N:\"); "
+                            "set policy.prompt.add_vision_id false")  # fmt: skip
+        self.add_vision_id = (config.images.num_images > 1 and has_ids) if vid is None else vid
         self.state_codec = None
         if config.prompt.use_state:
             if config.prompt.state_low is None:

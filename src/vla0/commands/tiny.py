@@ -1,17 +1,21 @@
-"""vla0 make-tiny-model DIR: a random-weight Qwen2.5-VL with the real Qwen2 vocabulary."""
+"""vla0 make-tiny-model DIR [--family qwen2_5_vl|smolvlm]: a random-weight VLM built offline
+(Qwen2.5-VL with the real Qwen2 vocabulary by default; SmolVLM2 with a small trained vocabulary)."""
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
 
-from vla0.tiny import TinyModelConfig
+from vla0.tiny import FAMILIES, TinyModelConfig
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("make-tiny-model", help="build a tiny random-weight Qwen2.5-VL offline")
+    p = sub.add_parser("make-tiny-model", help="build a tiny random-weight VLM offline (Qwen2.5-VL or SmolVLM2)")
     p.add_argument("dir", help="output folder")
+    p.add_argument("--family", choices=FAMILIES, default="qwen2_5_vl", help="model family (default qwen2_5_vl)")
     for f in dataclasses.fields(TinyModelConfig):
+        if f.name == "family":
+            continue
         p.add_argument(f"--{f.name.replace('_', '-')}", type=int, default=f.default, help=f"default {f.default}")
     p.set_defaults(func=run)
 
@@ -22,5 +26,6 @@ def run(args: argparse.Namespace) -> int:
     cfg = TinyModelConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TinyModelConfig)})
     out = make_tiny_model(args.dir, cfg)
     n = count_parameters(out)
-    print(f"tiny Qwen2.5-VL ({n / 1e6:.2f}M parameters) written to {out}")
+    name = {"qwen2_5_vl": "Qwen2.5-VL", "smolvlm": "SmolVLM2"}[cfg.family]
+    print(f"tiny {name} ({n / 1e6:.2f}M parameters) written to {out}")
     return 0
