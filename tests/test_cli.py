@@ -155,11 +155,13 @@ def test_torchcodec_fallback_warning_is_silenced(caplog):
 
 @pytest.mark.slow
 def test_demos_stderr_has_no_torchcodec_noise(tmp_path):
+    import os
     import subprocess
 
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "DISPLAY")}  # as a user's shell has it
     r = subprocess.run([sys.executable, "-m", "vla0.cli", "demos", "metaworld", "--tasks", "reach-v3", "--episodes",
                         "1", "--out", str(tmp_path / "d"), "--image-size", "32"],
-                       capture_output=True, text=True, cwd=tmp_path)  # fmt: skip
+                       capture_output=True, text=True, cwd=tmp_path, env=env)  # fmt: skip
     assert r.returncode == 0, r.stderr[-2000:]
     assert "Traceback" not in r.stderr
     assert "torchcodec" not in r.stderr
