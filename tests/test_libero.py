@@ -123,7 +123,7 @@ def test_one_short_episode_per_suite_real_sim(tmp_path):
     table = (out / "results.md").read_text()
     assert "| model | Spatial | Object | Goal | Long | Avg |" in table
     assert "| VLA-0 (paper) | 97.0 | 97.8 | 96.2 | 87.6 | 94.7 |" in table
-    assert "| ours | 0.0 | 0.0 | 0.0 | 0.0 | 0.0 |" in table and "Not the faithful protocol" in table
+    assert "| ZeroPolicy | 0.0 | 0.0 | 0.0 | 0.0 | 0.0 |" in table and "Not the faithful protocol" in table
 
     import av
 

@@ -18,6 +18,7 @@ from vla0.cli import main
 from vla0.errors import UserError
 from vla0.policy_base import ZeroPolicy
 from vla0.sim import metaworld as mw
+from vla0.sim.metaworld_demos import generate_demos
 from vla0.sim.results import EpisodeLog
 
 pytestmark = pytest.mark.filterwarnings("ignore:Constant.*may be too high:UserWarning")  # the experts say it
@@ -141,13 +142,13 @@ def test_failed_seeds_are_rejected_and_listed(tmp_path, monkeypatch):
         return success and env.seed != 0, steps, frames
 
     monkeypatch.setattr(mw, "rollout", fail_seed_0)
-    record = mw.generate_demos(["button-press-topdown-v3"], 1, tmp_path / "d", image_size=32,
+    record = generate_demos(["button-press-topdown-v3"], 1, tmp_path / "d", image_size=32,
                                cameras=["corner"], progress=False)
     assert record["tasks"]["button-press-topdown-v3"]["seeds"] == [1]
     assert record["tasks"]["button-press-topdown-v3"]["rejected_seeds"] == [0]
     assert record["complete"] and not mw.partial_folder(tmp_path / "d").exists()
     with pytest.raises(UserError, match="solved only 0 of 2"):
-        mw.generate_demos(["reach-v3"], 1, tmp_path / "e", image_size=32, cameras=["corner"], max_steps=3,
+        generate_demos(["reach-v3"], 1, tmp_path / "e", image_size=32, cameras=["corner"], max_steps=3,
                           max_tries=2, progress=False)
     assert not (tmp_path / "e").exists()  # nothing half-made where the dataset belongs
     unfinished = mw.partial_folder(tmp_path / "e") / "dataset"
@@ -158,15 +159,15 @@ def test_failed_seeds_are_rejected_and_listed(tmp_path, monkeypatch):
     with pytest.raises(UserError, match="an unfinished one is in"):
         mw.load_demos_meta(tmp_path / "e")
     with pytest.raises(UserError, match="other settings: max_tries was 2, now 3"):
-        mw.generate_demos(["reach-v3"], 1, tmp_path / "e", image_size=32, cameras=["corner"], max_steps=3,
+        generate_demos(["reach-v3"], 1, tmp_path / "e", image_size=32, cameras=["corner"], max_steps=3,
                           max_tries=3, progress=False)
     with pytest.raises(UserError, match="other settings: episodes was 1, now 2"):
-        mw.generate_demos(["button-press-topdown-v3"], 2, tmp_path / "d", image_size=32, cameras=["corner"],
+        generate_demos(["button-press-topdown-v3"], 2, tmp_path / "d", image_size=32, cameras=["corner"],
                           progress=False)
     (tmp_path / "f").mkdir()
     (tmp_path / "f" / "notes.txt").write_text("mine")
     with pytest.raises(UserError, match="not empty"):
-        mw.generate_demos(["reach-v3"], 1, tmp_path / "f", progress=False)
+        generate_demos(["reach-v3"], 1, tmp_path / "f", progress=False)
 
 
 @pytest.mark.slow

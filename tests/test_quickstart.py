@@ -12,6 +12,7 @@ from vla0.errors import UserError  # noqa: E402
 from vla0.quickstart import QuickstartConfig, quickstart  # noqa: E402
 
 
+@pytest.mark.slow
 def test_shrunk_quickstart_writes_table_plot_and_videos(tmp_path):
     cfg = QuickstartConfig(out=str(tmp_path / "qs"), tasks=["button-press-topdown-v3"], demos=2, episodes=2,
                            untrained_episodes=1, steps=3, batch_size=4, num_workers=0, max_steps=150, videos=1)  # fmt: skip
@@ -20,17 +21,25 @@ def test_shrunk_quickstart_writes_table_plot_and_videos(tmp_path):
     for row in ("| trained |", "| untrained |", "| goal-blind |", "| expert |"):
         assert row in text
     assert "| expert | 2/2 (100%)" in text  # success detection and the action path, end to end
-    assert "| untrained | 0/1" in text or "| untrained | 1/1" in text
+    # the untrained row is whatever its one episode did (random weights): the table must say exactly that
+    (untrained,) = [json.loads(x) for x in (out / "eval" / "untrained" / "episodes.jsonl").read_text().splitlines()]
+    k = int(untrained["success"])
+    assert f"| untrained | {k}/1 ({100 * k}%) | {untrained['steps']} |" in text
     assert (out / "results.md").read_text().startswith("# vla0 quickstart")
     assert (out / "quickstart.png").stat().st_size > 10_000
-    videos = list((out / "videos" / "videos").glob("*.mp4"))
-    assert len(videos) == 1 and videos[0].stat().st_size > 1000
+    videos = list((out / "videos").iterdir())  # the videos themselves, directly in OUT/videos
+    assert len(videos) == 1 and videos[0].suffix == ".mp4" and videos[0].stat().st_size > 1000
     assert (out / "train" / "checkpoints" / "last" / "vla0_config.json").is_file()
     saved = json.loads((out / "quickstart_config.json").read_text())
     assert saved["steps"] == 3
     # the held-out seeds never overlap the demonstration seeds
     seeds = {json.loads(x)["seed"] for x in (out / "eval" / "trained" / "episodes.jsonl").read_text().splitlines()}
     assert min(seeds) >= 10_000
+    # every evaluation folder records what produced it: the trained one its checkpoint and digest
+    trained = json.loads((out / "eval" / "trained" / "run.json").read_text())
+    assert trained["policy"] == str((out / "train" / "checkpoints" / "last").resolve())
+    assert len(trained["policy_digest"]) == 16 and trained["execute_steps"] == cfg.execute_steps
+    assert json.loads((out / "eval" / "expert" / "run.json").read_text())["policy"] == "expert"
     # a second run reuses what is done (no new demos or training) and gives the same table
     assert quickstart(cfg).split("Times:")[0] == text.split("Times:")[0]
 
@@ -47,7 +56,7 @@ def test_shrunk_quickstart_writes_table_plot_and_videos(tmp_path):
 
 
 def test_quickstart_rejects_bad_settings():
-    with pytest.raises(UserError):
+    with pytest.raises(UserError, match="at least 2"):
         QuickstartConfig(demos=1)
     with pytest.raises(UserError, match="unknown"):
         quickstart(QuickstartConfig(tasks=["fly-to-the-moon-v3"]))

@@ -82,6 +82,7 @@ def build_model(cfg: QuickstartConfig, out: Path) -> str:
 
 def make_demos(cfg: QuickstartConfig, out: Path) -> Path:
     from vla0.sim import metaworld as mw
+    from vla0.sim.metaworld_demos import generate_demos
 
     if cfg.demos_dataset:
         return check_demos_dataset(cfg)
@@ -89,7 +90,7 @@ def make_demos(cfg: QuickstartConfig, out: Path) -> Path:
     if not (folder / mw.DEMOS_META_FILE).is_file():
         _log(f"recording {cfg.demos} expert demonstrations per task: {', '.join(cfg.tasks)}")
     # a finished dataset of these settings is reused, an unfinished one restarted, other settings refused
-    mw.generate_demos(cfg.tasks, cfg.demos, folder, image_size=cfg.image_size, cameras=cfg.cameras)
+    generate_demos(cfg.tasks, cfg.demos, folder, image_size=cfg.image_size, cameras=cfg.cameras)
     return folder
 
 

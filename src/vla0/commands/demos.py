@@ -2,7 +2,7 @@
 
   vla0 demos metaworld --tasks reach-v3,button-press-topdown-v3 --episodes 50 --out data/mw
 
-Each simulator is a sub-command; the work is done in ``vla0.sim.<simulator>``. The dataset
+Each simulator is a sub-command; the work is done in ``vla0.sim.<simulator>_demos``. The dataset
 is built in ``OUT.partial/`` and moved to ``OUT`` when it is finished: after a kill or an
 error, run the same command again (it starts over); a finished ``OUT`` is left as it is.
 """
@@ -45,13 +45,14 @@ def add_metaworld_parser(simulators) -> None:
 
 def run_metaworld(args) -> int:
     from vla0.sim import metaworld as mw
+    from vla0.sim.metaworld_demos import generate_demos
 
     if args.image_size < 16:
         raise UserError(f"--image-size must be >= 16, got {args.image_size}")
     from pathlib import Path
 
     already = (Path(args.out) / mw.DEMOS_META_FILE).is_file()
-    record = mw.generate_demos(mw.check_tasks(args.tasks), args.episodes, args.out, seed_start=args.seed_start,
+    record = generate_demos(mw.check_tasks(args.tasks), args.episodes, args.out, seed_start=args.seed_start,
                                image_size=args.image_size, cameras=mw.camera_names(args.cameras),
                                video=args.video, max_steps=args.max_steps, max_tries=args.max_tries,
                                repo_id=args.repo_id)

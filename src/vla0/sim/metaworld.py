@@ -3,7 +3,8 @@
   MetaWorldEnv(task, seed)        one episode's env: upright camera images, state, success
   ExpertPolicy(task)              Meta-World's scripted expert behind the policy interface
   goal_blind_policy(demos, task)  replays one training demo open-loop (a baseline)
-  generate_demos(...)             successful expert episodes -> LeRobot v3.0 dataset
+  load_demos_meta(dataset)        the record of a demo dataset (``vla0.sim.metaworld_demos`` writes them)
+  MetaWorldSim                    the environment side of ``vla0.sim.runner``'s episode loop
   run(policy, ...) -> summary     the runner contract of ``vla0.sim.results``
 
 Seeding. In Meta-World 3.1.1 ``env.reset(seed=...)`` ignores its seed, so an episode is
@@ -16,7 +17,8 @@ range and ``run`` refuses seeds that a demo dataset recorded for the same task.
 Observations follow ``vla0.keys``; ``obs[STATE]`` is proprioception only (hand xyz and
 gripper opening, the first 4 numbers of Meta-World's vector), because the full vector
 holds object and goal positions that a vision policy must not be given. The full vector is
-passed as ``obs[RAW_OBS]`` for the scripted expert. This module knows nothing about models.
+passed as ``obs[RAW_OBS]`` for the scripted expert. This module knows nothing about models;
+the episode loop, log, folder identity, lock, progress and videos are ``vla0.sim.runner``'s.
 metaworld and mujoco are imported inside functions, so importing this module is cheap.
 """
 
@@ -31,10 +33,9 @@ import numpy as np
 from vla0.ensemble import EnsembleConfig
 from vla0.errors import UserError
 from vla0.keys import IMAGES, INSTRUCTION, STATE
-from vla0.lock import FolderLock
 from vla0.policy_base import ChunkPolicy
 from vla0.sim.results import write_results
-from vla0.sim.runner import WorkItem, decode_rates, identity_difference, policy_identity, run_episodes
+from vla0.sim.runner import WorkItem, decode_rates, policy_identity, run_episodes
 
 SUITE = "metaworld"
 FPS = 80  # Meta-World's control rate
@@ -49,7 +50,6 @@ DEMO_SEED_START = 0
 EVAL_SEED_START = 10_000
 DEMOS_META_FILE = "meta/vla0_demos.json"  # inside a demo dataset: task -> seeds, episodes
 PARTIAL_SUFFIX = ".partial"  # OUT.partial/dataset: a demo dataset being recorded
-WRITER_THREADS = 2  # PNG encoding overlaps rendering: ~1.6x faster demos on 2 cores
 
 INSTRUCTIONS = {
     "assembly-v3": "pick up the nut and place it onto the peg",
@@ -257,6 +257,11 @@ class ReplayPolicy(ChunkPolicy):
         return action[None].copy()
 
 
+def partial_folder(out: str | Path) -> Path:
+    """Where ``vla0.sim.metaworld_demos.generate_demos`` builds ``out`` (the dataset itself is its ``dataset/``)."""
+    return Path(f"{Path(out)}{PARTIAL_SUFFIX}")
+
+
 def load_demos_meta(dataset_dir: str | Path) -> dict:
     """The record of a finished demo dataset; UserError for an unfinished or foreign folder."""
     path = Path(dataset_dir) / DEMOS_META_FILE
@@ -295,18 +300,6 @@ def goal_blind_policy(demos: str | Path, task: str, demo: int = 0) -> ReplayPoli
     return ReplayPolicy(np.stack(rows.action.to_numpy()))
 
 
-def _features(cameras: Sequence[str], image_size: int, video: bool) -> dict:
-    image = {"dtype": "video" if video else "image", "shape": (image_size, image_size, 3),
-             "names": ["height", "width", "channels"]}
-    features = {f"observation.images.{c}": dict(image) for c in cameras}
-    features["observation.state"] = {"dtype": "float32", "shape": (STATE_DIM,),
-                                     "names": ["hand_x", "hand_y", "hand_z", "gripper"]}
-    features["observation.environment_state"] = {"dtype": "float32", "shape": (39,), "names": None}
-    features["action"] = {"dtype": "float32", "shape": (ACTION_DIM,), "names": ["dx", "dy", "dz", "gripper"]}
-    features["seed"] = {"dtype": "int64", "shape": (1,), "names": None}
-    return features
-
-
 def check_max_steps(max_steps: int) -> None:
     if not 1 <= max_steps <= 500:
         raise UserError(f"max_steps must be in 1..500 (Meta-World's episode limit), got {max_steps}")
@@ -327,144 +320,6 @@ def rollout(policy, env: MetaWorldEnv, max_steps: int, record: bool = False, on_
         if success:
             return True, step, frames
     return False, max_steps, frames
-
-
-def generate_demos(tasks: str | Sequence[str], episodes: int, out_dir: str | Path, *,
-                   seed_start: int = DEMO_SEED_START, image_size: int = DEFAULT_IMAGE_SIZE,
-                   cameras: Sequence[str] = DEFAULT_CAMERAS, video: bool = False,
-                   max_steps: int = DEFAULT_MAX_STEPS, max_tries: int | None = None,
-                   repo_id: str = "vla0/metaworld-demos", progress: bool = True) -> dict:
-    """Record ``episodes`` successful expert episodes per task as a LeRobot v3.0 dataset.
-
-    Seeds count up from ``seed_start`` per task; a seed whose episode fails is skipped
-    (and listed), at most ``max_tries`` seeds per task (default 2 * episodes + 10).
-    Returns the record also written to ``meta/vla0_demos.json``.
-
-    All or nothing: the dataset is written into ``OUT.partial/dataset`` (its record says
-    ``complete: false``) and moved to ``out_dir`` when it is finished, so a kill or an
-    error never leaves a half-made ``out_dir``. The same call again restarts an unfinished
-    dataset from scratch, or returns at once when ``out_dir`` is complete; other settings
-    are refused, naming the first that differs."""
-    tasks, cameras = check_tasks(tasks), camera_names(cameras)
-    if episodes < 1:
-        raise UserError(f"--episodes must be >= 1, got {episodes}")
-    if not cameras:
-        raise UserError("at least one camera is needed")
-    check_max_steps(max_steps)
-    max_tries = max_tries or 2 * episodes + 10
-    out = Path(out_dir)
-    settings = {"tasks": tasks, "episodes": episodes, "seed_start": seed_start, "image_size": image_size,
-                "cameras": list(cameras), "video": video, "max_steps": max_steps, "max_tries": max_tries,
-                "repo_id": repo_id}  # fmt: skip
-    if _finished_demos(out, settings) is not None:  # before the lock: a finished folder needs none
-        return _finished_demos(out, settings)
-    work = partial_folder(out)
-    with FolderLock(work, "vla0 demos metaworld"):
-        record = _finished_demos(out, settings)  # another process may have finished it meanwhile
-        if record is None:
-            record = _record_demos(tasks, episodes, work / "dataset", settings, progress)
-            if out.exists():
-                out.rmdir()  # empty (checked): the finished dataset takes its place
-            (work / "dataset").rename(out)
-    import shutil
-
-    shutil.rmtree(work, ignore_errors=True)
-    return record
-
-
-def partial_folder(out: str | Path) -> Path:
-    """Where ``generate_demos`` builds ``out`` (the dataset itself is its ``dataset/``)."""
-    return Path(f"{Path(out)}{PARTIAL_SUFFIX}")
-
-
-def _finished_demos(out: Path, settings: dict) -> dict | None:
-    """The record of a complete dataset made with ``settings`` in ``out``; None if ``out``
-    is missing or empty; UserError for anything else there."""
-    if not out.exists() or (out.is_dir() and not any(out.iterdir())):
-        return None
-    meta = out / DEMOS_META_FILE
-    record = json.loads(meta.read_text()) if meta.is_file() else {}
-    if "settings" not in record:
-        raise UserError(f"{out} already exists and is not empty (and is no dataset of this vla0 version); "
-                        "choose a new output folder")  # fmt: skip
-    diff = identity_difference(record["settings"], settings)
-    if diff:
-        raise UserError(f"{out} holds demos recorded with other settings: {diff}; choose a new output folder")
-    return record
-
-
-def _record_demos(tasks: list[str], episodes: int, staging: Path, settings: dict, progress: bool) -> dict:
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from tqdm import tqdm
-
-    if staging.exists():  # an unfinished run: the same settings start over, others are refused
-        meta = staging / DEMOS_META_FILE
-        old = json.loads(meta.read_text()).get("settings", {}) if meta.is_file() else None
-        if old is not None and identity_difference(old, settings):
-            raise UserError(f"{staging.parent} holds an unfinished demo dataset recorded with other settings: "
-                            f"{identity_difference(old, settings)}; rerun with its settings, or delete "
-                            f"{staging.parent} to start over")  # fmt: skip
-        if old is None and not (staging / "meta" / "info.json").is_file():
-            raise UserError(f"{staging} is not an unfinished vla0 demo dataset; delete it or choose another --out")
-        import shutil
-
-        shutil.rmtree(staging)
-    s = settings
-    image_size, cameras, max_steps, max_tries = s["image_size"], s["cameras"], s["max_steps"], s["max_tries"]
-    dataset = LeRobotDataset.create(s["repo_id"], fps=FPS, features=_features(cameras, image_size, s["video"]),
-                                    root=staging, robot_type="sawyer", use_videos=s["video"],
-                                    image_writer_threads=WRITER_THREADS, video_backend="pyav")  # fmt: skip
-    record = {"suite": SUITE, "fps": FPS, "image_size": image_size, "cameras": list(cameras),
-              "max_steps": max_steps, "eval_seed_start": EVAL_SEED_START, "settings": settings,
-              "complete": False, "tasks": {}}  # fmt: skip
-    _write_record(staging, record)
-    bar = tqdm(total=len(tasks) * episodes, desc="demos", unit="ep", disable=not progress)
-    seed_start = s["seed_start"]
-    try:
-        for task in tasks:
-            entry = record["tasks"][task] = {"instruction": INSTRUCTIONS[task], "seeds": [], "episode_index": [],
-                                             "steps": [], "rejected_seeds": []}
-            expert = ExpertPolicy(task)
-            for seed in range(seed_start, seed_start + max_tries):
-                if len(entry["seeds"]) == episodes:
-                    break
-                if seed >= EVAL_SEED_START > seed_start:
-                    raise UserError(f"demo seeds reached {EVAL_SEED_START}, the start of the evaluation seeds")
-                with MetaWorldEnv(task, seed, image_size=image_size, cameras=cameras) as env:
-                    success, steps, frames = rollout(expert, env, max_steps, record=True)
-                if not success:
-                    entry["rejected_seeds"].append(seed)
-                    bar.set_postfix(rejected=sum(len(v["rejected_seeds"]) for v in record["tasks"].values()))
-                    continue
-                for obs, action in frames:
-                    frame = {f"observation.images.{c}": obs[IMAGES][c] for c in cameras}
-                    frame.update({"observation.state": obs[STATE], "observation.environment_state": obs[RAW_OBS].astype(np.float32),
-                                  "action": action.astype(np.float32), "seed": np.array([seed], dtype=np.int64),
-                                  "task": obs[INSTRUCTION]})
-                    dataset.add_frame(frame)
-                dataset.save_episode()
-                entry["episode_index"].append(dataset.meta.total_episodes - 1)
-                entry["seeds"].append(seed)
-                entry["steps"].append(steps)
-                bar.update(1)
-            if len(entry["seeds"]) < episodes:
-                raise UserError(f"the expert solved only {len(entry['seeds'])} of {max_tries} seeds of {task} "
-                                f"(wanted {episodes}); the unfinished dataset is in {staging}")
-    finally:
-        bar.close()
-        dataset.finalize()
-        _write_record(staging, record)
-    record["complete"] = True
-    _write_record(staging, record)
-    return record
-
-
-def _write_record(dataset_dir: Path, record: dict) -> None:
-    path = dataset_dir / DEMOS_META_FILE
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(record, indent=2))
-    tmp.replace(path)
 
 
 def check_disjoint(tasks: Sequence[str], seeds: Sequence[int], demos: str | Path | dict) -> None:

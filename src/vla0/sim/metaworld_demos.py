@@ -1,0 +1,187 @@
+"""Meta-World expert demonstrations as a LeRobot v3.0 dataset, all or nothing.
+
+    record = generate_demos(["reach-v3"], 50, "data/reach")   # what ``vla0 demos metaworld`` runs
+
+Only successful expert episodes are kept; their seeds, the rejected seeds and the settings
+go to ``meta/vla0_demos.json`` (read back by ``vla0.sim.metaworld.load_demos_meta``). The
+dataset is built in ``OUT.partial/dataset`` and renamed to ``OUT`` when finished, so a kill
+never leaves a half-made ``OUT``; the same call again starts an unfinished one over.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from vla0.errors import UserError
+from vla0.keys import IMAGES, INSTRUCTION, STATE
+from vla0.lock import FolderLock
+from vla0.sim import metaworld as mw
+from vla0.sim.metaworld import (
+    ACTION_DIM,
+    DEFAULT_CAMERAS,
+    DEFAULT_IMAGE_SIZE,
+    DEFAULT_MAX_STEPS,
+    DEMO_SEED_START,
+    DEMOS_META_FILE,
+    EVAL_SEED_START,
+    FPS,
+    INSTRUCTIONS,
+    RAW_OBS,
+    STATE_DIM,
+    SUITE,
+    ExpertPolicy,
+    MetaWorldEnv,
+    camera_names,
+    check_max_steps,
+    check_tasks,
+    partial_folder,
+)
+from vla0.sim.runner import identity_difference
+
+WRITER_THREADS = 2  # PNG encoding overlaps rendering: ~1.6x faster demos on 2 cores
+
+
+def _features(cameras: Sequence[str], image_size: int, video: bool) -> dict:
+    image = {"dtype": "video" if video else "image", "shape": (image_size, image_size, 3),
+             "names": ["height", "width", "channels"]}
+    features = {f"observation.images.{c}": dict(image) for c in cameras}
+    features["observation.state"] = {"dtype": "float32", "shape": (STATE_DIM,),
+                                     "names": ["hand_x", "hand_y", "hand_z", "gripper"]}
+    features["observation.environment_state"] = {"dtype": "float32", "shape": (39,), "names": None}
+    features["action"] = {"dtype": "float32", "shape": (ACTION_DIM,), "names": ["dx", "dy", "dz", "gripper"]}
+    features["seed"] = {"dtype": "int64", "shape": (1,), "names": None}
+    return features
+
+
+def generate_demos(tasks: str | Sequence[str], episodes: int, out_dir: str | Path, *,
+                   seed_start: int = DEMO_SEED_START, image_size: int = DEFAULT_IMAGE_SIZE,
+                   cameras: Sequence[str] = DEFAULT_CAMERAS, video: bool = False,
+                   max_steps: int = DEFAULT_MAX_STEPS, max_tries: int | None = None,
+                   repo_id: str = "vla0/metaworld-demos", progress: bool = True) -> dict:
+    """Record ``episodes`` successful expert episodes per task as a LeRobot v3.0 dataset.
+
+    Seeds count up from ``seed_start`` per task; a seed whose episode fails is skipped
+    (and listed), at most ``max_tries`` seeds per task (default 2 * episodes + 10).
+    Returns the record also written to ``meta/vla0_demos.json``.
+
+    All or nothing: the dataset is written into ``OUT.partial/dataset`` (its record says
+    ``complete: false``) and moved to ``out_dir`` when it is finished, so a kill or an
+    error never leaves a half-made ``out_dir``. The same call again restarts an unfinished
+    dataset from scratch, or returns at once when ``out_dir`` is complete; other settings
+    are refused, naming the first that differs."""
+    tasks, cameras = check_tasks(tasks), camera_names(cameras)
+    if episodes < 1:
+        raise UserError(f"--episodes must be >= 1, got {episodes}")
+    if not cameras:
+        raise UserError("at least one camera is needed")
+    check_max_steps(max_steps)
+    max_tries = max_tries or 2 * episodes + 10
+    out = Path(out_dir)
+    settings = {"tasks": tasks, "episodes": episodes, "seed_start": seed_start, "image_size": image_size,
+                "cameras": list(cameras), "video": video, "max_steps": max_steps, "max_tries": max_tries,
+                "repo_id": repo_id}  # fmt: skip
+    if _finished_demos(out, settings) is not None:  # before the lock: a finished folder needs none
+        return _finished_demos(out, settings)
+    work = partial_folder(out)
+    with FolderLock(work, "vla0 demos metaworld"):
+        record = _finished_demos(out, settings)  # another process may have finished it meanwhile
+        if record is None:
+            record = _record_demos(tasks, episodes, work / "dataset", settings, progress)
+            if out.exists():
+                out.rmdir()  # empty (checked): the finished dataset takes its place
+            (work / "dataset").rename(out)
+    shutil.rmtree(work, ignore_errors=True)
+    return record
+
+
+def _finished_demos(out: Path, settings: dict) -> dict | None:
+    """The record of a complete dataset made with ``settings`` in ``out``; None if ``out``
+    is missing or empty; UserError for anything else there."""
+    if not out.exists() or (out.is_dir() and not any(out.iterdir())):
+        return None
+    meta = out / DEMOS_META_FILE
+    record = json.loads(meta.read_text()) if meta.is_file() else {}
+    if "settings" not in record:
+        raise UserError(f"{out} already exists and is not empty (and is no dataset of this vla0 version); "
+                        "choose a new output folder")  # fmt: skip
+    diff = identity_difference(record["settings"], settings)
+    if diff:
+        raise UserError(f"{out} holds demos recorded with other settings: {diff}; choose a new output folder")
+    return record
+
+
+def _record_demos(tasks: list[str], episodes: int, staging: Path, settings: dict, progress: bool) -> dict:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from tqdm import tqdm
+
+    if staging.exists():  # an unfinished run: the same settings start over, others are refused
+        meta = staging / DEMOS_META_FILE
+        old = json.loads(meta.read_text()).get("settings", {}) if meta.is_file() else None
+        if old is not None and identity_difference(old, settings):
+            raise UserError(f"{staging.parent} holds an unfinished demo dataset recorded with other settings: "
+                            f"{identity_difference(old, settings)}; rerun with its settings, or delete "
+                            f"{staging.parent} to start over")  # fmt: skip
+        if old is None and not (staging / "meta" / "info.json").is_file():
+            raise UserError(f"{staging} is not an unfinished vla0 demo dataset; delete it or choose another --out")
+        shutil.rmtree(staging)
+    s = settings
+    image_size, cameras, max_steps, max_tries = s["image_size"], s["cameras"], s["max_steps"], s["max_tries"]
+    dataset = LeRobotDataset.create(s["repo_id"], fps=FPS, features=_features(cameras, image_size, s["video"]),
+                                    root=staging, robot_type="sawyer", use_videos=s["video"],
+                                    image_writer_threads=WRITER_THREADS, video_backend="pyav")  # fmt: skip
+    record = {"suite": SUITE, "fps": FPS, "image_size": image_size, "cameras": list(cameras),
+              "max_steps": max_steps, "eval_seed_start": EVAL_SEED_START, "settings": settings,
+              "complete": False, "tasks": {}}  # fmt: skip
+    _write_record(staging, record)
+    bar = tqdm(total=len(tasks) * episodes, desc="demos", unit="ep", disable=not progress)
+    seed_start = s["seed_start"]
+    try:
+        for task in tasks:
+            entry = record["tasks"][task] = {"instruction": INSTRUCTIONS[task], "seeds": [], "episode_index": [],
+                                             "steps": [], "rejected_seeds": []}
+            expert = ExpertPolicy(task)
+            for seed in range(seed_start, seed_start + max_tries):
+                if len(entry["seeds"]) == episodes:
+                    break
+                if seed >= EVAL_SEED_START > seed_start:
+                    raise UserError(f"demo seeds reached {EVAL_SEED_START}, the start of the evaluation seeds")
+                with MetaWorldEnv(task, seed, image_size=image_size, cameras=cameras) as env:
+                    success, steps, frames = mw.rollout(expert, env, max_steps, record=True)
+                if not success:
+                    entry["rejected_seeds"].append(seed)
+                    bar.set_postfix(rejected=sum(len(v["rejected_seeds"]) for v in record["tasks"].values()))
+                    continue
+                for obs, action in frames:
+                    frame = {f"observation.images.{c}": obs[IMAGES][c] for c in cameras}
+                    frame.update({"observation.state": obs[STATE], "observation.environment_state": obs[RAW_OBS].astype(np.float32),
+                                  "action": action.astype(np.float32), "seed": np.array([seed], dtype=np.int64),
+                                  "task": obs[INSTRUCTION]})
+                    dataset.add_frame(frame)
+                dataset.save_episode()
+                entry["episode_index"].append(dataset.meta.total_episodes - 1)
+                entry["seeds"].append(seed)
+                entry["steps"].append(steps)
+                bar.update(1)
+            if len(entry["seeds"]) < episodes:
+                raise UserError(f"the expert solved only {len(entry['seeds'])} of {max_tries} seeds of {task} "
+                                f"(wanted {episodes}); the unfinished dataset is in {staging}")
+    finally:
+        bar.close()
+        dataset.finalize()
+        _write_record(staging, record)
+    record["complete"] = True
+    _write_record(staging, record)
+    return record
+
+
+def _write_record(dataset_dir: Path, record: dict) -> None:
+    path = dataset_dir / DEMOS_META_FILE
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(record, indent=2))
+    tmp.replace(path)
