@@ -92,20 +92,25 @@ def test_smolvlm_image_size_rules_come_from_its_processor(smolvlm_model_dir):
 
 
 @pytest.fixture(scope="module")
-def smol_overfit(smolvlm_model_dir):
+def qwen3_vl_model_dir(tmp_path_factory):
+    from vla0.tiny import TinyModelConfig, make_tiny_model
+
+    return make_tiny_model(tmp_path_factory.mktemp("tiny-qwen3-vl"), TinyModelConfig(family="qwen3_vl", vocab_size=512))
+
+
+def _overfit(model_dir, cfg, steps: int, lr: float):
     from vla0.model import VLA0Model
 
     torch.manual_seed(0)
-    model = VLA0Model.from_pretrained(str(smolvlm_model_dir), smol_config(smolvlm_model_dir, horizon=2, dims=3,
-                                                                          bins=20))  # fmt: skip
+    model = VLA0Model.from_pretrained(str(model_dir), cfg)
     rng = np.random.default_rng(0)
     samples = [random_sample(rng, horizon=2, dims=3) for _ in range(2)]
     samples[1]["instruction"] = "open the top drawer"
     batch = model.collate([model.encode(s) for s in samples])
-    opt = torch.optim.AdamW(model.vlm.parameters(), lr=5e-3, weight_decay=0.0)
+    opt = torch.optim.AdamW(model.vlm.parameters(), lr=lr, weight_decay=0.0)
     model.vlm.train()
     losses = []
-    for _ in range(160):
+    for _ in range(steps):
         loss = model.loss(dict(batch))
         loss.backward()
         opt.step()
@@ -115,10 +120,15 @@ def smol_overfit(smolvlm_model_dir):
     return model, samples, losses
 
 
-def test_smolvlm_overfits_generates_constrained_saves_and_acts(smol_overfit, tmp_path):
+@pytest.fixture(scope="module")
+def smol_overfit(smolvlm_model_dir):
+    return _overfit(smolvlm_model_dir, smol_config(smolvlm_model_dir, horizon=2, dims=3, bins=20), 160, 5e-3)
+
+
+def _check_overfit_model(overfit, tmp_path, vlm_class):
     from vla0.policy import Policy
 
-    model, samples, losses = smol_overfit
+    model, samples, losses = overfit
     assert losses[-1] < 0.1 * losses[0]
     obs = [{**s, "actions": None} for s in samples]
     batch = model.collate([model.encode(o) for o in obs], padding_side="left")
@@ -129,11 +139,40 @@ def test_smolvlm_overfits_generates_constrained_saves_and_acts(smol_overfit, tmp
     assert model.generate_ids(dict(batch), use_cache=False) == rows  # KV cache changes nothing
     model.save_pretrained(tmp_path / "ckpt")
     policy = Policy.from_pretrained(tmp_path / "ckpt", device="cpu")
-    assert type(policy.model.vlm).__name__ == "SmolVLMForConditionalGeneration"
+    assert type(policy.model.vlm).__name__ == vlm_class
     assert policy.model.predict([obs[0]])[1] == [texts[0]]
     policy.reset()
     a = policy.act(obs[0])
     assert a.shape == (3,) and np.allclose(a, results[0].actions[0])
+
+
+@pytest.mark.slow  # ~10 s of training
+def test_smolvlm_overfits_generates_constrained_saves_and_acts(smol_overfit, tmp_path):
+    _check_overfit_model(smol_overfit, tmp_path, "SmolVLMForConditionalGeneration")
+
+
+def test_qwen3_vl_label_mask_and_size_rule(qwen3_vl_model_dir):
+    from vla0.model import VLA0Model
+
+    with pytest.raises(UserError, match="multiples of 32 .patch 16 x merge 2."):
+        VLA0Model.from_pretrained(str(qwen3_vl_model_dir), make_policy_config(qwen3_vl_model_dir, size=56))
+    model = VLA0Model.from_pretrained(str(qwen3_vl_model_dir), make_policy_config(qwen3_vl_model_dir, size=64))
+    assert type(model.vlm).__name__ == "Qwen3VLForConditionalGeneration"
+    s = random_sample(np.random.default_rng(0))
+    feat = model.encode(s)
+    full_ids, prompt_ids, text = _reference(model, s)
+    ids, labels = feat["input_ids"].tolist(), feat["labels"].tolist()
+    assert ids == full_ids and full_ids[: len(prompt_ids)] == prompt_ids
+    im_end = model.tokenizer.convert_tokens_to_ids("<|im_end|>")
+    assert [t for t in labels if t != IGNORE] == model.tokenizer.encode(text, add_special_tokens=False) + [im_end]
+    assert labels.index(im_end) - len(prompt_ids) == len(text)  # action text right after the generation prompt
+    assert ids.count(model.tokenizer.convert_tokens_to_ids("<|image_pad|>")) == (64 // 32) * (128 // 32)  # tiled
+
+
+@pytest.mark.slow  # ~12 s of training
+def test_qwen3_vl_overfits_generates_constrained_saves_and_acts(qwen3_vl_model_dir, tmp_path):
+    cfg = make_policy_config(qwen3_vl_model_dir, size=64, horizon=2, dims=3, bins=20)
+    _check_overfit_model(_overfit(qwen3_vl_model_dir, cfg, 120, 5e-3), tmp_path, "Qwen3VLForConditionalGeneration")
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""vla0 make-tiny-model DIR [--family qwen2_5_vl|smolvlm]: a random-weight VLM built offline
+"""vla0 make-tiny-model DIR [--family qwen2_5_vl|qwen3_vl|smolvlm]: a random-weight VLM built offline
 (Qwen2.5-VL with the real Qwen2 vocabulary by default; SmolVLM2 with a small trained vocabulary)."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from vla0.tiny import FAMILIES, TinyModelConfig
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("make-tiny-model", help="build a tiny random-weight VLM offline (Qwen2.5-VL or SmolVLM2)")
+    p = sub.add_parser("make-tiny-model", help="build a tiny random-weight VLM offline (Qwen2.5-VL, Qwen3-VL or SmolVLM2)")
     p.add_argument("dir", help="output folder")
     p.add_argument("--family", choices=FAMILIES, default="qwen2_5_vl", help="model family (default qwen2_5_vl)")
     for f in dataclasses.fields(TinyModelConfig):
@@ -26,6 +26,6 @@ def run(args: argparse.Namespace) -> int:
     cfg = TinyModelConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TinyModelConfig)})
     out = make_tiny_model(args.dir, cfg)
     n = count_parameters(out)
-    name = {"qwen2_5_vl": "Qwen2.5-VL", "smolvlm": "SmolVLM2"}[cfg.family]
+    name = {"qwen2_5_vl": "Qwen2.5-VL", "qwen3_vl": "Qwen3-VL", "smolvlm": "SmolVLM2"}[cfg.family]
     print(f"tiny {name} ({n / 1e6:.2f}M parameters) written to {out}")
     return 0

@@ -1,0 +1,106 @@
+"""A tiny random-weight Qwen3-VL (``Qwen3VLForConditionalGeneration`` + ``Qwen3VLProcessor``), offline.
+
+Same tokenizer family as Qwen2.5-VL (the Qwen2 vocabulary and special tokens, or the small
+BPE trained with Qwen2's pre-tokenisation), so the action text and the end-of-turn token are
+the same. What differs for VLA-0: 16-pixel patches (image sides are multiples of 32, not 28),
+interleaved multimodal rope, DeepStack visual features, and a chat template with no default
+system message (the VLA-0 prompt always brings its own).
+"""
+
+from __future__ import annotations
+
+# Qwen3-VL's chat template, as published with the Instruct models, without tools and reasoning.
+QWEN3_VL_CHAT_TEMPLATE = (
+    "{%- set image_count = namespace(value=0) %}{%- set video_count = namespace(value=0) %}"
+    "{%- for message in messages %}"
+    "{{- '<|im_start|>' + message.role + '\\n' }}"
+    "{%- if message.content is string %}{{- message.content }}{%- else %}"
+    "{%- for content in message.content %}"
+    "{%- if content.type == 'image' or 'image' in content or 'image_url' in content %}"
+    "{%- set image_count.value = image_count.value + 1 %}"
+    "{%- if add_vision_id %}{{- 'Picture ' ~ image_count.value ~ ': ' }}{%- endif %}"
+    "{{- '<|vision_start|><|image_pad|><|vision_end|>' }}"
+    "{%- elif content.type == 'video' or 'video' in content %}"
+    "{%- set video_count.value = video_count.value + 1 %}"
+    "{%- if add_vision_id %}{{- 'Video ' ~ video_count.value ~ ': ' }}{%- endif %}"
+    "{{- '<|vision_start|><|video_pad|><|vision_end|>' }}"
+    "{%- elif 'text' in content %}{{- content.text }}{%- endif %}"
+    "{%- endfor %}{%- endif %}"
+    "{{- '<|im_end|>\\n' }}"
+    "{%- endfor %}"
+    "{%- if add_generation_prompt %}{{- '<|im_start|>assistant\\n' }}{%- endif %}"
+)
+
+PATCH_SIZE = 16
+MERGE_SIZE = 2
+
+
+def build_qwen3_vl_processor(tokenizer):
+    from transformers import Qwen3VLProcessor
+    from transformers.models.qwen2_vl.image_processing_qwen2_vl import Qwen2VLImageProcessor
+    from transformers.models.qwen3_vl.video_processing_qwen3_vl import Qwen3VLVideoProcessor
+
+    tokenizer.chat_template = QWEN3_VL_CHAT_TEMPLATE
+    return Qwen3VLProcessor(
+        image_processor=Qwen2VLImageProcessor(patch_size=PATCH_SIZE, merge_size=MERGE_SIZE),
+        tokenizer=tokenizer,
+        video_processor=Qwen3VLVideoProcessor(patch_size=PATCH_SIZE, merge_size=MERGE_SIZE),
+        chat_template=QWEN3_VL_CHAT_TEMPLATE,
+    )
+
+
+def build_qwen3_vl_model(cfg, tokenizer):
+    """A random ``Qwen3VLForConditionalGeneration`` sized by a ``TinyModelConfig``."""
+    import torch
+    from transformers import Qwen3VLConfig, Qwen3VLForConditionalGeneration
+
+    from vla0.tiny import QWEN_SPECIAL_TOKENS
+
+    ids = {t: tokenizer.convert_tokens_to_ids(t) for t in QWEN_SPECIAL_TOKENS}
+    rows = -(-len(tokenizer) // 64) * 64
+    head_dim = cfg.hidden_size // cfg.num_heads
+    half = head_dim // 2
+    mrope = [half - 2 * (half * 3 // 8), half * 3 // 8, half * 3 // 8]  # (t, h, w), sums to head_dim / 2
+    text_config = dict(
+        vocab_size=rows,
+        hidden_size=cfg.hidden_size,
+        intermediate_size=cfg.intermediate_size,
+        num_hidden_layers=cfg.num_layers,
+        num_attention_heads=cfg.num_heads,
+        num_key_value_heads=cfg.num_kv_heads,
+        head_dim=head_dim,
+        max_position_embeddings=4096,
+        rope_parameters={"rope_type": "default", "rope_theta": 5000000.0, "mrope_section": mrope,
+                         "mrope_interleaved": True},  # fmt: skip
+        bos_token_id=ids["<|endoftext|>"],
+        eos_token_id=ids["<|im_end|>"],
+        pad_token_id=ids["<|endoftext|>"],
+        tie_word_embeddings=True,
+    )
+    vision_config = dict(
+        depth=cfg.vision_depth,
+        hidden_size=cfg.vision_hidden_size,
+        intermediate_size=cfg.vision_intermediate_size,
+        num_heads=cfg.vision_heads,
+        out_hidden_size=cfg.hidden_size,
+        patch_size=PATCH_SIZE,
+        spatial_merge_size=MERGE_SIZE,
+        temporal_patch_size=2,
+        num_position_embeddings=256,  # a 16 x 16 grid of learned positions, interpolated
+        deepstack_visual_indexes=[cfg.vision_depth - 1],
+    )
+    config = Qwen3VLConfig(
+        text_config=text_config,
+        vision_config=vision_config,
+        image_token_id=ids["<|image_pad|>"],
+        video_token_id=ids["<|video_pad|>"],
+        vision_start_token_id=ids["<|vision_start|>"],
+        vision_end_token_id=ids["<|vision_end|>"],
+        tie_word_embeddings=True,
+    )
+    torch.manual_seed(cfg.seed)
+    model = Qwen3VLForConditionalGeneration(config)
+    model.generation_config.eos_token_id = ids["<|im_end|>"]
+    model.generation_config.pad_token_id = ids["<|endoftext|>"]
+    model.generation_config.bos_token_id = ids["<|endoftext|>"]
+    return model
