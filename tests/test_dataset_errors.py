@@ -88,6 +88,18 @@ def test_mistyped_relative_folder_says_no_such_folder_first(good, tmp_path, monk
     assert "\n" not in text
 
 
+@pytest.mark.parametrize("version", ["v2.0", "v2.1"])
+def test_lerobot_refusing_old_data_gives_the_conversion_message(good, tmp_path, version):
+    # The path of a hub download, where no local check ran first: lerobot's own refusal (for v2.0 a
+    # NotImplementedError asking to contact its maintainers) becomes the conversion advice.
+    from vla0.dataset import load_lerobot
+
+    root = shutil.copytree(good, tmp_path / "ds")
+    _set_info(codebase_version=version)(root)
+    with pytest.raises(UserError, match=r"older than v3\.0; vla0 reads v3\.0\. Convert it with lerobot's converter"):
+        load_lerobot("someone/old-data", root, "someone/old-data", video_backend="pyav")
+
+
 # (bad DataConfig fields -> message), rejected on construction, before any dataset or model is read
 BAD_FIELDS = [
     ({"num_workers": -1}, r"data\.num_workers must be >= 0, got -1"),

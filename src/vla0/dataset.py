@@ -118,7 +118,8 @@ def _check_files(root: Path) -> None:
         try:
             pq.read_metadata(path)  # the footer only: cheap, and what truncation destroys
         except Exception as e:
-            raise UserError(f"{path} is not a readable parquet file ({type(e).__name__}: {_first_line(e)})") from e
+            raise UserError(f"{path} is not a readable parquet file ({type(e).__name__}: {_first_line(e)}); it is "
+                            "damaged or was never finished (an interrupted recording)") from e  # fmt: skip
 
 
 def _first_line(e: BaseException) -> str:
