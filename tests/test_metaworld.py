@@ -21,8 +21,6 @@ from vla0.sim import metaworld as mw
 from vla0.sim.metaworld_demos import generate_demos
 from vla0.sim.results import EpisodeLog
 
-pytestmark = pytest.mark.filterwarnings("ignore:Constant.*may be too high:UserWarning")  # the experts say it
-
 REPO_ID = "vla0/metaworld-demos"
 SIZE = 64
 

@@ -60,3 +60,14 @@ def test_quickstart_rejects_bad_settings():
         QuickstartConfig(demos=1)
     with pytest.raises(UserError, match="unknown"):
         quickstart(QuickstartConfig(tasks=["fly-to-the-moon-v3"]))
+
+
+def test_quickstart_execute_steps_flag_and_its_old_name():
+    from vla0.cli import build_parser
+    from vla0.cliconfig import apply_flags
+
+    for flag in ("--execute-steps", "--action-horizon"):
+        args = build_parser().parse_args(["quickstart", flag, "3", "--steps", "5"])
+        cfg = apply_flags(QuickstartConfig(), args)
+        assert (cfg.execute_steps, cfg.steps) == (3, 5)
+    assert QuickstartConfig().execute_steps == 2

@@ -25,6 +25,7 @@ metaworld and mujoco are imported inside functions, so importing this module is 
 from __future__ import annotations
 
 import json
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -229,7 +230,9 @@ class ExpertPolicy(ChunkPolicy):
     def predict_chunk(self, obs: dict) -> np.ndarray:  # [1, 4]
         if RAW_OBS not in obs:
             raise ValueError(f"ExpertPolicy needs obs[{RAW_OBS!r}], the full Meta-World vector (see MetaWorldEnv)")
-        action = self.expert.get_action(np.asarray(obs[RAW_OBS], dtype=np.float64))
+        with warnings.catch_warnings():  # some experts' gains exceed 1 by design; the env clips, and so do we
+            warnings.filterwarnings("ignore", "Constant.*may be too high", UserWarning)
+            action = self.expert.get_action(np.asarray(obs[RAW_OBS], dtype=np.float64))
         return np.clip(action, -1.0, 1.0)[None].astype(np.float64)
 
 
