@@ -155,6 +155,17 @@ def test_a_folder_made_by_another_policy_or_setting_is_refused(tmp_path):
     assert len(EpisodeLog(tmp_path).read()) == 4  # nothing was added by the refused runs
 
 
+def test_a_run_that_ended_before_its_first_episode_claims_nothing(tmp_path):
+    class Broken(FakeSim):
+        def make_env(self, item):
+            raise RuntimeError("no display")
+
+    with pytest.raises(RuntimeError):
+        run_episodes(Broken(), Counting(), items(), tmp_path, {"policy": "a"}, what="vla0 eval fake", progress=False)
+    run(tmp_path, identity={"policy": "b"})  # nothing was logged under "a": the folder is free
+    assert json.loads((tmp_path / "run.json").read_text()) == {"policy": "b"}
+
+
 def test_episodes_without_an_identity_are_refused(tmp_path):
     EpisodeLog(tmp_path).append(EpisodeResult("fake", "win", 0, 100, True, 3))
     with pytest.raises(UserError, match="no run.json"):

@@ -109,19 +109,19 @@ def claim_folder(out: Path, identity: dict) -> None:
     """Record ``identity`` in a new folder; refuse a folder that something else made."""
     identity = json.loads(json.dumps(identity))  # tuples -> lists, as read back
     path = out / IDENTITY_FILE
-    if not path.exists():
-        if EpisodeLog(out).read():
-            raise UserError(f"{out} holds episodes but no {IDENTITY_FILE} (an older vla0 made it), so nothing "
-                            "says what produced them; use another --out")  # fmt: skip
-        out.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(identity, indent=2))
-        tmp.replace(path)
+    has_episodes = bool(EpisodeLog(out).read())
+    if path.exists() and has_episodes:
+        diff = identity_difference(json.loads(path.read_text()), identity)
+        if diff:
+            raise UserError(f"{out} holds episodes made by another run: {diff}; use another --out")
         return
-    old = json.loads(path.read_text())
-    diff = identity_difference(old, identity)
-    if diff:
-        raise UserError(f"{out} holds episodes made by another run: {diff}; use another --out")
+    if has_episodes:
+        raise UserError(f"{out} holds episodes but no {IDENTITY_FILE} (an older vla0 made it), so nothing "
+                        "says what produced them; use another --out")  # fmt: skip
+    out.mkdir(parents=True, exist_ok=True)  # a new folder, or one whose run ended before its first episode
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(identity, indent=2))
+    tmp.replace(path)
 
 
 def identity_difference(old: dict, new: dict) -> str | None:
