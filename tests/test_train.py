@@ -1,12 +1,16 @@
 """Data and training on small LeRobot datasets made here: samples, CLI runs, checkpoints,
-SIGKILL-and-resume equality, disjoint shards across two gloo processes, bad input."""
+SIGKILL-and-resume equality (full, LoRA, accumulated), disjoint shards and the same lr schedule
+across two gloo processes, one writer per run folder, a full disk, bad input."""
 
 import json
+import math
 import os
+import re
+import shutil
 import signal
+import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -122,9 +126,43 @@ def _train_cmd(data, model, out, steps, extra=()):
             "--train.log-every", "1", "--train.threads", "1", "--train.tensorboard", "false", *extra]  # fmt: skip
 
 
+def _resume_cmd(out, steps):
+    """`--resume` alone (plus a new budget): the run's own configuration does the rest."""
+    return [sys.executable, "-m", "vla0.cli", "train", "--out", str(out), "--resume", "--steps", str(steps)]
+
+
+def _rows(out: Path) -> list[dict]:
+    return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+
+
 def _losses(out: Path) -> dict[int, float]:
-    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
-    return {r["step"]: r["loss"] for r in rows if "loss" in r}  # a re-run step overwrites the killed one
+    return {r["step"]: r["loss"] for r in _rows(out) if "loss" in r}
+
+
+def _logged_steps(out: Path) -> list[int]:
+    return [r["step"] for r in _rows(out) if "loss" in r]
+
+
+def _run_ok(cmd) -> subprocess.CompletedProcess:
+    r = subprocess.run(cmd, env=ENV, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return r
+
+
+def _start_until(cmd, line_has: str) -> subprocess.Popen:
+    """Start a run and read its stdout line by line until a line contains ``line_has``."""
+    proc = subprocess.Popen(cmd, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    for line in proc.stdout:
+        if line_has in line:
+            return proc
+    proc.wait()
+    raise AssertionError(f"the run ended (exit {proc.returncode}) before printing {line_has!r}")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def test_cli_trains_checkpoints_and_policy_acts(dataset, tiny_model_dir, tmp_path):
@@ -140,6 +178,15 @@ def test_cli_trains_checkpoints_and_policy_acts(dataset, tiny_model_dir, tmp_pat
     assert any("val/l1" in x and "val/repair_rate" in x for x in rows)
     last = (out / "checkpoints" / "last").resolve()
     assert last.name == "step_000004"
+    assert f"saved {out / 'checkpoints' / 'step_000002'}" in r.stdout  # one line per checkpoint
+    assert saved["policy"]["images"]["camera_shape"] == [32, 32]  # the dataset's frames are 32x32
+    assert json.loads((last / "vla0_config.json").read_text())["images"]["camera_shape"] == [32, 32]
+    # the weights are stored once: at the root (what the policy and a resume load), not in training_state
+    state = last / "training_state"
+    assert not [f.name for f in state.iterdir() if f.name.startswith(("model", "pytorch_model"))]
+    weights = (last / "model.safetensors").stat().st_size
+    state_bytes = sum(f.stat().st_size for f in state.rglob("*") if f.is_file())
+    assert state_bytes < 3 * weights  # AdamW's two moments; no third copy of the weights
     from vla0.policy import Policy
 
     policy = Policy.from_pretrained(last, device="cpu")
@@ -154,50 +201,129 @@ def test_cli_trains_checkpoints_and_policy_acts(dataset, tiny_model_dir, tmp_pat
     assert again.returncode == 2 and "pass --resume" in again.stderr
 
 
+@pytest.mark.slow
 def test_sigkill_and_resume_reproduces_the_losses(dataset, tiny_model_dir, tmp_path):
     steps = 8
     ref = tmp_path / "uninterrupted"
-    r = subprocess.run(_train_cmd(dataset, tiny_model_dir, ref, steps), env=ENV, capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr[-3000:]
+    _run_ok(_train_cmd(dataset, tiny_model_dir, ref, steps))
 
-    out = tmp_path / "killed"
-    proc = subprocess.Popen(_train_cmd(dataset, tiny_model_dir, out, steps), env=ENV,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
-    deadline = time.time() + 300
-    while time.time() < deadline:  # kill once step 4 is checkpointed and step 5 has been logged
-        if (out / "checkpoints" / "step_000004").is_dir() and max(_losses(out), default=0) >= 5:
-            break
-        if proc.poll() is not None:
-            break
-        time.sleep(0.05)
+    out = tmp_path / "killed"  # a budget it cannot reach before the kill; the resume sets the real one
+    proc = _start_until(_train_cmd(dataset, tiny_model_dir, out, 1000), f"saved {out / 'checkpoints' / 'step_000004'}")
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    assert max(_losses(out)) < steps, "the run finished before it could be killed"
-    r = subprocess.run(_train_cmd(dataset, tiny_model_dir, out, steps, ["--resume"]), env=ENV,
-                       capture_output=True, text=True)  # fmt: skip
-    assert r.returncode == 0, r.stderr[-3000:]
+    r = _run_ok(_resume_cmd(out, steps))
     assert "resumed from" in r.stdout
     a, b = _losses(ref), _losses(out)
-    assert sorted(a) == sorted(b) == list(range(1, steps + 1))
+    assert _logged_steps(out) == list(range(1, steps + 1))  # no step logged twice
     assert [a[s] for s in a] == [b[s] for s in a]  # bit-identical on the CPU
 
 
-def test_two_gloo_processes_see_disjoint_shards(dataset, tiny_model_dir, tmp_path):
+@pytest.mark.slow
+@pytest.mark.parametrize("extra", [["--train.lora-rank", "4"], ["--train.grad-accum", "2"]], ids=["lora", "accum"])
+def test_stop_and_resume_reproduces_the_losses(dataset, tiny_model_dir, tmp_path, extra):
+    ref, out = tmp_path / "ref", tmp_path / "resumed"
+    _run_ok(_train_cmd(dataset, tiny_model_dir, ref, 4, extra))
+    _run_ok(_train_cmd(dataset, tiny_model_dir, out, 2, extra))
+    state = out / "checkpoints" / "last" / "training_state"
+    assert not (state / "model.safetensors").exists()
+    if "--train.lora-rank" in extra:  # the root holds merged weights: the adapters live in training_state
+        from safetensors import safe_open
+
+        with safe_open(str(state / "adapters.safetensors"), "pt") as f:
+            assert f.keys() and all("lora_" in k for k in f.keys())
+    r = _run_ok(_resume_cmd(out, 4))
+    assert "resumed from" in r.stdout and "at step 2" in r.stdout
+    assert _logged_steps(out) == [1, 2, 3, 4]
+    assert _losses(ref) == _losses(out)
+
+
+@pytest.mark.slow
+def test_resume_refuses_a_dataset_whose_actions_changed(tiny_model_dir, tmp_path):
+    data = make_dataset(tmp_path / "data", episodes=2, length=8, dims=4)
+    out = tmp_path / "run"
+    _run_ok(_train_cmd(data, tiny_model_dir, out, 2))
+    shutil.rmtree(data)
+    make_dataset(data, episodes=2, length=8, dims=5)  # same folder, now 5-D
+    r = subprocess.run(_resume_cmd(out, 4), env=ENV, capture_output=True, text=True)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "trained on 4-D actions" in r.stderr and "now has 5-D" in r.stderr
+    assert len(json.loads((out / "checkpoints" / "last" / "vla0_config.json").read_text())["action"]["low"]) == 4
+
+
+@pytest.mark.slow
+def test_a_second_training_into_the_same_folder_is_refused(dataset, tiny_model_dir, tmp_path):
+    out = tmp_path / "busy"
+    first = _start_until(_train_cmd(dataset, tiny_model_dir, out, 1000), "saved ")
+    try:
+        for extra in ([], ["--resume"]):
+            r = subprocess.run(_train_cmd(dataset, tiny_model_dir, out, 4, extra), env=ENV, capture_output=True,
+                               text=True)  # fmt: skip
+            assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr[-2000:]
+            assert "in use by vla0 train" in r.stderr and f"pid {first.pid}" in r.stderr
+        assert first.poll() is None  # the first run was not disturbed
+    finally:
+        first.kill()
+        first.wait()
+
+
+@pytest.mark.slow
+def test_a_full_disk_during_a_save_is_one_line_and_keeps_the_last_checkpoint(dataset, tiny_model_dir, tmp_path):
+    out = tmp_path / "full"
+    argv = _train_cmd(dataset, tiny_model_dir, out, 4)[3:]
+    script = (  # the second checkpoint's write fails as a full disk does
+        "import errno, sys, vla0.config as c\n"
+        "orig, calls = c.PolicyConfig.save, []\n"
+        "def save(self, folder):\n"
+        "    calls.append(folder)\n"
+        "    if len(calls) == 2:\n"
+        "        raise OSError(errno.ENOSPC, 'No space left on device')\n"
+        "    return orig(self, folder)\n"
+        "c.PolicyConfig.save = save\n"
+        "from vla0.cli import main\n"
+        f"sys.exit(main({argv!r}))\n"
+    )
+    r = subprocess.run([sys.executable, "-c", script], env=ENV, capture_output=True, text=True)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr[-3000:]
+    errors = re.findall(r"vla0 train: error: .*", r.stderr)
+    assert len(errors) == 1 and errors[0].startswith("vla0 train: error: cannot write the checkpoint")
+    line = errors[0]
+    assert ".tmp-step_000004" in line and "No space left on device" in line
+    assert f"the last checkpoint {(out / 'checkpoints' / 'step_000002').resolve()} is intact" in line
+    assert not (out / "checkpoints" / ".tmp-step_000004").exists()
+    assert (out / "checkpoints" / "last").resolve().name == "step_000002"
+
+
+@pytest.mark.slow
+def test_two_gloo_processes_see_disjoint_shards_and_the_same_lr(dataset, tiny_model_dir, tmp_path):
+    steps, flags = 6, ["--train.grad-accum", "2", "--train.schedule", "cosine", "--train.warmup-steps", "2"]
+    single = tmp_path / "single"
+    _run_ok(_train_cmd(dataset, tiny_model_dir, single, steps, flags))
     out = tmp_path / "ddp"
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29533",
-           "-m", "vla0.cli", *_train_cmd(dataset, tiny_model_dir, out, 3, ["--train.record-samples", "true",
-                                                                             "--train.grad-accum", "2"])[3:]]  # fmt: skip
-    r = subprocess.run(cmd, env=ENV, capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stderr[-3000:]
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-addr", "127.0.0.1",
+           "--master-port", str(_free_port()), "-m", "vla0.cli",
+           *_train_cmd(dataset, tiny_model_dir, out, steps, [*flags, "--train.record-samples", "true"])[3:]]  # fmt: skip
+    _run_ok(cmd)
+    # the lr is a function of the optimizer step only: the same on 1 and 2 processes, and the schedule's
+    lr = {r["step"]: r["lr"] for r in _rows(single) if "lr" in r}
+    assert {r["step"]: r["lr"] for r in _rows(out) if "lr" in r} == lr
+    base, warm = 1e-3, 2
+
+    def expected(k):  # the lr after k optimizer steps (one scheduler step each, not one per micro-batch)
+        if k < warm:
+            return base * (k + 1) / warm
+        return base * 0.5 * (1 + math.cos(math.pi * min(1.0, (k - warm) / (steps - warm))))
+
+    assert [lr[s] for s in range(1, steps + 1)] == pytest.approx([expected(s) for s in range(1, steps + 1)])
+    assert lr[steps] == pytest.approx(0.0) and lr[steps // 2] > 0.25 * base
     seen = {}
     for rank in (0, 1):
         rows = [json.loads(x) for x in (out / f"samples_rank{rank}.jsonl").read_text().splitlines()]
         seen[rank] = [tuple(row["indices"]) for row in rows]
-    assert len(seen[0]) == len(seen[1]) == 3 * 2  # 3 steps x 2 accumulated micro-batches
+    assert len(seen[0]) == len(seen[1]) == steps * 2  # steps x 2 accumulated micro-batches
     for s0, s1 in zip(seen[0], seen[1]):
         assert not set(s0) & set(s1)
-    everything = [i for rank in (0, 1) for batch in seen[rank] for i in batch]
-    assert len(everything) == len(set(everything)) == 3 * 2 * 2 * 2  # no frame twice within the epoch
+    everything = [i for rank in (0, 1) for batch in seen[rank][:9] for i in batch]
+    assert len(everything) == len(set(everything)) == 9 * 2 * 2  # epoch 0: all 36 frames, each once
     assert (out / "checkpoints" / "last" / "model.safetensors").is_file()
 
 

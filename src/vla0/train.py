@@ -6,12 +6,15 @@ Launch with ``vla0 train ...`` (one process) or ``accelerate launch -m vla0.cli 
   run_config.json          the resolved configuration
   metrics.jsonl, tb/       losses, learning rate, samples/s, validation
   checkpoints/step_NNNNNN  policy checkpoints (weights + processor + vla0_config.json)
-                           with training_state/ (optimizer, scheduler, RNG, data position)
+                           with training_state/ (optimizer, scheduler, RNG, data position;
+                           LoRA: the adapters). The weights are stored once, at the root.
   checkpoints/last         link to the newest complete checkpoint
+  .vla0.lock               held by the running training (one writer per run folder)
 
-Checkpoints are written to a temporary folder and renamed into place, so a crash never
-leaves a broken ``last``. ``--resume`` continues from ``last`` exactly: on the CPU a run
-killed and resumed logs the same losses as one that was never interrupted.
+Checkpoints are written to a temporary folder and renamed into place, so a crash (or a full
+disk) never leaves a broken ``last``. ``--resume`` continues from ``last`` exactly, with the
+run's own configuration: on the CPU a run killed and resumed logs the same losses as one that
+was never interrupted.
 """
 
 from __future__ import annotations
@@ -336,55 +339,57 @@ def _train(cfg: RunConfig, resume: bool, accelerator, out: Path) -> Path:
     from tqdm.auto import tqdm
 
     bar = tqdm(total=total, initial=step, disable=not main, desc="train", dynamic_ncols=True)
-    module.train()
-    it = iter(loader)
-    t_last, samples_since = time.perf_counter(), 0
-    data_time = compute_time = 0.0
-    while step < total:
-        losses = []
-        for _ in range(tc.grad_accum):
-            t0 = time.perf_counter()
-            batch, indices = next(it)
-            t1 = time.perf_counter()
-            with accelerator.accumulate(module):
-                loss = module(**{k: v.to(accelerator.device) for k, v in batch.items()})
-                accelerator.backward(loss)
-                if tc.max_grad_norm > 0 and accelerator.sync_gradients:
-                    accelerator.clip_grad_norm_(module.parameters(), tc.max_grad_norm)
-                optimizer.step()  # a no-op on all but the last micro-batch
-                if accelerator.sync_gradients:
-                    scheduler.step()  # once per optimizer step, whatever the world size
-                optimizer.zero_grad()
-            losses.append(loss.detach())
-            data_time += t1 - t0
-            compute_time += time.perf_counter() - t1
-            samples_since += len(indices) * world
-            if tc.record_samples:
-                with open(out / f"samples_rank{rank}.jsonl", "a") as f:
-                    f.write(json.dumps({"step": step, "indices": indices}) + "\n")
-        step += 1
-        step_loss = accelerator.reduce(torch.stack(losses).mean(), reduction="mean").item()
-        bar.update(1)
-        if step % tc.log_every == 0 or step == total:
-            now = time.perf_counter()
-            rate = samples_since / (now - t_last)
-            logger.log(step, {"loss": step_loss, "lr": scheduler.get_last_lr()[0], "samples_per_s": rate,
-                              "data_s": data_time, "compute_s": compute_time})  # fmt: skip
-            bar.set_postfix(loss=f"{step_loss:.4f}", sps=f"{rate:.1f}")
-            t_last, samples_since, data_time, compute_time = now, 0, 0.0, 0.0
-        do_val = len(val_frames) and ((tc.val_every and step % tc.val_every == 0) or step == total)
-        if do_val:
-            metrics = _validate(accelerator, module, model, model_path, tc, train_ds.ds, info, val_frames)
-            if main:
-                logger.log(step, metrics)
-            accelerator.wait_for_everyone()
-            module.train()
-        if step % tc.save_every == 0 or step == total:
-            _save(accelerator, module, model, out, step, tc.keep_last, lora=bool(tc.lora_rank))
-            if main:
-                tqdm.write(f"saved {checkpoint_dir(out) / f'step_{step:06d}'}")  # one line per checkpoint
-    bar.close()
-    logger.close()
+    try:
+        module.train()
+        it = iter(loader)
+        t_last, samples_since = time.perf_counter(), 0
+        data_time = compute_time = 0.0
+        while step < total:
+            losses = []
+            for _ in range(tc.grad_accum):
+                t0 = time.perf_counter()
+                batch, indices = next(it)
+                t1 = time.perf_counter()
+                with accelerator.accumulate(module):
+                    loss = module(**{k: v.to(accelerator.device) for k, v in batch.items()})
+                    accelerator.backward(loss)
+                    if tc.max_grad_norm > 0 and accelerator.sync_gradients:
+                        accelerator.clip_grad_norm_(module.parameters(), tc.max_grad_norm)
+                    optimizer.step()  # a no-op on all but the last micro-batch
+                    if accelerator.sync_gradients:
+                        scheduler.step()  # once per optimizer step, whatever the world size
+                    optimizer.zero_grad()
+                losses.append(loss.detach())
+                data_time += t1 - t0
+                compute_time += time.perf_counter() - t1
+                samples_since += len(indices) * world
+                if tc.record_samples:
+                    with open(out / f"samples_rank{rank}.jsonl", "a") as f:
+                        f.write(json.dumps({"step": step, "indices": indices}) + "\n")
+            step += 1
+            step_loss = accelerator.reduce(torch.stack(losses).mean(), reduction="mean").item()
+            bar.update(1)
+            if step % tc.log_every == 0 or step == total:
+                now = time.perf_counter()
+                rate = samples_since / (now - t_last)
+                logger.log(step, {"loss": step_loss, "lr": scheduler.get_last_lr()[0], "samples_per_s": rate,
+                                  "data_s": data_time, "compute_s": compute_time})  # fmt: skip
+                bar.set_postfix(loss=f"{step_loss:.4f}", sps=f"{rate:.1f}")
+                t_last, samples_since, data_time, compute_time = now, 0, 0.0, 0.0
+            do_val = len(val_frames) and ((tc.val_every and step % tc.val_every == 0) or step == total)
+            if do_val:
+                metrics = _validate(accelerator, module, model, model_path, tc, train_ds.ds, info, val_frames)
+                if main:
+                    logger.log(step, metrics)
+                accelerator.wait_for_everyone()
+                module.train()
+            if step % tc.save_every == 0 or step == total:
+                _save(accelerator, module, model, out, step, tc.keep_last, lora=bool(tc.lora_rank))
+                if main:
+                    tqdm.write(f"saved {checkpoint_dir(out) / f'step_{step:06d}'}")  # one line per checkpoint
+    finally:
+        bar.close()
+        logger.close()
     return last_checkpoint(out)
 
 
