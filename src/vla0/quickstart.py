@@ -87,6 +87,8 @@ def make_demos(cfg: QuickstartConfig, out: Path) -> Path:
     if cfg.demos_dataset:
         return check_demos_dataset(cfg)
     folder = out / "demos"
+    if (folder / mw.DEMOS_META_FILE).is_file() and "settings" not in mw.load_demos_meta(folder):
+        return folder  # recorded by an older vla0, which kept no settings to compare: reused as it did
     if not (folder / mw.DEMOS_META_FILE).is_file():
         _log(f"recording {cfg.demos} expert demonstrations per task: {', '.join(cfg.tasks)}")
     # a finished dataset of these settings is reused, an unfinished one restarted, other settings refused
