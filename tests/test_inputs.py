@@ -198,6 +198,14 @@ def test_instruction_longer_than_the_model_positions_is_refused(tiny_model):
         tiny_model.predict([s])
 
 
+def test_prompt_limit_is_capped_where_the_model_has_many_positions(tiny_model):
+    from vla0.encoder import MAX_SEQUENCE_TOKENS, SampleEncoder
+
+    assert tiny_model.encoder.max_tokens == 4096  # the tiny model's max_position_embeddings
+    enc = SampleEncoder(tiny_model.processor, tiny_model.config, max_positions=128_000)  # Qwen2.5-VL-3B's
+    assert enc.max_tokens == MAX_SEQUENCE_TOKENS == 8192
+
+
 def test_state_of_the_wrong_size_names_the_state(tiny_model_dir):
     from vla0.model import VLA0Model
 

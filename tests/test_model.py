@@ -38,7 +38,7 @@ def overfit(tiny_model_dir):
 
 def test_training_overfits_a_fixed_batch(overfit):
     _, _, losses = overfit
-    assert losses[0] > 5.0  # random init over a 151k vocabulary
+    assert losses[0] > 5.0  # random init over a 512-token vocabulary: ln 512 = 6.2
     assert losses[-1] < 0.25 * losses[0]
     assert np.mean(losses[-5:]) < np.mean(losses[:5])
 
