@@ -5,7 +5,9 @@ B = 1000). One training step and one constrained chunk generation; prints a mark
 
     OMP_WAIT_POLICY=PASSIVE .venv/bin/python benchmarks/real_shapes.py [--dtype bfloat16] [--optimizer sgd]
 
-Peak memory is the process's peak resident set (``ru_maxrss``) after each phase.
+Peak memory is the process's peak resident set (``ru_maxrss``) after each phase. Times are
+wall clock, with the process's CPU seconds beside them: on a shared machine the wall time
+depends on the neighbours, the CPU time much less.
 """
 
 from __future__ import annotations
@@ -27,6 +29,20 @@ GIB = 1024**3
 def peak_rss() -> int:
     """Peak resident set of this process so far, in bytes (Linux reports KiB)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+class Timer:
+    """Wall and CPU seconds of a block."""
+
+    def __enter__(self):
+        self.wall, self.cpu = time.perf_counter(), time.process_time()
+        return self
+
+    def __exit__(self, *exc):
+        self.wall, self.cpu = time.perf_counter() - self.wall, time.process_time() - self.cpu
+
+    def __str__(self):
+        return f"{self.wall:.1f} s ({self.cpu:.1f} s CPU)"
 
 
 def libero_sample(rng: np.random.Generator, actions: bool = True) -> dict:
@@ -53,41 +69,41 @@ def main():
     from vla0.tiny import count_parameters
 
     dtype = getattr(torch, args.dtype)
-    rows = []
-    t = time.perf_counter()
-    vlm = build_qwen25_vl_3b(args.layers, dtype=dtype)
-    processor = build_qwen25_vl_3b_processor()
-    config = libero_policy()
-    config.action.low, config.action.high = [-1.0] * 7, [1.0] * 7
-    model = VLA0Model(vlm, processor, config)
-    build_s = time.perf_counter() - t
+    with Timer() as build:
+        vlm = build_qwen25_vl_3b(args.layers, dtype=dtype)
+        processor = build_qwen25_vl_3b_processor()
+        config = libero_policy()
+        config.action.low, config.action.high = [-1.0] * 7, [1.0] * 7
+        model = VLA0Model(vlm, processor, config)
     n_params = count_parameters(vlm)
     assert n_params == expected_parameters(args.layers)["total"], "transformers built other shapes than published"
     rss_build = peak_rss()
 
     rng = np.random.default_rng(0)
-    feats = [model.encode(libero_sample(rng), train=True, rng=rng) for _ in range(args.batch_size)]
-    f = feats[0]
-    image_id = vlm.config.image_token_id
-    vision = int((f["input_ids"] == image_id).sum())
+    samples = [libero_sample(rng) for _ in range(args.batch_size)]
+    feats = [model.encode(s, train=True, rng=rng) for s in samples]
+    f, chat = feats[0], model.chat
+    vision = int((f["input_ids"] == vlm.config.image_token_id).sum())
     supervised = int((f["labels"] != -100).sum())
     total = len(f["input_ids"])
+    tail = len(chat.end_ids) + len(chat.trailer_ids)
+    n_action = len(model.codec.encode(samples[0]["actions"]))  # one token per digit or space
+    masked = n_action + len(chat.end_ids) - supervised  # the masked action augmentation's "?" tokens
+    prompt_text = total - tail - n_action - vision
     batch = model.collate(feats)
     opt_cls = torch.optim.SGD if args.optimizer == "sgd" else torch.optim.AdamW
     opt = opt_cls(vlm.parameters(), lr=1e-5)
     vlm.train()
-    t = time.perf_counter()
-    loss = model.loss(batch)
-    loss.backward()
-    opt.step()
-    opt.zero_grad(set_to_none=True)
-    step_s = time.perf_counter() - t
+    with Timer() as step:
+        loss = model.loss(batch)
+        loss.backward()
+        opt.step()
+        opt.zero_grad(set_to_none=True)
     rss_step = peak_rss()
     del opt
 
-    t = time.perf_counter()
-    results, texts = model.predict([libero_sample(rng, actions=False)])
-    gen_s = time.perf_counter() - t
+    with Timer() as gen:
+        results, texts = model.predict([libero_sample(rng, actions=False)])
     gen_tokens = len(model.tokenizer.encode(texts[0], add_special_tokens=False))
     rss_gen = peak_rss()
 
@@ -96,11 +112,11 @@ def main():
         ("model", f"{MODEL_ID} config, text layers cut to {args.layers} of 36, random weights, {args.dtype}"),
         ("parameters", f"{n_params:,} (vision {parts['vision']:,}, embedding {parts['embedding']:,}, "
                        f"text layers {parts['text_layers']:,}); all 36 layers: {expected_parameters()['total']:,}"),
-        ("tokens per training sample", f"{total} = {total - vision - supervised} text prompt + {vision} vision "
-                                       f"+ {supervised} supervised (action + end of turn)"),
-        ("training step", f"{step_s:.1f} s (batch {args.batch_size}, loss {loss.item():.2f}, {args.optimizer})"),
-        ("chunk generation", f"{gen_s:.1f} s ({gen_tokens} tokens, chunk {list(results[0].actions.shape)})"),
-        ("build", f"{build_s:.1f} s"),
+        ("tokens per training sample", f"{total} = {prompt_text} prompt text + {vision} vision + {n_action} action "
+                                       f"+ {tail} end of turn; {supervised} in the loss after masking {masked}"),
+        ("training step", f"{step} (batch {args.batch_size}, loss {loss.item():.2f}, {args.optimizer})"),
+        ("chunk generation", f"{gen} ({gen_tokens} tokens, chunk {list(results[0].actions.shape)})"),
+        ("build", f"{build}"),
         ("peak memory", f"{rss_build / GIB:.1f} GiB built, {rss_step / GIB:.1f} GiB after the step, "
                         f"{rss_gen / GIB:.1f} GiB after generation"),
         ("threads", f"{args.threads}"),

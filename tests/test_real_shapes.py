@@ -17,8 +17,10 @@ import torch
 from vla0.chat import IGNORE
 from vla0.config import libero_policy
 from vla0.shapes import (
+    IMAGE_PROCESSOR,
     PUBLISHED_PARAMETERS,
     TEXT,
+    TOKEN_IDS,
     build_qwen25_vl_3b,
     build_qwen25_vl_3b_processor,
     expected_parameters,
@@ -59,6 +61,25 @@ def test_published_config_builds_the_published_architecture():
         _numel(vlm.model.language_model.layers[0]))  # fmt: skip
 
 
+def test_published_processor_settings_and_token_ids(tokenizer):
+    from PIL import Image
+
+    from vla0.encoder import pin_image_size
+
+    processor = build_qwen25_vl_3b_processor(tokenizer)
+    ip = processor.image_processor
+    assert ip.size == {"shortest_edge": IMAGE_PROCESSOR["min_pixels"], "longest_edge": IMAGE_PROCESSOR["max_pixels"]}
+    assert list(ip.image_mean) == IMAGE_PROCESSOR["image_mean"] and list(ip.image_std) == IMAGE_PROCESSOR["image_std"]
+    # The config's special-token ids are the real tokenizer's: the image tokens land where the model looks.
+    names = {"image_token_id": "<|image_pad|>", "video_token_id": "<|video_pad|>",
+             "vision_start_token_id": "<|vision_start|>", "vision_end_token_id": "<|vision_end|>"}  # fmt: skip
+    assert {k: tokenizer.convert_tokens_to_ids(t) for k, t in names.items()} == TOKEN_IDS
+    assert tokenizer.convert_tokens_to_ids("<|im_end|>") == TEXT["eos_token_id"]
+    pin_image_size(processor, 224, 448)  # the LIBERO preset: two 224 crops side by side
+    out = ip(images=[Image.new("RGB", (448, 224))], return_tensors="pt")
+    assert out["image_grid_thw"].tolist() == [[1, 16, 32]]  # 16 x 32 patches of 14 px -> 8 x 16 = 128 tokens
+
+
 def _libero_sample(rng, actions=True):
     s = {"images": {c: rng.integers(0, 256, (256, 256, 3), dtype=np.uint8) for c in CAMERAS},
          "instruction": "put the black bowl on the plate"}  # fmt: skip
@@ -74,13 +95,13 @@ def _peak_rss_gib() -> float:
 
 
 @pytest.mark.slow
-def test_real_shapes_one_training_step_and_one_chunk(capsys):
+def test_real_shapes_one_training_step_and_one_chunk(tokenizer, capsys):
     import time
 
     from vla0.model import VLA0Model
 
     vlm = build_qwen25_vl_3b(LAYERS, dtype=torch.bfloat16)
-    processor = build_qwen25_vl_3b_processor()
+    processor = build_qwen25_vl_3b_processor(tokenizer)
     config = libero_policy()
     config.action.low, config.action.high = [-1.0] * 7, [1.0] * 7
     model = VLA0Model(vlm, processor, config)
