@@ -25,6 +25,8 @@ metaworld and mujoco are imported inside functions, so importing this module is 
 from __future__ import annotations
 
 import json
+import os
+import sys
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -138,6 +140,8 @@ class MetaWorldEnv:
 
     def __init__(self, task: str, seed: int, *, image_size: int = DEFAULT_IMAGE_SIZE,
                  cameras: Sequence[str] = DEFAULT_CAMERAS, full_state: bool = False):
+        if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
+            os.environ.setdefault("MUJOCO_GL", "egl")  # read at mujoco's import; its default (glfw) needs X
         import mujoco
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
 
