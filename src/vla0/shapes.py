@@ -70,9 +70,10 @@ IMAGE_PROCESSOR = dict(
     image_std=[0.26862954, 0.26130258, 0.27577711],
 )
 
-# Parameters of the whole published model (3.75B), from the model card's size and the
-# per-module counts of the published model's summary (vision block 19,702,200; decoder
-# layer 77,076,992); expected_parameters() must reproduce it from the shapes above.
+# Parameters of the whole published model: the hub lists 3.75B; the exact figure is the sum
+# of the per-module counts in a public summary of the model (patch embedding 1,505,280,
+# vision block 19,702,200, merger 36,708,608, decoder layer 77,076,992, embedding
+# 311,164,928, final norm 2,048). expected_parameters() must reproduce it from the shapes above.
 PUBLISHED_PARAMETERS = 3_754_622_976
 
 
