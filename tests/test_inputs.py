@@ -254,3 +254,17 @@ def test_image_size_rule_comes_from_the_processor(processor):
     with pytest.raises(UserError, match=r"image size 100x200 does not fit Qwen2_5_VLProcessor: sides must be "
                                         r"multiples of 28 \(patch 14 x merge 2\)"):  # fmt: skip
         SampleEncoder(_own_copy(processor), cfg)
+
+
+def test_pinning_sets_the_qwen_pixel_budget(processor):
+    """transformers 5 keeps ``size`` as a SizeDict (not a dict): the budget must still be set."""
+    from vla0.encoder import SampleEncoder
+
+    p = _own_copy(processor)
+    SampleEncoder(p, make_policy_config("unused", size=56))  # tiled: 56 x 112
+    size = p.image_processor.size
+    edges = (size["shortest_edge"], size["longest_edge"]) if isinstance(size, dict) else (size.shortest_edge,
+                                                                                        size.longest_edge)  # fmt: skip
+    assert edges == (56 * 112, 56 * 112)  # min = max pixels (stock: 3136 .. 1003520)
+    out = p.image_processor(images=[Image.fromarray(np.zeros((56, 112, 3), np.uint8))], return_tensors="pt")
+    assert out["image_grid_thw"].tolist() == [[1, 4, 8]]

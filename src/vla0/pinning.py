@@ -34,17 +34,6 @@ def _is_idefics3(processor, ip) -> bool:
     return hasattr(processor, "image_seq_len") and hasattr(ip, "max_image_size") and hasattr(ip, "do_image_splitting")
 
 
-def size_multiple(processor) -> int | None:
-    """The image side must be a multiple of this (None: the family has no such rule)."""
-    ip = getattr(processor, "image_processor", None)
-    if _is_qwen_vl(ip):
-        return int(ip.patch_size) * int(ip.merge_size)
-    if _is_idefics3(processor, ip):
-        cell = _idefics3_cell(processor, ip)
-        return int(cell) if cell is not None else None
-    return None
-
-
 def _idefics3_cell(processor, ip) -> float | None:
     """Pixels per image-token row: native side / sqrt(image_seq_len), when that is exact."""
     native = _edge(ip.max_image_size, "longest_edge")
