@@ -149,6 +149,8 @@ BAD_CHECKPOINTS = [
     ("config.json 2 -> 4 layers", _edit_json("config.json", _more_layers), r"do not match its config.json: 24 weight\(s\) missing"),
     ("config.json wider MLP", _edit_json("config.json", _wider), "do not match its config.json"),
     ("config.json not JSON", lambda f: (f / "config.json").write_text("{oops"), r"config.json is not valid JSON"),
+    ("config.json layers a string", _edit_json("config.json", lambda c: c["text_config"].__setitem__("num_hidden_layers", "two")),
+     "config.json is not a valid model config: .*num_hidden_layers"),
     ("truncated safetensors", _truncate, r"model.safetensors is not a readable safetensors file"),
     ("empty safetensors", lambda f: (f / "model.safetensors").write_bytes(b""), "may be truncated or empty"),
     ("vla0_config.json not JSON", lambda f: (f / "vla0_config.json").write_text("nope"), "vla0_config.json is not valid JSON"),

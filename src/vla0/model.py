@@ -53,14 +53,18 @@ def _check_folder_files(folder: Path) -> None:
     if not isinstance(data, dict):
         raise UserError(f"{cfg} must hold a JSON object, got {type(data).__name__}")
     weights = sorted(folder.glob("*.safetensors"))
-    if not weights:
-        raise UserError(f"{folder} holds no *.safetensors weights")
+    if not weights and not list(folder.glob("*.bin")):
+        raise UserError(f"{folder} holds no weights (*.safetensors)")
     for w in weights:
         try:
             with safe_open(str(w), "pt") as f:
                 f.keys()
         except Exception as e:  # SafetensorError is not exported under a stable name
             raise UserError(f"{w} is not a readable safetensors file ({e}); it may be truncated or empty") from e
+
+
+def _one_line(e: Exception) -> str:
+    return " ".join(line.strip() for line in str(e).splitlines() if line.strip())[:300]
 
 
 def _check_loading_info(name: str, info: dict) -> None:
@@ -81,6 +85,7 @@ def load_vlm(name_or_path: str, dtype=None, device=None, strict: bool | None = N
     ``strict`` (default: for local folders) refuses weights that do not match the config:
     without it, transformers initialises what is missing at random and carries on.
     """
+    from huggingface_hub.errors import StrictDataclassError
     from transformers import AutoModelForImageTextToText, AutoProcessor
 
     if not name_or_path:
@@ -96,8 +101,10 @@ def load_vlm(name_or_path: str, dtype=None, device=None, strict: bool | None = N
         vlm, info = AutoModelForImageTextToText.from_pretrained(
             name_or_path, dtype=dtype or torch.float32, output_loading_info=True
         )
+    except StrictDataclassError as e:  # a config.json field of the wrong type or value
+        raise UserError(f"{name_or_path}: config.json is not a valid model config: {_one_line(e)}") from e
     except (OSError, ValueError, TypeError, KeyError) as e:
-        raise UserError(f"cannot load the VLM {name_or_path!r}: {str(e).splitlines()[0]}") from e
+        raise UserError(f"cannot load the VLM {name_or_path!r}: {_one_line(e)}") from e
     except RuntimeError as e:  # transformers raises it for weights whose shapes differ from config.json
         raise UserError(f"the weights in {name_or_path} do not match its config.json (shapes differ)") from e
     if strict:
