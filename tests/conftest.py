@@ -10,7 +10,7 @@ template. ``smolvlm_model_dir``: a tiny random SmolVLM2 (another model family, s
 
 import os
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch is imported (ENV.md's thread trap)
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch is imported: OpenMP's busy-waiting threads starve other processes on few cores
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 

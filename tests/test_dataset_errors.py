@@ -88,6 +88,17 @@ def test_mistyped_relative_folder_says_no_such_folder_first(good, tmp_path, monk
     assert "\n" not in text
 
 
+def test_unfinished_demo_datasets_are_named_as_such(good, tmp_path):
+    # `vla0 demos` builds OUT.partial and marks its record complete: false until it renames it to OUT
+    (tmp_path / "demos.partial" / "dataset").mkdir(parents=True)
+    with pytest.raises(UserError, match=r"dataset .*demos is not finished: `vla0 demos` was recording it in .*demos\.partial"):
+        open_dataset(DataConfig(dataset=str(tmp_path / "demos")), None, horizon=2)
+    root = shutil.copytree(good, tmp_path / "ds")
+    (root / "meta" / "vla0_demos.json").write_text(json.dumps({"complete": False, "tasks": {}}))
+    with pytest.raises(UserError, match=r"is unfinished \(complete: false in .*vla0_demos\.json\); rerun"):
+        open_dataset(DataConfig(dataset=str(root)), None, horizon=2)
+
+
 @pytest.mark.parametrize("version", ["v2.0", "v2.1"])
 def test_lerobot_refusing_old_data_gives_the_conversion_message(good, tmp_path, version):
     # The path of a hub download, where no local check ran first: lerobot's own refusal (for v2.0 a

@@ -80,13 +80,30 @@ class DatasetInfo:
 
 def _resolve_source(name: str) -> tuple[str, Path | None]:
     path = Path(name).expanduser()
+    partial = path.with_name(path.name + ".partial")
+    if not path.exists() and partial.is_dir():
+        raise UserError(f"dataset {name} is not finished: `vla0 demos` was recording it in {partial} and was "
+                        "killed or failed; rerun that command")  # fmt: skip
     if path.exists():
+        _check_complete(path)
         if not (path / "meta" / "info.json").is_file():
             raise UserError(f"{name} is not a LeRobot dataset folder (meta/info.json is missing)")
         return f"local/{path.resolve().name}", path.resolve()
     if name.startswith((".", "/", "~")) or name.count("/") != 1:
         raise UserError(f"dataset {name!r} not found: no such folder, and not a hub id of the form owner/name")
     return name, None
+
+
+def _check_complete(root: Path) -> None:
+    """A dataset that vla0 is still writing (or that a killed writer left) says so in its record."""
+    record = root / "meta" / "vla0_demos.json"
+    try:
+        complete = json.loads(record.read_text()).get("complete", True) if record.is_file() else True
+    except (OSError, ValueError, AttributeError):
+        raise UserError(f"{record} is damaged (not a JSON object)") from None
+    if complete is False:
+        raise UserError(f"dataset {root} is unfinished (complete: false in {record}); rerun the `vla0 demos` "
+                        "command that made it")  # fmt: skip
 
 
 def _read_info(root: Path) -> dict:
