@@ -251,12 +251,22 @@ def test_shards_partition_and_merge_equal_one_run(tmp_path):
 # ---------------------------------------------------------------- init states
 
 
+def _official_wheel() -> str:
+    """hf-libero's wheel (the original LIBERO init-state files), downloaded by scripts/setup-venv.sh."""
+    import glob
+    import sys
+
+    found = os.environ.get("VLA0_HF_LIBERO_WHEEL") or next(iter(sorted(glob.glob(f"{sys.prefix}/share/vla0/hf_libero-*.whl"))), None)
+    assert found, ("no hf-libero wheel for the exact init-state check: run scripts/setup-venv.sh (it downloads it) "
+                   "or set VLA0_HF_LIBERO_WHEEL")  # fmt: skip
+    return found
+
+
 def test_init_states_match_official(monkeypatch):
-    report = L.check_init_states()
-    assert report["ok"] and report["tasks"] == 40 and report["identical"] == 40
-    wheel = os.environ.get("VLA0_HF_LIBERO_WHEEL")  # `pip download --no-deps hf-libero`: exact comparison
-    if wheel:
-        assert L.check_init_states(wheel)["identical"] == 40
+    exact = L.check_init_states(_official_wheel())  # byte for byte against the original files
+    assert exact["ok"] and exact["tasks"] == 40 and exact["identical"] == 40, exact["mismatches"][:3]
+    report = L.check_init_states()  # the digests kept in the module agree with them
+    assert report["ok"] and report["identical"] == 40
     monkeypatch.setitem(L.OFFICIAL_DIGESTS, "libero_goal/3", "0" * 16)
     report = L.check_init_states(suites=["libero_goal"])
     assert not report["ok"] and [m["task"] for m in report["mismatches"]] == [L.suite_tasks("libero_goal")[3].name]
