@@ -165,6 +165,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow  # ~15 s; test_lora_with_gradient_checkpointing... is the fast end-to-end run
 def test_cli_trains_checkpoints_and_policy_acts(dataset, tiny_model_dir, tmp_path):
     out = tmp_path / "run"
     r = subprocess.run(_train_cmd(dataset, tiny_model_dir, out, 4, ["--data.val-episodes", "1",
@@ -327,15 +328,18 @@ def test_two_gloo_processes_see_disjoint_shards_and_the_same_lr(dataset, tiny_mo
     assert (out / "checkpoints" / "last" / "model.safetensors").is_file()
 
 
-def test_cli_bad_input_is_one_clear_line(dataset, tiny_model_dir, tmp_path):
+def test_cli_bad_input_is_one_clear_line(dataset, tiny_model_dir, tmp_path, capsys):
+    from vla0.cli import main
+
+    # a value that does not parse: refused by the flag parser, in-process (nothing is loaded)
+    assert main(_train_cmd(dataset, tiny_model_dir, tmp_path / "y", 2, ["--train.lr", "fast"])[3:]) == 2
+    err = capsys.readouterr().err
+    assert "--train.lr" in err and "Traceback" not in err
     r = subprocess.run(_train_cmd(dataset, tiny_model_dir, tmp_path / "x", 2, ["--cameras", "observation.images.nope"]),
                        env=ENV, capture_output=True, text=True)  # fmt: skip
     assert r.returncode == 2
     assert "vla0 train: error: camera(s) ['observation.images.nope'] not in dataset" in r.stderr
     assert "Traceback" not in r.stderr
-    r = subprocess.run(_train_cmd(dataset, tiny_model_dir, tmp_path / "y", 2, ["--train.lr", "fast"]),
-                       env=ENV, capture_output=True, text=True)  # fmt: skip
-    assert r.returncode == 2 and "--train.lr" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_lora_with_gradient_checkpointing_saves_a_merged_policy(dataset, tiny_model_dir, tmp_path):

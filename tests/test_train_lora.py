@@ -9,10 +9,11 @@ from vla0.train import _add_lora, lora_targets
 
 
 @pytest.mark.parametrize("family", ["qwen2_5_vl", "smolvlm", "qwen3_vl"])
-def test_lora_targets_are_the_language_models_linear_layers(family, tmp_path):
+def test_lora_targets_are_the_language_models_linear_layers(family, tmp_path, tiny_model_dir):
     from vla0.model import load_vlm
 
-    folder = make_tiny_model(tmp_path / family, TinyModelConfig(family=family, vocab_size=512))
+    folder = tiny_model_dir if family == "qwen2_5_vl" else make_tiny_model(
+        tmp_path / family, TinyModelConfig(family=family, vocab_size=512))  # fmt: skip
     vlm, _ = load_vlm(str(folder))
     decoder, head = vlm.get_decoder(), vlm.get_output_embeddings()
     linears = {n for n, m in vlm.named_modules() if isinstance(m, torch.nn.Linear)}

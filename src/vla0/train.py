@@ -291,6 +291,8 @@ def _train(cfg: RunConfig, resume: bool, accelerator, out: Path) -> Path:
             print(f"resumed from {resume_from} at step {step}")
     if main:
         truncate_metrics(out / "metrics.jsonl", step)  # the killed run's steps past the checkpoint go
+    if tc.record_samples:  # rows are written before the step completes: those of step `step` are redone
+        truncate_metrics(out / f"samples_rank{rank}.jsonl", step - 1)
     if step >= total:
         if main:
             print(f"already trained for {step} of {total} steps")
