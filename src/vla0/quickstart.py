@@ -56,6 +56,7 @@ class QuickstartConfig:
     videos: int = 2  # rollout videos of the trained policy per task
     use_state: bool = False  # proprioception as text in the prompt (off in the paper)
     threads: int = 1
+    seed: int = 0  # training seed (data order, augmentation, masking); the tiny model's weights stay seed 0
 
     def __post_init__(self):
         if self.demos < 2:
@@ -138,7 +139,7 @@ def train_policy(cfg: QuickstartConfig, model: str, demos: Path, out: Path) -> P
         train=TrainConfig(out=str(run_dir), steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr,
                           schedule="cosine", warmup_steps=cfg.warmup_steps, save_every=max(1, cfg.steps // 4),
                           keep_last=1, log_every=max(1, min(25, cfg.steps // 10)), val_samples=32,
-                          threads=cfg.threads, seed=0),  # fmt: skip
+                          threads=cfg.threads, seed=cfg.seed),  # fmt: skip
     )
     done = last_checkpoint(run_dir)
     if done is not None and done.name == f"step_{cfg.steps:06d}":
