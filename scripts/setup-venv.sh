@@ -50,11 +50,15 @@ if [ ! -x "$VENV/bin/python" ]; then
   echo "creating $VENV with $($PY --version)"
   "$PY" -m venv "$VENV"
 fi
+# Exact versions (scripts/constraints.txt): training results depend on them, not only on the code.
+CONSTRAINTS=${VLA0_CONSTRAINTS-scripts/constraints.txt}
+pin=()
+[ -z "$CONSTRAINTS" ] || pin=(-c "$CONSTRAINTS")
 stamp="$VENV/.vla0-installed"
-want="$(cat pyproject.toml | sha256sum | cut -d' ' -f1) $EXTRAS"
+want="$(cat pyproject.toml ${CONSTRAINTS:+"$CONSTRAINTS"} | sha256sum | cut -d' ' -f1) $EXTRAS"
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   "$VENV/bin/python" -m pip install -q --upgrade pip
-  "$VENV/bin/python" -m pip install -e ".[${EXTRAS}]"
+  "$VENV/bin/python" -m pip install ${pin[@]+"${pin[@]}"} -e ".[${EXTRAS}]"
   echo "$want" > "$stamp"
 fi
 

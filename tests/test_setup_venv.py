@@ -15,7 +15,8 @@ def _installed_venv(tmp_path) -> Path:
     python = venv / "bin" / "python"
     python.write_text("#!/bin/sh\necho 'python must not run for an installed venv' >&2\nexit 1\n")
     python.chmod(0o755)
-    digest = hashlib.sha256((REPO / "pyproject.toml").read_bytes()).hexdigest()
+    pinned = (REPO / "pyproject.toml").read_bytes() + (REPO / "scripts" / "constraints.txt").read_bytes()
+    digest = hashlib.sha256(pinned).hexdigest()  # the script's stamp: the project and its pinned versions
     (venv / ".vla0-installed").write_text(f"{digest} dev\n")
     return venv
 
