@@ -87,3 +87,26 @@ def tiny_model(tiny_model_dir):
     from vla0.model import VLA0Model
 
     return VLA0Model.from_pretrained(str(tiny_model_dir), make_policy_config(tiny_model_dir))
+
+
+def overfit_model(model_dir, cfg, steps: int, lr: float):
+    """Train a fresh model on two fixed samples for ``steps`` -> (model, samples, losses)."""
+    from vla0.model import VLA0Model
+
+    torch.manual_seed(0)
+    model = VLA0Model.from_pretrained(str(model_dir), cfg)
+    rng = np.random.default_rng(0)
+    samples = [random_sample(rng, horizon=2, dims=3) for _ in range(2)]
+    samples[1]["instruction"] = "open the top drawer"
+    batch = model.collate([model.encode(s) for s in samples])
+    opt = torch.optim.AdamW(model.vlm.parameters(), lr=lr, weight_decay=0.0)
+    model.vlm.train()
+    losses = []
+    for _ in range(steps):
+        loss = model.loss(dict(batch))
+        loss.backward()
+        opt.step()
+        opt.zero_grad()
+        losses.append(loss.item())
+    model.vlm.eval()
+    return model, samples, losses

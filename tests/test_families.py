@@ -3,8 +3,7 @@ decoding, checkpoint, policy, `vla0 train` and the Meta-World runner as Qwen2.5-
 
 import numpy as np
 import pytest
-import torch
-from conftest import make_policy_config, random_sample
+from conftest import make_policy_config, overfit_model, random_sample
 
 from vla0.chat import IGNORE, render
 from vla0.errors import UserError
@@ -99,25 +98,7 @@ def qwen3_vl_model_dir(tmp_path_factory):
 
 
 def _overfit(model_dir, cfg, steps: int, lr: float):
-    from vla0.model import VLA0Model
-
-    torch.manual_seed(0)
-    model = VLA0Model.from_pretrained(str(model_dir), cfg)
-    rng = np.random.default_rng(0)
-    samples = [random_sample(rng, horizon=2, dims=3) for _ in range(2)]
-    samples[1]["instruction"] = "open the top drawer"
-    batch = model.collate([model.encode(s) for s in samples])
-    opt = torch.optim.AdamW(model.vlm.parameters(), lr=lr, weight_decay=0.0)
-    model.vlm.train()
-    losses = []
-    for _ in range(steps):
-        loss = model.loss(dict(batch))
-        loss.backward()
-        opt.step()
-        opt.zero_grad()
-        losses.append(loss.item())
-    model.vlm.eval()
-    return model, samples, losses
+    return overfit_model(model_dir, cfg, steps, lr)
 
 
 @pytest.fixture(scope="module")

@@ -6,9 +6,8 @@ import copy
 import numpy as np
 import pytest
 import torch
-from conftest import make_policy_config, random_sample
+from conftest import make_policy_config, overfit_model, random_sample
 
-from vla0.model import VLA0Model
 from vla0.policy import Policy
 
 STEPS = 90
@@ -16,24 +15,7 @@ STEPS = 90
 
 @pytest.fixture(scope="module")
 def overfit(tiny_model_dir):
-    torch.manual_seed(0)
-    cfg = make_policy_config(tiny_model_dir, horizon=2, dims=3, bins=20)
-    model = VLA0Model.from_pretrained(str(tiny_model_dir), cfg)
-    rng = np.random.default_rng(0)
-    samples = [random_sample(rng, horizon=2, dims=3) for _ in range(2)]
-    samples[1]["instruction"] = "open the top drawer"
-    batch = model.collate([model.encode(s) for s in samples])
-    opt = torch.optim.AdamW(model.vlm.parameters(), lr=3e-3, weight_decay=0.0)
-    losses = []
-    model.vlm.train()
-    for _ in range(STEPS):
-        loss = model.loss(dict(batch))
-        loss.backward()
-        opt.step()
-        opt.zero_grad()
-        losses.append(loss.item())
-    model.vlm.eval()
-    return model, samples, losses
+    return overfit_model(tiny_model_dir, make_policy_config(tiny_model_dir, horizon=2, dims=3, bins=20), STEPS, lr=3e-3)
 
 
 def test_training_overfits_a_fixed_batch(overfit):

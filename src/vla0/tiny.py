@@ -216,20 +216,24 @@ def build_tiny_model(config: TinyModelConfig | None = None, tokenizer=None):
         spatial_merge_size=2,
         temporal_patch_size=2,
     )
-    config = Qwen2_5_VLConfig(
-        text_config=text_config,
-        vision_config=vision_config,
-        image_token_id=ids["<|image_pad|>"],
-        video_token_id=ids["<|video_pad|>"],
-        vision_start_token_id=ids["<|vision_start|>"],
-        vision_end_token_id=ids["<|vision_end|>"],
-        tie_word_embeddings=True,
-    )
+    config = Qwen2_5_VLConfig(text_config=text_config, vision_config=vision_config, tie_word_embeddings=True,
+                              **qwen_vision_token_ids(ids))  # fmt: skip
     torch.manual_seed(cfg.seed)
-    model = Qwen2_5_VLForConditionalGeneration(config)
-    model.generation_config.eos_token_id = ids["<|im_end|>"]
-    model.generation_config.pad_token_id = ids["<|endoftext|>"]
-    model.generation_config.bos_token_id = ids["<|endoftext|>"]
+    return set_generation_ids(Qwen2_5_VLForConditionalGeneration(config), eos=ids["<|im_end|>"],
+                              pad=ids["<|endoftext|>"], bos=ids["<|endoftext|>"])  # fmt: skip
+
+
+def qwen_vision_token_ids(ids: dict[str, int]) -> dict[str, int]:
+    """The model config's image/video/vision-bracket token ids, from Qwen's special-token ids."""
+    return {"image_token_id": ids["<|image_pad|>"], "video_token_id": ids["<|video_pad|>"],
+            "vision_start_token_id": ids["<|vision_start|>"], "vision_end_token_id": ids["<|vision_end|>"]}  # fmt: skip
+
+
+def set_generation_ids(model, eos: int, pad: int, bos: int):
+    """Make ``generate`` stop and pad with the tokenizer's ids (a new config has the defaults)."""
+    model.generation_config.eos_token_id = eos
+    model.generation_config.pad_token_id = pad
+    model.generation_config.bos_token_id = bos
     return model
 
 

@@ -54,7 +54,7 @@ def build_qwen3_vl_model(cfg, tokenizer):
     import torch
     from transformers import Qwen3VLConfig, Qwen3VLForConditionalGeneration
 
-    from vla0.tiny import QWEN_SPECIAL_TOKENS
+    from vla0.tiny import QWEN_SPECIAL_TOKENS, qwen_vision_token_ids, set_generation_ids
 
     ids = {t: tokenizer.convert_tokens_to_ids(t) for t in QWEN_SPECIAL_TOKENS}
     rows = -(-len(tokenizer) // 64) * 64
@@ -89,18 +89,8 @@ def build_qwen3_vl_model(cfg, tokenizer):
         num_position_embeddings=256,  # a 16 x 16 grid of learned positions, interpolated
         deepstack_visual_indexes=[cfg.vision_depth - 1],
     )
-    config = Qwen3VLConfig(
-        text_config=text_config,
-        vision_config=vision_config,
-        image_token_id=ids["<|image_pad|>"],
-        video_token_id=ids["<|video_pad|>"],
-        vision_start_token_id=ids["<|vision_start|>"],
-        vision_end_token_id=ids["<|vision_end|>"],
-        tie_word_embeddings=True,
-    )
+    config = Qwen3VLConfig(text_config=text_config, vision_config=vision_config, tie_word_embeddings=True,
+                           **qwen_vision_token_ids(ids))  # fmt: skip
     torch.manual_seed(cfg.seed)
-    model = Qwen3VLForConditionalGeneration(config)
-    model.generation_config.eos_token_id = ids["<|im_end|>"]
-    model.generation_config.pad_token_id = ids["<|endoftext|>"]
-    model.generation_config.bos_token_id = ids["<|endoftext|>"]
-    return model
+    return set_generation_ids(Qwen3VLForConditionalGeneration(config), eos=ids["<|im_end|>"],
+                              pad=ids["<|endoftext|>"], bos=ids["<|endoftext|>"])  # fmt: skip

@@ -108,9 +108,8 @@ def build_smolvlm_model(cfg, tokenizer):
                            image_token_id=ids["<image>"], tie_word_embeddings=True,
                            pad_token_id=ids["<|im_end|>"])  # fmt: skip
     torch.manual_seed(cfg.seed)
-    model = SmolVLMForConditionalGeneration(config)
-    model.generation_config.eos_token_id = ids["<end_of_utterance>"]
-    model.generation_config.pad_token_id = ids["<|im_end|>"]
-    model.generation_config.bos_token_id = ids["<|im_start|>"]
-    return model
+    from vla0.tiny import set_generation_ids
+
+    return set_generation_ids(SmolVLMForConditionalGeneration(config), eos=ids["<end_of_utterance>"],
+                              pad=ids["<|im_end|>"], bos=ids["<|im_start|>"])  # fmt: skip
 
