@@ -11,7 +11,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vla0.ablate import VARIANTS, MetaWorldAblation, interval, metaworld_train_args, parse_variants
+from vla0.ablate import (
+    GOAL_BLIND,
+    VARIANTS,
+    MetaWorldAblation,
+    interval,
+    metaworld_train_args,
+    parse_variants,
+    report,
+)
 from vla0.cli import main
 from vla0.errors import UserError
 
@@ -89,6 +97,38 @@ def test_interval_on_fixed_inputs():
             interval(bad)
 
 
+def _table(full, no_masking, blind):
+    keys = [("metaworld", "a-v3"), ("metaworld", "b-v3")]
+    return {"full": {"keys": keys, "counts": np.array(full)}, "no-masking": {"keys": keys, "counts": np.array(no_masking)},
+            "goal-blind": {"keys": keys, "counts": np.array(blind)}}  # fmt: skip
+
+
+@pytest.mark.parametrize("full, blind, verdict", [
+    # full 75%, blind 35%, 100% out of reach: room to rank the variants
+    ([[[14, 20], [16, 20]]] * 3, [[[7, 20], [7, 20]]],
+     "Headroom: full (75.0%) is clearly above goal-blind (35.0%, intervals apart), below 100%: "
+     "an ablation can show a difference here."),
+    # full solves everything: nothing can be shown above it
+    ([[[20, 20], [20, 20]]] * 3, [[[7, 20], [7, 20]]],
+     "Headroom: full (100.0%) is clearly above goal-blind (35.0%, intervals apart), NOT below 100% (its interval "
+     "reaches 100%): this benchmark cannot rank the variants well."),
+    # full no better than replaying a demo blind
+    ([[[8, 20], [7, 20]]] * 3, [[[7, 20], [7, 20]]],
+     "Headroom: full (37.5%) is NOT clearly above goal-blind (35.0%, intervals overlap), below 100%: "
+     "this benchmark cannot rank the variants well."),
+])  # fmt: skip
+def test_report_puts_the_goal_blind_baseline_beside_the_variants(full, blind, verdict):
+    variants = [VARIANTS["full"], VARIANTS["no-masking"]]
+    text, record = report(variants, [0, 1, 2], _table(full, [[[10, 20], [10, 20]]] * 3, blind), "t", "cmd",
+                          baselines=(GOAL_BLIND,))  # fmt: skip
+    rows = [line for line in text.splitlines() if line.startswith("| ")]
+    assert [r.split(" | ")[0] for r in rows[1:]] == ["| full", "| no-masking", "| *goal-blind* (baseline)"]
+    assert rows[-1].split(" | ")[2:4] == ["35.0", "35.0"]  # per task, one evaluation (no seeds)
+    assert text.strip().splitlines()[-1] == verdict and record["headroom"] == verdict
+    assert record["baselines"]["goal-blind"]["counts"]["metaworld/a-v3"] == [[7, 20]]
+    assert "baselines" not in report(variants, [0, 1, 2], _table(full, full, blind), "t", "cmd")[1]
+
+
 def _ablate(out: Path, demos: Path, *extra) -> list[str]:
     return [sys.executable, "-m", "vla0.cli", "ablate", "metaworld", "--out", str(out), "--tasks",
             "button-press-topdown-v3", "--demos-dataset", str(demos), "--image-size", "56", "--episodes", "1",
@@ -115,6 +155,7 @@ def test_killed_ablation_resumes_without_rerunning_what_finished(tmp_path):
     proc.wait()
     first = proc.stdout.read().decode()
     assert "bins-250 seed 0: training" in first and "full seed 0: evaluated" in first, first
+    assert "goal-blind: evaluated" in first, first  # the baseline runs first
     assert not (out / "ablations.md").exists()
     full_log = (out / "logs" / "train-full-seed0.log").read_text()
 
@@ -132,6 +173,8 @@ def test_killed_ablation_resumes_without_rerunning_what_finished(tmp_path):
     assert (out / "ablations.png").stat().st_size > 0
     table = (out / "ablations.md").read_text()
     assert "| bins-250 | train: --policy.action.bins 250 |" in table and "94.7" in table
+    assert "| *goal-blind* (baseline) |" in table and "Headroom: full" in table
+    assert record["baselines"]["goal-blind"]["counts"]["metaworld/button-press-topdown-v3"][0][1] == 1
 
     # a third run re-runs nothing; other settings are refused, naming the field
     third = subprocess.run(cmd, env=ENV, capture_output=True, text=True)

@@ -72,6 +72,8 @@ VARIANTS = {v.name: v for v in (
             paper=94.5),
 )}  # fmt: skip
 PAPER_FULL = 94.7
+# Meta-World's baseline: replays training demo 0 of the task open-loop, blind to where the goal is
+GOAL_BLIND = Variant("goal-blind", "replays a training demo open-loop (`vla0 eval metaworld --policy blind`)")
 
 
 def parse_variants(text: str | list[str]) -> list[Variant]:
@@ -128,7 +130,7 @@ class Job:
     """One training (or none) and the evaluations of the variants that use it, for one seed."""
 
     training: str
-    seed: int
+    seed: int | None  # None: a baseline, evaluated once
     train_cmd: list[str] | None
     run_dir: Path | None
     steps: int
@@ -204,12 +206,13 @@ def run_job(job: Job, out: Path, episodes_total: int) -> None:
             run_command(cmd, out / "logs" / f"train-{job.training}-seed{job.seed}.log", f"training {name}")
             _log(f"{name}: trained")
     for variant, cmd, eval_dir in job.evals:
-        what = f"{variant.name} seed {job.seed}"
+        what = variant.name if job.seed is None else f"{variant.name} seed {job.seed}"
         if evaluated(eval_dir, episodes_total):
             _log(f"{what}: evaluated ({eval_dir}, reused)")
             continue
         _log(f"{what}: evaluating -> {eval_dir}")
-        run_command(cmd, out / "logs" / f"eval-{variant.name}-seed{job.seed}.log", f"evaluating {what}")
+        log = f"eval-{variant.name}.log" if job.seed is None else f"eval-{variant.name}-seed{job.seed}.log"
+        run_command(cmd, out / "logs" / log, f"evaluating {what}")
         _log(f"{what}: evaluated")
 
 
@@ -252,24 +255,28 @@ def plan(variants: list[Variant], seeds: list[int], out: Path, steps: int, train
 
 
 # -- results ---------------------------------------------------------------------------
-def collect(variants: list[Variant], seeds: list[int], out: Path, tasks: list[str] | None = None) -> dict:
-    """Per variant: ``counts [S, T, 2]`` from the evaluation folders, and the tasks."""
-    table = {}
-    for v in variants:
-        per_seed = []
-        for seed in seeds:
-            summary = json.loads((out / "evals" / f"{v.name}-seed{seed}" / "results.json").read_text())["summary"]
-            rows = {(suite, task): t for suite, s in summary["suites"].items() for task, t in s["tasks"].items()}
-            per_seed.append(rows)
-        keys = sorted(per_seed[0])
-        counts = np.array([[[rows[k]["successes"], rows[k]["episodes"]] for k in keys] for rows in per_seed])
-        table[v.name] = {"keys": keys, "counts": counts}
+def _eval_rows(eval_dir: Path) -> dict:
+    summary = json.loads((eval_dir / "results.json").read_text())["summary"]
+    return {(suite, task): t for suite, s in summary["suites"].items() for task, t in s["tasks"].items()}
+
+
+def _counts(per_seed: list[dict]) -> dict:
+    keys = sorted(per_seed[0])
+    return {"keys": keys, "counts": np.array([[[r[k]["successes"], r[k]["episodes"]] for k in keys] for r in per_seed])}
+
+
+def collect(variants: list[Variant], seeds: list[int], out: Path, baselines: tuple[Variant, ...] = ()) -> dict:
+    """Per variant (and baseline, evaluated once): ``counts [S, T, 2]`` from the evaluation folders, and the tasks."""
+    table = {v.name: _counts([_eval_rows(out / "evals" / f"{v.name}-seed{seed}") for seed in seeds]) for v in variants}
+    for b in baselines:
+        table[b.name] = _counts([_eval_rows(out / "evals" / b.name)])
     return table
 
 
 def report(variants: list[Variant], seeds: list[int], table: dict, title: str, command: str,
-           group_by_suite: bool = False) -> tuple[str, dict]:  # fmt: skip
-    """The markdown table (the paper's layout) and the JSON record."""
+           group_by_suite: bool = False, baselines: tuple[Variant, ...] = ()) -> tuple[str, dict]:  # fmt: skip
+    """The markdown table (the paper's layout) and the JSON record; baselines (evaluated once,
+    no training) are rows below the variants, and decide whether the benchmark can show anything."""
     first = table[variants[0].name]["keys"]
     columns = first
     header = [k[1] if not group_by_suite else f"{k[0]}/{k[1]}" for k in columns]
@@ -283,27 +290,52 @@ def report(variants: list[Variant], seeds: list[int], table: dict, title: str, c
              "|---|---|" + "---|" * len(header) + "---|---|---|---|"]  # fmt: skip
     record = {"title": title, "command": command, "seeds": seeds, "variants": {}}
     full_mean = None
-    for v in variants:
+    for v, baseline in [(v, False) for v in variants] + [(b, True) for b in baselines]:
         counts = table[v.name]["counts"]
         if table[v.name]["keys"] != first:
-            raise UserError(f"variant {v.name} was evaluated on other tasks than {variants[0].name}")
+            raise UserError(f"{v.name} was evaluated on other tasks than {variants[0].name}")
         mean, lo, hi = interval(counts)
         per_task = seed_rates(counts).mean(axis=0)
         if v.name == "full":
             full_mean = mean
         delta = "" if full_mean is None or v.name == "full" else f"{100 * (mean - full_mean):+.1f}"
-        paper_delta = "" if v.paper is None or v.name == "full" else f"{v.paper - PAPER_FULL:+.1f}"
         cells = " | ".join(f"{100 * r:.1f}" for r in per_task)
+        entry = {"what": v.what, "mean": mean, "interval95": [lo, hi],
+                 "tasks": {"/".join(k): float(r) for k, r in zip(first, per_task)},
+                 "counts": {"/".join(k): counts[:, i].tolist() for i, k in enumerate(first)}}  # fmt: skip
+        if baseline:
+            lines.append(f"| *{v.name}* (baseline) | {v.what} | {cells} | {100 * mean:.1f} [{100 * lo:.1f}, "
+                         f"{100 * hi:.1f}] | {delta} | | |")  # fmt: skip
+            record.setdefault("baselines", {})[v.name] = entry
+            continue
+        paper_delta = "" if v.paper is None or v.name == "full" else f"{v.paper - PAPER_FULL:+.1f}"
         lines.append(f"| {v.name} | {v.flags} | {cells} | **{100 * mean:.1f}** [{100 * lo:.1f}, {100 * hi:.1f}] | "
                      f"{delta} | {v.paper if v.paper is not None else ''} | {paper_delta} |")  # fmt: skip
-        record["variants"][v.name] = {
-            "what": v.what, "train_flags": list(v.train), "eval_flags": list(v.eval), "paper": v.paper,
-            "mean": mean, "interval95": [lo, hi],
-            "tasks": {"/".join(k): float(r) for k, r in zip(table[v.name]["keys"], per_task)},
-            "counts": {"/".join(k): counts[:, i].tolist() for i, k in enumerate(table[v.name]["keys"])},
-        }  # fmt: skip
+        record["variants"][v.name] = {"train_flags": list(v.train), "eval_flags": list(v.eval), "paper": v.paper,
+                                      **entry}  # fmt: skip
     lines += ["", "Rows differ from `full` in exactly one setting; `no-ensemble` evaluates the `full` models."]
+    if full_mean is not None and baselines:
+        verdict = headroom(record)
+        record["headroom"] = verdict
+        lines += ["", verdict]
     return "\n".join(lines) + "\n", record
+
+
+def headroom(record: dict) -> str:
+    """Whether ``full`` leaves room for an ablation to show anything: its interval clear of the
+    baselines' and of 100%."""
+    full = record["variants"]["full"]
+    lo, hi = full["interval95"]
+    parts = []
+    for name, b in record.get("baselines", {}).items():
+        clear = lo > b["interval95"][1]
+        parts.append(f"{'clearly above' if clear else 'NOT clearly above'} {name} ({100 * b['mean']:.1f}%, "
+                     f"intervals {'apart' if clear else 'overlap'})")  # fmt: skip
+    top = hi < 1.0
+    parts.append("below 100%" if top else "NOT below 100% (its interval reaches 100%)")
+    ok = top and all(lo > b["interval95"][1] for b in record.get("baselines", {}).values())
+    return (f"Headroom: full ({100 * full['mean']:.1f}%) is " + ", ".join(parts) + ": "
+            + ("an ablation can show a difference here." if ok else "this benchmark cannot rank the variants well."))
 
 
 def plot(record: dict, path: Path) -> None:
@@ -328,9 +360,9 @@ def plot(record: dict, path: Path) -> None:
 
 
 def write_report(out: Path, variants: list[Variant], seeds: list[int], title: str, command: str,
-                 group_by_suite: bool = False) -> str:  # fmt: skip
-    table = collect(variants, seeds, out)
-    text, record = report(variants, seeds, table, title, command, group_by_suite)
+                 group_by_suite: bool = False, baselines: tuple[Variant, ...] = ()) -> str:  # fmt: skip
+    table = collect(variants, seeds, out, baselines)
+    text, record = report(variants, seeds, table, title, command, group_by_suite, baselines)
     (out / "ablations.md").write_text(text)
     (out / "ablations.json").write_text(json.dumps(record, indent=2))
     plot(record, out / "ablations.png")
@@ -458,10 +490,13 @@ def ablate_metaworld(cfg: MetaWorldAblation, command: str = "vla0 ablate metawor
         def eval_cmd(v: Variant, ckpt: Path, eval_dir: Path) -> list[str]:
             return vla0_command(metaworld_eval_args(cfg, tasks, demos, ckpt, eval_dir, v))
 
-        jobs = plan(variants, seeds, out, cfg.steps, train_cmd, eval_cmd)
+        # the goal-blind replay first (no model: a minute), on the same held-out seeds
+        blind, blind_dir = Job("baselines", None, None, None, cfg.steps), out / "evals" / GOAL_BLIND.name
+        blind.evals.append((GOAL_BLIND, eval_cmd(GOAL_BLIND, "blind", blind_dir), blind_dir))
+        jobs = [blind, *plan(variants, seeds, out, cfg.steps, train_cmd, eval_cmd)]
         run_jobs(jobs, out, cfg.episodes * len(tasks), cfg.jobs)
         title = f"VLA-0 ablations on Meta-World ({', '.join(tasks)}), tiny Qwen2.5-VL, CPU"
-        text = write_report(out, variants, seeds, title, command)
+        text = write_report(out, variants, seeds, title, command, baselines=(GOAL_BLIND,))
         _log(f"done in {time.time() - t0:.0f} s: {out / 'ablations.md'}")
         return text
 
