@@ -395,19 +395,23 @@ class MetaWorldAblation:
     cameras: list[str] = field(default_factory=lambda: ["corner", "topview"])
     horizon: int = 4
     bins: int = 1000  # the paper's B for full: bins-250 / bins-4000 sit below and above it, as in Table 2
-    steps: int = 1000
+    steps: int = 600  # fits the documented 3-seed run of every variant in ~2 h of a 2-core CPU
     batch_size: int = 32
     lr: float = 1e-3
     warmup_steps: int = 100
     execute_steps: int = 2
     max_chunks: int = 8
     max_steps: int = 150
+    decode: str = "speculative"  # at evaluation: token for token the same actions as greedy, fewer forwards
     jobs: int = 2  # runs at once (each uses one thread: 2 on a 2-core machine)
 
     def __post_init__(self):
         for name in ("seeds", "demos", "episodes", "steps", "jobs"):
             if getattr(self, name) < 1:
                 raise UserError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        from vla0.decode import DECODES, check_choice
+
+        check_choice("decode", self.decode, DECODES)
 
 
 def _base_model(out: Path, model: str) -> str:
@@ -465,6 +469,7 @@ def metaworld_train_args(cfg: MetaWorldAblation, demos, model: str, run_dir, see
 def metaworld_eval_args(cfg: MetaWorldAblation, tasks, demos, ckpt, eval_dir, v: Variant) -> list[str]:
     return ["eval", "metaworld", "--policy", str(ckpt), "--tasks", ",".join(tasks), "--episodes", str(cfg.episodes),
             "--out", str(eval_dir), "--demos", str(demos), "--max-steps", str(cfg.max_steps),
+            "--decode", cfg.decode,
             "--shard", "0/1", *v.eval]  # every episode here, even under torchrun or a SLURM array  # fmt: skip
 
 
