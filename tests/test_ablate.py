@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -180,6 +181,11 @@ def test_killed_ablation_resumes_without_rerunning_what_finished(tmp_path):
     third = subprocess.run(cmd, env=ENV, capture_output=True, text=True)
     steps = [line for line in third.stdout.splitlines() if line.startswith("[ablate")]
     assert third.returncode == 0 and steps and all("reused" in s or "done in" in s for s in steps), steps
+    # a training whose every evaluation is done is not needed again: its folder may go (disk)
+    shutil.rmtree(out / "runs" / "bins-250-seed0")
+    fourth = subprocess.run(cmd, env=ENV, capture_output=True, text=True)
+    assert fourth.returncode == 0 and "bins-250 seed 0: evaluated (" in fourth.stdout, fourth.stdout + fourth.stderr
+    assert "bins-250 seed 0: train" not in fourth.stdout and not (out / "runs" / "bins-250-seed0").exists()
     other = subprocess.run(_ablate(out, demos, "--variants", "full", "--bins", "100"), env=ENV,
                            capture_output=True, text=True)  # fmt: skip
     assert other.returncode == 2

@@ -196,6 +196,8 @@ def run_command(cmd: list[str], log: Path, what: str) -> None:
 
 def run_job(job: Job, out: Path, episodes_total: int) -> None:
     name = f"{job.training} seed {job.seed}"
+    if job.evals and all(evaluated(d, episodes_total) for _, _, d in job.evals):
+        job = dataclasses.replace(job, train_cmd=None)  # nothing left that needs the model
     if job.train_cmd is not None:
         state = trained_to(job.run_dir, job.steps)
         if state == "done":
@@ -372,7 +374,7 @@ def write_report(out: Path, variants: list[Variant], seeds: list[int], title: st
 def settings_of(cfg) -> dict:
     """What changes results; the variant and seed lists may grow between runs of one folder."""
     d = dataclasses.asdict(cfg)
-    for k in ("out", "variants", "seeds", "jobs"):
+    for k in ("out", "variants", "seeds", "jobs", "workers", "num_envs"):  # speed only
         d.pop(k, None)
     return d
 
@@ -403,12 +405,16 @@ class MetaWorldAblation:
     max_chunks: int = 8
     max_steps: int = 150
     decode: str = "speculative"  # at evaluation: token for token the same actions as greedy, fewer forwards
-    jobs: int = 2  # runs at once (each uses one thread: 2 on a 2-core machine)
+    jobs: int = 1  # runs at once; on 2 cores one run with a data worker beside it is ~2x faster than two runs
+    workers: int = 1  # data-loading processes per training (speed only: the same batches)
+    num_envs: int = 2  # simulator processes per evaluation (speed only: the same episodes)
 
     def __post_init__(self):
-        for name in ("seeds", "demos", "episodes", "steps", "jobs"):
+        for name in ("seeds", "demos", "episodes", "steps", "jobs", "num_envs"):
             if getattr(self, name) < 1:
                 raise UserError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if self.workers < 0:
+            raise UserError(f"--workers must be >= 0, got {self.workers}")
         from vla0.decode import DECODES, check_choice
 
         check_choice("decode", self.decode, DECODES)
@@ -461,7 +467,7 @@ def metaworld_train_args(cfg: MetaWorldAblation, demos, model: str, run_dir, see
         "--train.lr", str(cfg.lr), "--train.schedule", "cosine", "--train.warmup-steps", str(cfg.warmup_steps),
         "--train.threads", "1", "--train.save-every", str(max(1, cfg.steps // 4)), "--train.keep-last", "1",
         "--train.log-every", str(max(1, min(25, cfg.steps // 10))), "--train.val-samples", "32",
-        "--train.seed", str(seed), "--data.allow-constant-dims", "true", "--data.num-workers", "0",
+        "--train.seed", str(seed), "--data.allow-constant-dims", "true", "--data.num-workers", str(cfg.workers),
         "--data.val-episodes", str(len(cfg.tasks)), *v.train,
     ]  # fmt: skip
 
@@ -469,7 +475,7 @@ def metaworld_train_args(cfg: MetaWorldAblation, demos, model: str, run_dir, see
 def metaworld_eval_args(cfg: MetaWorldAblation, tasks, demos, ckpt, eval_dir, v: Variant) -> list[str]:
     return ["eval", "metaworld", "--policy", str(ckpt), "--tasks", ",".join(tasks), "--episodes", str(cfg.episodes),
             "--out", str(eval_dir), "--demos", str(demos), "--max-steps", str(cfg.max_steps),
-            "--decode", cfg.decode,
+            "--decode", cfg.decode, "--num-envs", str(cfg.num_envs),
             "--shard", "0/1", *v.eval]  # every episode here, even under torchrun or a SLURM array  # fmt: skip
 
 
