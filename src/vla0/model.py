@@ -1,4 +1,4 @@
-"""The VLA-0 model: an unchanged transformers VLM with two verbs, ``loss`` and ``generate``.
+"""The VLA-0 model: an unchanged transformers VLM with two verbs, ``loss`` and ``predict_chunks``.
 
 ``VLA0Model`` owns the VLM, its processor and the ``PolicyConfig``. It turns samples
 (dicts of camera images, instruction, optional state and target actions) into batches,
