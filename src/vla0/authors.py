@@ -539,11 +539,14 @@ def _check_processor(folder: Path, config: PolicyConfig) -> None:
 def import_release(src: str, out: str | Path, copy: bool = False, cache_dir: str | Path | None = None) -> ImportResult:
     """Convert the release at ``src`` (folder or hub id) into the vla0 checkpoint ``out``, atomically."""
     release = find_release(resolve_source(src, cache_dir))
+    out = Path(out).expanduser()
+    if out.resolve().is_relative_to(release.model.resolve()):  # its files would join the weights they link to
+        raise UserError(f"--out {out} is inside the release's {MODEL_DIR}/ ({release.model}): choose a folder "
+                        "outside it")  # fmt: skip
     check_model_folder(release.model)
     low, high = read_stats(release.stats)
     config = policy_config(read_config(release.config), low, high)
     digest = release_digest(release)
-    out = Path(out).expanduser()
     result = ImportResult(out, config, release)
     if out.exists():
         if _same_import(out, digest, config):
@@ -551,7 +554,12 @@ def import_release(src: str, out: str | Path, copy: bool = False, cache_dir: str
             return result
         if not out.is_dir() or any(out.iterdir()):
             raise UserError(f"{out} already exists and is not this import: give another --out (or remove it)")
-    out.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:  # a file where a folder of the path should be, a folder that cannot be written
+        blocker = next((d for d in out.absolute().parents if d.exists()), None)
+        why = f"{blocker} is a file, not a folder" if blocker and not blocker.is_dir() else e.strerror or e
+        raise UserError(f"cannot create {out}: {why}") from None
     _remove_stale_partials(out)
     tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
     try:

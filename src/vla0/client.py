@@ -20,6 +20,7 @@ serving another checkpoint is refused. No reply within ``timeout`` raises
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from contextlib import ExitStack
@@ -27,6 +28,7 @@ from contextlib import ExitStack
 import numpy as np
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus, InvalidURI
 from websockets.sync.client import ClientConnection, connect
+from websockets.uri import parse_uri
 
 from vla0.errors import UserError
 from vla0.keys import IMAGES, INSTRUCTION, STATE
@@ -48,10 +50,39 @@ class ServerTimeout(UserError, TimeoutError):
     """The server did not answer within the timeout."""
 
 
+def check_address(url: str) -> None:
+    """A ws:// or wss:// URL websockets can connect to (host, port in range), or a UserError."""
+    try:
+        parse_uri(url)
+    except (InvalidURI, ValueError) as e:
+        hint = " (an IPv6 address goes in brackets: ws://[::1]:8000)" if url.count(":") > 2 and "[" not in url else ""
+        raise UserError(f"{url} is not a websocket address: {e}{hint}") from None
+
+
+def check_token(token, what: str) -> None:
+    """A token an HTTP header can carry: a non-empty string on one line."""
+    if not isinstance(token, str):
+        raise UserError(f"{what} must be a string, got {type(token).__name__}")
+    if not token.strip():
+        raise UserError(f"{what} is empty")
+    if any(ord(c) < 32 or ord(c) == 127 for c in token):
+        raise UserError(f"{what} holds a line break or another control character: a token is one line of text")
+
+
+def _seconds(name: str, value) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+        raise UserError(f"{name} must be a positive number of seconds, got {value!r}")
+    return float(value)
+
+
 class PolicyClient:
     def __init__(self, url: str, token: str | None = None, timeout: float = 60.0, connect_timeout: float = 10.0):
         if not isinstance(url, str) or not url.startswith(("ws://", "wss://")):
             raise UserError(f"a served policy's address starts with ws:// or wss://, got {url!r}")
+        check_address(url)
+        timeout, connect_timeout = _seconds("timeout", timeout), _seconds("connect_timeout", connect_timeout)
+        if token is not None:
+            check_token(token, "the token")
         self.url, self.token, self.timeout, self.connect_timeout = url, token, timeout, connect_timeout
         self.calls = self.repaired_calls = self.failed_calls = 0  # as vla0.policy.Policy keeps them
         self._ws: ClientConnection | None = None
@@ -124,7 +155,7 @@ class PolicyClient:
                     what = "no token was given" if self.token is None else "the token is wrong"
                     raise ServerUnavailable(f"{self.url} refused the connection: {what} (HTTP 401)") from None
                 raise ServerUnavailable(f"{self.url} refused the websocket handshake: HTTP {code}") from None
-            except InvalidURI as e:
+            except (InvalidURI, ValueError) as e:  # ValueError: a port out of range, a host IDNA cannot encode
                 raise UserError(f"{self.url} is not a websocket address: {e}") from None
             except (OSError, InvalidHandshake, TimeoutError) as e:
                 last = e

@@ -37,6 +37,7 @@ import numpy as np
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
+from vla0.client import check_token
 from vla0.errors import UserError
 from vla0.keys import IMAGES, INSTRUCTION, STATE
 from vla0.observations import as_observation
@@ -59,6 +60,11 @@ def is_loopback(host: str) -> bool:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:  # a host name: it may resolve to anything
         return False
+
+
+def ws_url(host: str, port: int) -> str:
+    """The address a client connects to: an IPv6 literal goes in brackets (ws://[::1]:8000)."""
+    return f"ws://[{host}]:{port}" if ":" in host else f"ws://{host}:{port}"
 
 
 def check_bind(host: str, token: str | None) -> None:
@@ -193,6 +199,8 @@ class PolicyServer:
     def __init__(self, policy, *, token: str | None = None, max_batch: int = 8, extra: dict | None = None):
         if max_batch < 1:
             raise UserError(f"--max-batch must be >= 1, got {max_batch}")
+        if token is not None:
+            check_token(token, "the token")  # one no client could send would lock every client out
         self.policy, self.token = policy, token
         self.batcher = Batcher(policy, max_batch)
         self.ensemble = policy.ensembler.config
@@ -303,7 +311,7 @@ class PolicyServer:
                 address = server.sockets[0].getsockname()[:2]
                 if bound is not None:
                     bound.append(address)
-                log.info("serving %s on ws://%s:%d (max batch %d, %s)", self.metadata.get("model"), *address,
+                log.info("serving %s on %s (max batch %d, %s)", self.metadata.get("model"), ws_url(*address),
                          self.batcher.max_batch, "token required" if self.token else "no token")  # fmt: skip
                 if ready is not None:
                     ready.set()
@@ -333,7 +341,7 @@ class ServerThread:
 
     @property
     def url(self) -> str:
-        return f"ws://{self.host}:{self.port}"
+        return ws_url(self.host, self.port)
 
     def start(self) -> ServerThread:
         ready, bound = threading.Event(), []

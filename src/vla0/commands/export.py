@@ -11,6 +11,8 @@ the policy acts through that `vla0 serve` server. The work is done by the LeRobo
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from vla0.errors import UserError
 
 
@@ -28,15 +30,54 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=run)
 
 
+def check_out(out: Path, checkpoint: Path) -> None:
+    """--out may be created: a new or empty folder, not inside the checkpoint, below folders only."""
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise UserError(f"{out} already exists and is not empty; choose a new --out")
+    if checkpoint.is_dir() and out.resolve().is_relative_to(checkpoint.resolve()):
+        raise UserError(f"--out {out} is inside the checkpoint {checkpoint}: choose a folder outside it")
+    for parent in out.absolute().parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise UserError(f"--out {out}: {parent} is a file, not a folder")
+            break
+
+
 def run(args) -> int:
+    from vla0.commands.serve import checkpoint_folder
+
+    if args.server_token and not args.server_url:
+        raise UserError("--server-token needs --server-url")
+    if args.server_url is not None:
+        from vla0.client import check_address, check_token
+
+        if args.server_token is not None:
+            check_token(args.server_token, "--server-token")
+
+        if not args.server_url.startswith(("ws://", "wss://")):
+            raise UserError(f"--server-url must start with ws:// or wss:// (a vla0 serve address), got "
+                            f"{args.server_url!r}")  # fmt: skip
+        try:
+            check_address(args.server_url)
+        except UserError as e:
+            raise UserError(f"--server-url {e}") from None
+    if not Path(args.checkpoint).expanduser().exists():
+        raise UserError(f"checkpoint folder {args.checkpoint} does not exist")
+    checkpoint = checkpoint_folder(args.checkpoint, "the checkpoint")
+    out = Path(args.out).expanduser()
+    check_out(out, checkpoint)  # all before the seconds of importing LeRobot
     try:
         from lerobot_policy_vla0.export import export_checkpoint
     except ImportError as e:
         raise UserError(f"the LeRobot plugin is not installed ({e}); install it with "
                         "`pip install --no-deps -e packages/lerobot_policy_vla0` (scripts/setup-venv.sh does)") from e
-    if args.server_token and not args.server_url:
-        raise UserError("--server-token needs --server-url")
-    out = export_checkpoint(args.checkpoint, args.out, server_url=args.server_url, server_token=args.server_token,
-                            device=args.device)  # fmt: skip
-    print(f"LeRobot policy folder written to {out} (lerobot-eval / lerobot-rollout --policy.path={out})")
+    try:
+        written = export_checkpoint(args.checkpoint, args.out, server_url=args.server_url,
+                                    server_token=args.server_token, device=args.device)  # fmt: skip
+    except OSError as e:  # a full disk, a folder that cannot be written: no half-made folder stays
+        import shutil
+
+        shutil.rmtree(out.with_name(out.name + ".partial"), ignore_errors=True)  # the plugin's work folder
+        raise UserError(f"cannot write {out}: {e.strerror or e}") from None
+    print(f"LeRobot policy folder written to {written} (lerobot-eval / lerobot-rollout --policy.path={written})")
     return 0

@@ -45,17 +45,83 @@ def add_parser(subparsers) -> None:
 
 
 def read_token(args) -> str | None:
+    from vla0.client import check_token
+
     if args.token_file is None:
-        token = args.token
+        token, what = args.token, "--token"
     else:
+        if not args.token_file.strip():
+            raise UserError("--token-file needs the name of the file holding the token")
         path = Path(args.token_file).expanduser()
+        what = f"--token-file {path}"
         try:
             token = path.read_text().strip()
         except OSError as e:
-            raise UserError(f"--token-file {path}: {e.strerror or e}") from None
+            raise UserError(f"{what}: {e.strerror or e}") from None
+        except UnicodeDecodeError:
+            raise UserError(f"{what} is not a text file: it must hold the token, one line of text") from None
     if token is not None and not token.strip():
         raise UserError("the token is empty")
+    if token is not None:
+        check_token(token, f"the token ({what})")  # a line break: no client could send it in a header
     return token
+
+
+def checkpoint_folder(path: str, flag: str) -> Path:
+    """``path`` if it may be a checkpoint; for a run folder or a LeRobot policy folder, a UserError
+    naming the checkpoint inside it (``PolicyConfig.load`` says what else is wrong)."""
+    from vla0.keys import CONFIG_FILE
+
+    folder = Path(path).expanduser()
+    if not folder.is_dir():
+        why = "it is a file" if folder.exists() else "it does not exist"
+        raise UserError(f"{flag} {path} is not a checkpoint folder ({why})")
+    if (folder / CONFIG_FILE).is_file():
+        return folder
+    for inner, what in (("checkpoints/last", "a run folder: its last checkpoint is"),
+                        ("vla0", "a LeRobot policy folder: its vla0 checkpoint is"),
+                        ("pretrained_model/vla0", "a LeRobot training checkpoint: its vla0 checkpoint is")):  # fmt: skip
+        if (folder / inner / CONFIG_FILE).is_file():
+            raise UserError(f"{path} is not a vla0 checkpoint: {CONFIG_FILE} is missing; it is {what} "
+                            f"{Path(path) / inner}")  # fmt: skip
+    return folder
+
+
+def check_device(device: str | None) -> None:
+    """--device names a torch device this machine has (before the weights are loaded)."""
+    if device is None:
+        return
+    import torch
+
+    try:
+        parsed = torch.device(device)
+    except (RuntimeError, ValueError, TypeError):
+        raise UserError(f"--device {device!r} is not a torch device (cpu, cuda, cuda:1, mps, ...)") from None
+    if parsed.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0:
+            raise UserError(f"--device {device}: no CUDA GPU is available here (give --device cpu)")
+        if parsed.index is not None and parsed.index >= count:
+            raise UserError(f"--device {device}: this machine has {count} CUDA GPU(s), cuda:0..cuda:{count - 1}")
+    if parsed.type == "mps" and not torch.backends.mps.is_available():
+        raise UserError(f"--device {device}: MPS is not available here (give --device cpu)")
+
+
+def check_listen(host: str, port: int) -> None:
+    """Bind and release the address once (as the server will, SO_REUSEADDR): a taken port or a
+    foreign address is refused before minutes of loading weights."""
+    import socket
+
+    try:
+        infos = socket.getaddrinfo(host or None, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+        for family, kind, proto, _, address in infos:
+            with socket.socket(family, kind, proto) as sock:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                if family == socket.AF_INET6 and hasattr(socket, "IPPROTO_IPV6"):
+                    sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 1)  # as asyncio binds
+                sock.bind(address)
+    except OSError as e:
+        raise UserError(f"cannot listen on {host}:{port}: {e.strerror or e}") from None
 
 
 def run(args) -> int:
@@ -71,15 +137,16 @@ def run(args) -> int:
         raise UserError(f"--max-batch must be >= 1, got {args.max_batch}")
     if not 0 <= args.port <= 65535:
         raise UserError(f"--port must be 0..65535, got {args.port}")
-    if not Path(args.policy).expanduser().is_dir():
-        raise UserError(f"--policy {args.policy} is not a checkpoint folder")
+    policy_dir = checkpoint_folder(args.policy, "--policy")
+    check_listen(args.host, args.port)
+    check_device(args.device)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s vla0 serve: %(message)s")
     logging.getLogger("websockets").setLevel(logging.WARNING)  # vla0.serve logs connections itself
-    policy, identity = load_checkpoint(args.policy, args, device=args.device)
+    policy, identity = load_checkpoint(policy_dir, args, device=args.device)
     extra = {"checkpoint": identity["policy"], "policy_digest": identity.get("policy_digest")}
     server = PolicyServer(policy, token=token, max_batch=args.max_batch, extra=extra)
     try:
         asyncio.run(server.serve(args.host, args.port))
-    except OSError as e:  # the port is taken, the address is not this machine's
+    except OSError as e:  # the port was taken meanwhile, the address is not this machine's
         raise UserError(f"cannot listen on {args.host}:{args.port}: {e.strerror or e}") from None
     return 0
