@@ -397,7 +397,7 @@ class MetaWorldAblation:
     cameras: list[str] = field(default_factory=lambda: ["corner", "topview"])
     horizon: int = 4
     bins: int = 1000  # the paper's B for full: bins-250 / bins-4000 sit below and above it, as in Table 2
-    steps: int = 600  # fits the documented 3-seed run of every variant in ~2 h of a 2-core CPU
+    steps: int = 1000  # the quickstart's budget (600 left full at 50% against the goal-blind 35%: docs/ablations.md)
     batch_size: int = 32
     lr: float = 1e-3
     warmup_steps: int = 100
@@ -405,9 +405,9 @@ class MetaWorldAblation:
     max_chunks: int = 8
     max_steps: int = 150
     decode: str = "speculative"  # at evaluation: token for token the same actions as greedy, fewer forwards
-    jobs: int = 1  # runs at once; on 2 cores one run with a data worker beside it is ~2x faster than two runs
-    workers: int = 1  # data-loading processes per training (speed only: the same batches)
-    num_envs: int = 2  # simulator processes per evaluation (speed only: the same episodes)
+    jobs: int = 2  # runs at once: on 2 cores two one-process runs train 1.35x the samples/s of one run with a worker
+    workers: int = 0  # data-loading processes per training (speed only: the same batches); 1 with --jobs 1
+    num_envs: int = 1  # simulator processes per evaluation (speed only: the same episodes); 2 with --jobs 1
 
     def __post_init__(self):
         for name in ("seeds", "demos", "episodes", "steps", "jobs", "num_envs"):
