@@ -187,6 +187,11 @@ def test_demos_killed_midway_then_the_same_command_finishes(tmp_path, monkeypatc
     assert "image_size was 32, now 48" in capsys.readouterr().err
     monkeypatch.setattr(mw, "rollout", real)
     assert main(argv) == 0  # the same command: starts over and finishes
+    err = capsys.readouterr().err
+    assert "demos:" in err and "Map" not in err  # one bar of ours, not datasets' bar per saved episode
+    import datasets
+
+    assert not datasets.are_progress_bars_disabled()  # given back as they were
     assert not mw.partial_folder(tmp_path / "d").exists()
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 

@@ -116,6 +116,7 @@ def _finished_demos(out: Path, settings: dict) -> dict | None:
 
 
 def _record_demos(tasks: list[str], episodes: int, staging: Path, settings: dict, progress: bool) -> dict:
+    import datasets
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm import tqdm
 
@@ -140,6 +141,8 @@ def _record_demos(tasks: list[str], episodes: int, staging: Path, settings: dict
     _write_record(staging, record)
     bar = tqdm(total=len(tasks) * episodes, desc="demos", unit="ep", disable=not progress)
     seed_start = s["seed_start"]
+    bars_were_on = not datasets.are_progress_bars_disabled()
+    datasets.disable_progress_bars()  # save_episode's `Map` bar, once per episode, under ours
     try:
         for task in tasks:
             entry = record["tasks"][task] = {"instruction": INSTRUCTIONS[task], "seeds": [], "episode_index": [],
@@ -172,6 +175,8 @@ def _record_demos(tasks: list[str], episodes: int, staging: Path, settings: dict
                                 f"(wanted {episodes}); the unfinished dataset is in {staging}")
     finally:
         bar.close()
+        if bars_were_on:
+            datasets.enable_progress_bars()
         dataset.finalize()
         _write_record(staging, record)
     record["complete"] = True
