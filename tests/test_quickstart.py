@@ -60,6 +60,10 @@ def test_quickstart_rejects_bad_settings():
         QuickstartConfig(demos=1)
     with pytest.raises(UserError, match="unknown"):
         quickstart(QuickstartConfig(tasks=["fly-to-the-moon-v3"]))
+    with pytest.raises(UserError, match="^--num-envs must be >= 1, got 0$"):
+        QuickstartConfig(num_envs=0)
+    with pytest.raises(UserError, match="^--decode must be one of greedy, speculative; got 'beam'$"):
+        QuickstartConfig(decode="beam")
 
 
 def test_quickstart_execute_steps_flag_and_its_old_name():

@@ -13,6 +13,7 @@ Everything lands in ``out``; a finished step is not redone when the command is r
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import time
 from dataclasses import dataclass, field
@@ -54,6 +55,8 @@ class QuickstartConfig:
     execute_steps: int = 2  # actions executed per model call (was action_horizon)
     max_steps: int = 150  # per evaluation episode (the experts need 40-120 steps)
     videos: int = 2  # rollout videos of the trained policy per task
+    decode: str = "speculative"  # evaluation: token for token greedy's actions, in fewer forwards (docs/decoding.md)
+    num_envs: int = 2  # simulator processes per evaluation: the same episodes, both cores busy
     use_state: bool = False  # proprioception as text in the prompt (off in the paper)
     threads: int = 1
     seed: int = 0  # training seed (data order, augmentation, masking); the tiny model's weights stay seed 0
@@ -63,6 +66,11 @@ class QuickstartConfig:
             raise UserError("--demos must be at least 2 (one is held out for validation)")
         if self.episodes < 1 or self.steps < 1:
             raise UserError("--episodes and --steps must be positive")
+        if self.num_envs < 1:
+            raise UserError(f"--num-envs must be >= 1, got {self.num_envs}")
+        from vla0.decode import DECODES, check_choice
+
+        check_choice("--decode", self.decode, DECODES)
 
 
 def _log(msg: str) -> None:
@@ -154,13 +162,13 @@ def evaluate_all(cfg: QuickstartConfig, ckpt: Path, model: str, demos: Path, out
     from vla0.sim import metaworld as mw
     from vla0.sim.runner import checkpoint_identity
 
-    trained = Policy.from_pretrained(ckpt, device="cpu")
+    trained = Policy.from_pretrained(ckpt, device="cpu", decode=cfg.decode)
     untrained_cfg = PolicyConfig.from_dict(trained.config.to_dict())
-    untrained = Policy(VLA0Model.from_pretrained(model, untrained_cfg))
+    untrained = Policy(VLA0Model.from_pretrained(model, untrained_cfg), decode=cfg.decode)
     policies = {
         "trained": trained,
         "untrained": untrained,
-        "goal-blind": lambda task: mw.goal_blind_policy(demos, task),
+        "goal-blind": functools.partial(mw.goal_blind_policy, demos),  # picklable: --num-envs sends it to workers
         "expert": mw.ExpertPolicy,
     }
     common = dict(tasks=cfg.tasks, episodes=cfg.episodes, max_steps=cfg.max_steps, image_size=cfg.image_size,
@@ -172,7 +180,7 @@ def evaluate_all(cfg: QuickstartConfig, ckpt: Path, model: str, demos: Path, out
         n = min(cfg.episodes, cfg.untrained_episodes) if name == "untrained" else cfg.episodes
         _log(f"evaluating {name} on {n} held-out seeds per task")
         cams = cfg.cameras if isinstance(policy, Policy) else ()  # the baselines need no images
-        summaries[name] = mw.run(policy, out_dir=out / "eval" / name, meta=names[name],
+        summaries[name] = mw.run(policy, out_dir=out / "eval" / name, meta=names[name], num_envs=cfg.num_envs,
                                  **{**common, "episodes": n, "cameras": cams})  # fmt: skip
     if cfg.videos:  # the log of these runs stays under eval/, the videos themselves in OUT/videos/
         mw.run(trained, out_dir=out / "eval" / "trained-videos", video_dir=out / "videos", meta=names["trained"],
