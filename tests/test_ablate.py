@@ -163,8 +163,8 @@ def test_killed_ablation_resumes_without_rerunning_what_finished(tmp_path):
     again = subprocess.run(cmd, env=ENV, capture_output=True, text=True)
     assert again.returncode == 0, again.stdout + again.stderr
     text = again.stdout
-    assert "full seed 0: trained (" in text and "reused" in text  # not trained again
-    assert "full seed 0: evaluated (" in text  # its evaluation had finished before the kill: reused
+    # its evaluation had finished before the kill: reused, and its training not even looked at
+    assert "full seed 0: evaluated (" in text and "reused" in text and "full seed 0: train" not in text
     assert "bins-250 seed 0: resuming" in text
     assert (out / "logs" / "train-full-seed0.log").read_text() == full_log
     assert "resumed from" in (out / "logs" / "train-bins-250-seed0.log").read_text()
