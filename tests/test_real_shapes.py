@@ -3,7 +3,7 @@
 Qwen2.5-VL-3B-Instruct's published config, with the text layers cut to 2 and everything else
 as published (the 32-block vision tower, 2048-wide text, the 151,936-row tied output layer,
 multimodal rotary settings, the image processor), random weights in bfloat16 (the published
-dtype), and the LIBERO preset: two 256x256 cameras centre-cropped to 224 and tiled 448x224,
+dtype; float32 on a CPU without native bf16, where bf16 is emulated and many times slower), and the LIBERO preset: two 256x256 cameras centre-cropped to 224 and tiled 448x224,
 H = 8, D = 7, B = 1000. The fast test checks the whole 36-layer architecture on the meta
 device; the slow one runs one training step and one chunk generation for real.
 """
@@ -23,6 +23,7 @@ from vla0.shapes import (
     TOKEN_IDS,
     build_qwen25_vl_3b,
     build_qwen25_vl_3b_processor,
+    cpu_dtype,
     expected_parameters,
     qwen25_vl_3b_config,
 )
@@ -100,7 +101,7 @@ def test_real_shapes_one_training_step_and_one_chunk(tokenizer, capsys):
 
     from vla0.model import VLA0Model
 
-    vlm = build_qwen25_vl_3b(LAYERS, dtype=torch.bfloat16)
+    vlm = build_qwen25_vl_3b(LAYERS, dtype=cpu_dtype())  # bf16 (published) where the CPU has it natively
     processor = build_qwen25_vl_3b_processor(tokenizer)
     config = libero_policy()
     config.action.low, config.action.high = [-1.0] * 7, [1.0] * 7

@@ -114,6 +114,19 @@ def expected_parameters(num_hidden_layers: int = TEXT["num_hidden_layers"]) -> d
     return parts
 
 
+def cpu_dtype():
+    """bfloat16 where this CPU multiplies it natively (oneDNN's bf16 path: AVX-512 and newer),
+    else float32: on an AVX2-only CPU bf16 products are emulated and the real-shapes training
+    step takes many minutes instead of ~20 s."""
+    import torch
+
+    try:
+        fast = bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        fast = False
+    return torch.bfloat16 if fast else torch.float32
+
+
 def build_qwen25_vl_3b(num_hidden_layers: int | None = None, dtype=None, seed: int = 0):
     """A random-weight ``Qwen2_5_VLForConditionalGeneration`` of the published shapes."""
     import torch
