@@ -3,7 +3,7 @@ with the text layers cut to --layers (everything else as published), random weig
 LIBERO preset (two 256x256 cameras, centre-cropped to 224, tiled 448x224; H = 8, D = 7,
 B = 1000). One training step and one constrained chunk generation; prints a markdown table.
 
-    OMP_WAIT_POLICY=PASSIVE .venv/bin/python benchmarks/real_shapes.py [--dtype bfloat16] [--optimizer sgd]
+    OMP_WAIT_POLICY=PASSIVE .venv/bin/python benchmarks/real_shapes.py [--dtype auto|bfloat16|float32] [--optimizer sgd]
 
 Peak memory is the process's peak resident set (``ru_maxrss``) after each phase. Times are
 wall clock, with the process's CPU seconds beside them: on a shared machine the wall time
@@ -56,7 +56,8 @@ def libero_sample(rng: np.random.Generator, actions: bool = True) -> dict:
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--layers", type=int, default=2, help="text layers (published: 36)")
-    ap.add_argument("--dtype", choices=["float32", "bfloat16"], default="bfloat16")
+    ap.add_argument("--dtype", choices=["auto", "float32", "bfloat16"], default="auto",
+                    help="auto: bfloat16 where the CPU multiplies it natively, else float32 (vla0.shapes.cpu_dtype)")
     ap.add_argument("--optimizer", choices=["sgd", "adamw"], default="sgd",
                     help="adamw keeps two more copies of the weights")  # fmt: skip
     ap.add_argument("--batch-size", type=int, default=1)
@@ -65,10 +66,11 @@ def main():
     torch.set_num_threads(args.threads)
     from vla0.config import libero_policy
     from vla0.model import VLA0Model
-    from vla0.shapes import MODEL_ID, build_qwen25_vl_3b, build_qwen25_vl_3b_processor, expected_parameters
+    from vla0.shapes import MODEL_ID, build_qwen25_vl_3b, build_qwen25_vl_3b_processor, cpu_dtype, expected_parameters
     from vla0.tiny import count_parameters
 
-    dtype = getattr(torch, args.dtype)
+    dtype = cpu_dtype() if args.dtype == "auto" else getattr(torch, args.dtype)
+    args.dtype = str(dtype).removeprefix("torch.")
     with Timer() as build:
         vlm = build_qwen25_vl_3b(args.layers, dtype=dtype)
         processor = build_qwen25_vl_3b_processor()
