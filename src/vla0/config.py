@@ -112,7 +112,7 @@ class PolicyConfig:
 
         path = Path(folder) / CONFIG_FILE
         if not path.is_file():
-            raise UserError(f"{folder} is not a vla0 checkpoint: {CONFIG_FILE} is missing")
+            raise not_a_checkpoint(folder)
         try:
             data = json.loads(path.read_text())
         except (UnicodeDecodeError, json.JSONDecodeError) as e:
@@ -218,3 +218,20 @@ def debug_policy(model: str = "") -> PolicyConfig:
 
 
 POLICY_PRESETS = {"libero": libero_policy, "debug": debug_policy}
+
+
+# Folders users pass where a checkpoint is wanted, and where its checkpoint is inside them.
+_HOLDS_A_CHECKPOINT = (("checkpoints/last", "a run folder: its last checkpoint is"),
+                       ("vla0", "a LeRobot policy folder: its vla0 checkpoint is"),
+                       ("pretrained_model/vla0", "a LeRobot training checkpoint: its vla0 checkpoint is"))  # fmt: skip
+
+
+def not_a_checkpoint(folder: str | Path) -> UserError:
+    """The error for a folder without a vla0 config, naming the checkpoint inside it if it holds one."""
+    from vla0.keys import CONFIG_FILE
+
+    message = f"{folder} is not a vla0 checkpoint: {CONFIG_FILE} is missing"
+    for inner, what in _HOLDS_A_CHECKPOINT:
+        if (Path(folder) / inner / CONFIG_FILE).is_file():
+            return UserError(f"{message}; it is {what} {Path(folder) / inner}")
+    return UserError(message)

@@ -70,20 +70,15 @@ def read_token(args) -> str | None:
 def checkpoint_folder(path: str, flag: str) -> Path:
     """``path`` if it may be a checkpoint; for a run folder or a LeRobot policy folder, a UserError
     naming the checkpoint inside it (``PolicyConfig.load`` says what else is wrong)."""
+    from vla0.config import not_a_checkpoint
     from vla0.keys import CONFIG_FILE
 
     folder = Path(path).expanduser()
     if not folder.is_dir():
         why = "it is a file" if folder.exists() else "it does not exist"
         raise UserError(f"{flag} {path} is not a checkpoint folder ({why})")
-    if (folder / CONFIG_FILE).is_file():
-        return folder
-    for inner, what in (("checkpoints/last", "a run folder: its last checkpoint is"),
-                        ("vla0", "a LeRobot policy folder: its vla0 checkpoint is"),
-                        ("pretrained_model/vla0", "a LeRobot training checkpoint: its vla0 checkpoint is")):  # fmt: skip
-        if (folder / inner / CONFIG_FILE).is_file():
-            raise UserError(f"{path} is not a vla0 checkpoint: {CONFIG_FILE} is missing; it is {what} "
-                            f"{Path(path) / inner}")  # fmt: skip
+    if not (folder / CONFIG_FILE).is_file():
+        raise not_a_checkpoint(path)
     return folder
 
 
