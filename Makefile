@@ -14,7 +14,7 @@ quickstart: venv
 	.venv/bin/vla0 quickstart --out quickstart
 
 test: venv
-	.venv/bin/python -m pytest -q tests
+	.venv/bin/python -m pytest -q --durations=20 tests
 
 test-fast: venv
 	.venv/bin/python -m pytest -q -m "not slow" tests

@@ -174,6 +174,17 @@ def test_the_client_reconnects_after_a_restart_and_refuses_another_checkpoint(ch
     client.close()
 
 
+def test_a_closed_client_refuses_calls_instead_of_reconnecting(checkpoint):
+    policy = Policy.from_pretrained(checkpoint, device="cpu")
+    with ServerThread(PolicyServer(policy)) as thread:
+        with PolicyClient(thread.url, timeout=30) as client:
+            client.reset()
+        for call in (client.reset, lambda: client.act(obs_stream(1)[0])):
+            with pytest.raises(UserError, match=r"this PolicyClient of ws://.* was closed: make a new PolicyClient"):
+                call()
+        assert client._ws is None  # nothing was reopened
+
+
 class StuckPolicy(Policy):
     """The real policy, held until ``release`` is set (a server whose GPU is stuck)."""
 

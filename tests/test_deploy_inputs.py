@@ -14,6 +14,7 @@ import pytest
 import torch
 from conftest import make_policy_config
 
+import vla0.commands.eval_libero  # noqa: F401  imported before a test patches load_checkpoint: it binds the name
 from vla0.cli import main
 from vla0.client import PolicyClient
 from vla0.errors import UserError
@@ -56,6 +57,8 @@ SERVE = [
     ("cuda without a GPU", ["--device", "cuda"], "--device cuda: no CUDA GPU is available here (give --device cpu)"),
     ("port in use", ["--port", "{port}"], "cannot listen on 127.0.0.1:{port}: Address already in use"),
     ("foreign address", ["--host", "192.0.2.1", "--token", "t"], "cannot listen on 192.0.2.1:8000: "),
+    ("bracketed IPv6 without a token", ["--host", "[2001:db8::1]"], "refusing to listen on 2001:db8::1 without a token"),
+    ("bracketed foreign IPv6", ["--host", "[2001:db8::1]", "--token", "t"], "cannot listen on [2001:db8::1]:8000: "),
 ]  # fmt: skip
 
 
@@ -106,10 +109,11 @@ def test_client_refuses_bad_input_in_one_line_at_once(url, kwargs, line):
 def test_server_url_and_token_lines():
     """The server's log line and ServerThread.url give an address a client accepts; a token no client
     could send is refused when the server is made."""
-    from vla0.server import PolicyServer, ServerThread
+    from vla0.server import PolicyServer, ServerThread, is_loopback, listen_host
 
     stub = SimpleNamespace(ensembler=SimpleNamespace(config=None), metadata={"cameras": ["image"]})
     assert ServerThread(PolicyServer(stub), host="::1", port=8000).url == "ws://[::1]:8000"
+    assert listen_host("[::1]") == "::1" and is_loopback(listen_host("[::1]")) and listen_host("::1") == "::1"
     with pytest.raises(UserError, match="the token holds a line break or another control character"):
         PolicyServer(stub, token="abc\ndef")
 
@@ -164,3 +168,27 @@ def test_import_authors_refuses_bad_out_in_one_line(tiny_model_dir, folders, out
     assert err.startswith("vla0 import-authors: error: " + line.format(d=d)) and err.count("\n") == 1, err
     assert sorted(p.name for p in (folders / "rel" / "model_last").iterdir()) == before  # the release untouched
     assert not re.search(r"\.partial", " ".join(p.name for p in folders.rglob("*")))
+
+
+def test_two_exports_into_one_out_never_write_into_each_other(folders, monkeypatch):
+    """A second export (another process) finishing OUT while this one is half-way: it builds in a
+    folder of its own, this one then refuses in one line and leaves no partial folder behind."""
+    import subprocess
+    import sys
+
+    import lerobot_policy_vla0.export as export
+
+    out, ckpt = folders / "out", folders / "ckpt"
+    url = "ws://gpu-box:8000"
+    real = export.make_vla0_pre_post_processors
+
+    def the_other_export_meanwhile(config):
+        code = "import sys; from lerobot_policy_vla0.export import export_checkpoint as e; e(*sys.argv[1:3], server_url=sys.argv[3])"
+        subprocess.run([sys.executable, "-c", code, str(ckpt), str(out), url], check=True, capture_output=True)
+        return real(config)
+
+    monkeypatch.setattr(export, "make_vla0_pre_post_processors", the_other_export_meanwhile)
+    with pytest.raises(UserError, match=f"^{re.escape(str(out))} was written by another export meanwhile; choose a new --out$"):
+        export.export_checkpoint(ckpt, out, server_url=url, device="cpu")
+    assert (out / "config.json").is_file() and any(p.name.startswith("policy_preprocessor") for p in out.iterdir())
+    assert not [p.name for p in folders.iterdir() if "partial" in p.name]

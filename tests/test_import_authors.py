@@ -283,6 +283,20 @@ def test_bad_release_is_one_line(kwargs, line, tiny_model_dir, tmp_path, capsys)
     assert not out.exists() and not marker.exists()
 
 
+@pytest.mark.parametrize("name, data, line", [
+    ("tokenizer.json", b'{"version": "1.0", "trunc', "model_last/tokenizer.json is not valid JSON: Unterminated string"),
+    ("tokenizer_config.json", b"\x00\xff", "model_last/tokenizer_config.json is not valid JSON: 'utf-8' codec"),
+    ("chat_template.jinja", b"{% if %}", "model_last/chat_template.jinja, line 1 is not a valid chat template: "),
+])  # fmt: skip
+def test_a_broken_processor_file_is_named(name, data, line, tiny_model_dir, tmp_path, capsys):
+    release = make_release(tmp_path / "rel", tiny_model_dir)
+    (release / "model_last" / name).write_bytes(data)
+    assert main(["import-authors", str(release), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("vla0 import-authors: error: ") and err.count("\n") == 1 and line in err, err
+    assert not (tmp_path / "out").exists()
+
+
 @pytest.mark.parametrize(
     "setup,line",
     [

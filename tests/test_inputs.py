@@ -160,6 +160,11 @@ BAD_CHECKPOINTS = [
     ("cameras with a number", _set("images", "cameras", ["image", 3]), r"images.cameras must be a list of a string"),
     ("ensemble mode unknown", _set("ensemble", "mode", "avg"), r"PolicyConfig.ensemble: ensemble mode must be one of"),
     ("action not a mapping", _edit_json("vla0_config.json", lambda d: d.__setitem__("action", [8])), "PolicyConfig.action must be a mapping"),
+    ("truncated tokenizer.json", lambda f: (f / "tokenizer.json").write_text('{"model": {"vocab'), r"ckpt/tokenizer.json is not valid JSON"),
+    ("binary preprocessor_config", lambda f: (f / "preprocessor_config.json").write_bytes(b"\xff\xfe"),
+     r"ckpt/preprocessor_config.json is not valid JSON"),
+    ("broken chat template", lambda f: (f / "chat_template.jinja").write_text("{% for %}"),
+     r"ckpt/chat_template.jinja, line 1 is not a valid chat template: "),
 ]  # fmt: skip
 
 

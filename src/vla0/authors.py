@@ -49,6 +49,7 @@ from vla0.config import ActionConfig, MaskingConfig, PolicyConfig, PromptConfig
 from vla0.ensemble import EnsembleConfig
 from vla0.errors import UserError
 from vla0.images import ImageConfig
+from vla0.lock import partial_path, remove_stale_partials
 
 HUB_RELEASE = "ankgoyal/vla0-libero"
 MODEL_DIR, STATS_FILE, CONFIG_YAML = "model_last", "dataset_stats.pkl", "config.yaml"
@@ -499,22 +500,6 @@ def _place(src: Path, dst: Path, copy: bool) -> bool:
     return False
 
 
-def _remove_stale_partials(out: Path) -> None:
-    """Folders left by imports that were killed mid-way (their process is gone), and this process's own."""
-    for path in out.parent.glob(f".{out.name}.partial-*"):
-        pid = path.name.rsplit("-", 1)[-1]
-        if not pid.isdigit():
-            continue
-        try:
-            alive = int(pid) != os.getpid() and (os.kill(int(pid), 0) is None)
-        except ProcessLookupError:
-            alive = False
-        except PermissionError:  # another user's process
-            alive = True
-        if not alive:
-            shutil.rmtree(path, ignore_errors=True)
-
-
 def _same_import(out: Path, digest: str, config: PolicyConfig) -> bool:
     try:
         prov = json.loads((out / PROVENANCE_FILE).read_text())
@@ -523,17 +508,24 @@ def _same_import(out: Path, digest: str, config: PolicyConfig) -> bool:
         return False
 
 
-def _check_processor(folder: Path, config: PolicyConfig) -> None:
+def _check_processor(folder: Path, config: PolicyConfig, shown: Path) -> None:
     """The processor builds the prompt this config asks for (vision ids, pixel budget) before anything is published."""
+    import jinja2
     from transformers import AutoProcessor
 
     from vla0.encoder import SampleEncoder
+    from vla0.model import template_error
 
     try:
         processor = AutoProcessor.from_pretrained(str(folder))
     except (OSError, ValueError, TypeError, KeyError) as e:
         raise UserError(f"the processor in {MODEL_DIR}/ cannot be loaded: {_first_line(e)}") from None
-    SampleEncoder(processor, config)
+    except jinja2.TemplateError as e:
+        raise template_error(shown, e) from None
+    try:
+        SampleEncoder(processor, config)
+    except UserError as e:  # it names the temporary folder the import is written into
+        raise UserError(str(e).replace(str(folder), str(shown))) from None
 
 
 def import_release(src: str, out: str | Path, copy: bool = False, cache_dir: str | Path | None = None) -> ImportResult:
@@ -560,8 +552,8 @@ def import_release(src: str, out: str | Path, copy: bool = False, cache_dir: str
         blocker = next((d for d in out.absolute().parents if d.exists()), None)
         why = f"{blocker} is a file, not a folder" if blocker and not blocker.is_dir() else e.strerror or e
         raise UserError(f"cannot create {out}: {why}") from None
-    _remove_stale_partials(out)
-    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
+    remove_stale_partials(out)
+    tmp = partial_path(out)
     try:
         for path in sorted(p for p in release.model.rglob("*") if p.is_file()):
             if _place(path, tmp / path.relative_to(release.model), copy):
@@ -572,7 +564,7 @@ def import_release(src: str, out: str | Path, copy: bool = False, cache_dir: str
         shutil.copyfile(release.config, tmp / "authors_config.yaml")  # the original, for the record
         (tmp / PROVENANCE_FILE).write_text(json.dumps({"source": src, "release": str(release.folder), "digest": digest,
                                                        "stats": {"min": low, "max": high}}, indent=2))  # fmt: skip
-        _check_processor(tmp, config)
+        _check_processor(tmp, config, shown=release.model)
         if out.is_dir():
             out.rmdir()  # an empty folder given as --out
         os.replace(tmp, out)

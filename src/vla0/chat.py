@@ -107,7 +107,14 @@ class ChatFormat:
 
 def render(processor, messages: list[dict], generation_prompt: bool, add_vision_id: bool = False) -> str:
     """Render messages with the processor's chat template (text, not tokens)."""
+    import jinja2
+
     kwargs = {"add_vision_id": True} if add_vision_id else {}
-    return processor.apply_chat_template(
-        messages, tokenize=False, add_generation_prompt=generation_prompt, **kwargs
-    )
+    try:
+        return processor.apply_chat_template(
+            messages, tokenize=False, add_generation_prompt=generation_prompt, **kwargs
+        )
+    except jinja2.TemplateError as e:  # compiled on first use: a broken chat_template.jinja
+        from vla0.model import template_error
+
+        raise template_error(getattr(_tokenizer(processor), "name_or_path", "") or "the processor", e) from None

@@ -14,7 +14,8 @@ vla0[client]``): no torch. Cameras the policy does not read are left out before 
 The connection is one episode stream. If it drops (the server restarted, the network
 blinked), the next call reconnects and resends, for up to ``timeout`` seconds; the new
 connection starts with empty ensembling, as after ``reset()``. A server that comes back
-serving another checkpoint is refused. No reply within ``timeout`` raises
+serving another checkpoint is refused. After ``close()`` every call is refused: a closed
+client never opens a new connection behind the caller's back. No reply within ``timeout`` raises
 ``ServerTimeout`` and drops the connection, so a late reply can never answer the next request.
 """
 
@@ -88,6 +89,7 @@ class PolicyClient:
         self._ws: ClientConnection | None = None
         self._open = ExitStack()  # holds the connection (connect() used as a context manager, as websockets asks)
         self._lock = threading.Lock()
+        self._closed = False
         self._next_id = 0
         self.metadata: dict = {}
         with self._lock:
@@ -120,6 +122,7 @@ class PolicyClient:
 
     def close(self) -> None:
         with self._lock:
+            self._closed = True
             self._drop()
 
     def __enter__(self) -> PolicyClient:
@@ -191,6 +194,8 @@ class PolicyClient:
 
     def _request(self, message: dict) -> dict:
         with self._lock:
+            if self._closed:
+                raise UserError(f"this PolicyClient of {self.url} was closed: make a new PolicyClient")
             self._next_id += 1
             message = {**message, "id": self._next_id}
             data = pack(message)  # a bad value fails here, before anything is sent

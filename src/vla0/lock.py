@@ -13,6 +13,7 @@ from __future__ import annotations
 import fcntl
 import json
 import os
+import shutil
 import socket
 import sys
 from pathlib import Path
@@ -65,3 +66,25 @@ def _holder(path: Path) -> str:
     if not info:
         return "another process"
     return f"{info.get('what', 'vla0')} (pid {info.get('pid')} on {info.get('host')}: {info.get('command', '')[:200]})"
+
+
+def partial_path(out: Path) -> Path:
+    """Where this process builds ``out`` before renaming it into place (``.OUT.partial-PID``):
+    concurrent writers never share one."""
+    return out.parent / f".{out.name}.partial-{os.getpid()}"
+
+
+def remove_stale_partials(out: Path) -> None:
+    """``partial_path`` folders of processes that are gone (killed mid-way), and this process's own."""
+    for path in out.parent.glob(f".{out.name}.partial-*"):
+        pid = path.name.rsplit("-", 1)[-1]
+        if not pid.isdigit():
+            continue
+        try:
+            alive = int(pid) != os.getpid() and (os.kill(int(pid), 0) is None)
+        except ProcessLookupError:
+            alive = False
+        except PermissionError:  # another user's process
+            alive = True
+        if not alive:
+            shutil.rmtree(path, ignore_errors=True)

@@ -57,6 +57,7 @@ def _check_folder_files(folder: Path) -> None:
         raise UserError(f"{cfg} is not valid JSON: {e}") from e
     if not isinstance(data, dict):
         raise UserError(f"{cfg} must hold a JSON object, got {type(data).__name__}")
+    _check_processor_files(folder)
     weights = sorted(folder.glob("*.safetensors"))
     if not weights and not list(folder.glob("*.bin")):
         raise UserError(f"{folder} holds no weights (*.safetensors)")
@@ -66,6 +67,33 @@ def _check_folder_files(folder: Path) -> None:
                 f.keys()
         except Exception as e:  # SafetensorError is not exported under a stable name
             raise UserError(f"{w} is not a readable safetensors file ({e}); it may be truncated or empty") from e
+
+
+PROCESSOR_JSON = ("tokenizer.json", "tokenizer_config.json", "special_tokens_map.json", "added_tokens.json",
+                  "vocab.json", "preprocessor_config.json", "processor_config.json", "chat_template.json",
+                  "generation_config.json")  # fmt: skip
+
+
+def _check_processor_files(folder: Path) -> None:
+    """The tokenizer's and processor's JSON files parse, or one line naming the broken file
+    (transformers' own errors name none)."""
+    import json
+
+    for name in PROCESSOR_JSON:
+        path = folder / name
+        if path.is_file():
+            try:
+                json.loads(path.read_text())
+            except (UnicodeDecodeError, json.JSONDecodeError) as e:
+                raise UserError(f"{path} is not valid JSON: {e}") from e
+
+
+def template_error(folder: Path | str, e: Exception) -> UserError:
+    """A chat template transformers could not compile, as one line naming where it is."""
+    path = Path(folder) / "chat_template.jinja"
+    where = str(path) if path.is_file() else f"the chat template of {folder} (tokenizer_config.json)"
+    line = f", line {e.lineno}" if getattr(e, "lineno", None) else ""
+    return UserError(f"{where}{line} is not a valid chat template: {_one_line(e)}")
 
 
 def _one_line(e: Exception) -> str:
@@ -98,6 +126,8 @@ def load_vlm(name_or_path: str, dtype=None, device=None, strict: bool | None = N
     looks_local = name_or_path.startswith((".", "/", "~")) or Path(name_or_path).exists()
     if looks_local and not Path(name_or_path).expanduser().is_dir():
         raise UserError(f"model folder {name_or_path} does not exist")
+    import jinja2
+
     if looks_local:
         _check_folder_files(Path(name_or_path).expanduser())
     strict = looks_local if strict is None else strict
@@ -110,6 +140,8 @@ def load_vlm(name_or_path: str, dtype=None, device=None, strict: bool | None = N
         raise UserError(f"{name_or_path}: config.json is not a valid model config: {_one_line(e)}") from e
     except (OSError, ValueError, TypeError, KeyError) as e:
         raise UserError(f"cannot load the VLM {name_or_path!r}: {_one_line(e)}") from e
+    except jinja2.TemplateError as e:
+        raise template_error(name_or_path, e) from e
     except RuntimeError as e:  # transformers raises it for weights whose shapes differ from config.json
         raise UserError(f"the weights in {name_or_path} do not match its config.json (shapes differ)") from e
     if strict:

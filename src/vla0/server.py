@@ -53,6 +53,11 @@ HEALTH_PATH = "/healthz"
 KINDS = ("reset", "act", "predict_chunk", "metadata")
 
 
+def listen_host(host: str) -> str:
+    """The address to bind: an IPv6 literal may be written as in a URL, in brackets ([::1])."""
+    return host[1:-1] if host.startswith("[") and host.endswith("]") else host
+
+
 def is_loopback(host: str) -> bool:
     if host == "localhost":
         return True

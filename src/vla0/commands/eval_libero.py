@@ -39,7 +39,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--suites", default=FOUR_SUITES, help=f"comma list (default {FOUR_SUITES}; also libero_90)")
     p.add_argument("--tasks", default=None, help="comma list of task indices (0-9) or task names; default all")
     p.add_argument("--episodes", type=int, default=50, help="episodes per task = init states 0..N-1 (default 50)")
-    p.add_argument("--out", default="runs/libero", help="output folder; rerun the same command to resume")
+    p.add_argument("--out", default="runs/libero", help="output folder (default %(default)s); rerun the same command to resume")
     p.add_argument("--video", action="store_true", help="write one mp4 per episode under OUT/videos")
     p.add_argument(
         "--fast-render", action="store_true", help="no MSAA, shadows, reflections (~2.5x faster; not faithful)"

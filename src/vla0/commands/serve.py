@@ -27,7 +27,7 @@ def add_parser(subparsers) -> None:
                               epilog="\n\n".join(__doc__.split("\n\n")[1:]).replace("``", ""))  # fmt: skip
     p.add_argument("--policy", required=True, help="checkpoint folder")
     p.add_argument(
-        "--host", default="127.0.0.1", help="address to listen on (default %(default)s; any other needs a token)"
+        "--host", default="127.0.0.1", help="address to listen on (default %(default)s; any other needs a token; IPv6 as ::1 or [::1])"
     )
     p.add_argument("--port", type=int, default=8000, help="TCP port (default %(default)s; 0 = any free port)")
     auth = p.add_mutually_exclusive_group()
@@ -102,6 +102,10 @@ def check_device(device: str | None) -> None:
         raise UserError(f"--device {device}: MPS is not available here (give --device cpu)")
 
 
+def _address(host: str, port: int) -> str:
+    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+
+
 def check_listen(host: str, port: int) -> None:
     """Bind and release the address once (as the server will, SO_REUSEADDR): a taken port or a
     foreign address is refused before minutes of loading weights."""
@@ -116,7 +120,7 @@ def check_listen(host: str, port: int) -> None:
                     sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 1)  # as asyncio binds
                 sock.bind(address)
     except OSError as e:
-        raise UserError(f"cannot listen on {host}:{port}: {e.strerror or e}") from None
+        raise UserError(f"cannot listen on {_address(host, port)}: {e.strerror or e}") from None
 
 
 def run(args) -> int:
@@ -124,8 +128,9 @@ def run(args) -> int:
     import logging
 
     from vla0.commands.evaluate import load_checkpoint
-    from vla0.server import PolicyServer, check_bind
+    from vla0.server import PolicyServer, check_bind, listen_host
 
+    args.host = listen_host(args.host)  # --host [::1] as in a URL
     token = read_token(args)
     check_bind(args.host, token)  # before minutes of loading weights
     if args.max_batch < 1:
@@ -143,5 +148,5 @@ def run(args) -> int:
     try:
         asyncio.run(server.serve(args.host, args.port))
     except OSError as e:  # the port was taken meanwhile, the address is not this machine's
-        raise UserError(f"cannot listen on {args.host}:{args.port}: {e.strerror or e}") from None
+        raise UserError(f"cannot listen on {_address(args.host, args.port)}: {e.strerror or e}") from None
     return 0

@@ -4,8 +4,9 @@ The folder is LeRobot's layout with the checkpoint inside (see ``modeling_vla0``
 ``config.json`` (``VLA0Config``: features, recipe, ensembling), the processor pipelines, and
 ``vla0/`` holding the checkpoint's files, hard-linked where the file system allows, else
 copied (``training_state/`` is left out). With ``server_url`` the folder holds no weights:
-the policy then acts through that ``vla0 serve`` server. Written into ``OUT.partial`` and
-renamed when complete, so a failed export never leaves a half-made ``OUT``.
+the policy then acts through that ``vla0 serve`` server. Written into a partial folder and
+renamed when complete (``.OUT.partial-PID``, one per process), so a failed or concurrent export
+never leaves a half-made ``OUT`` or writes into another's.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from lerobot_policy_vla0.modeling_vla0 import CHECKPOINT_DIR
 from lerobot_policy_vla0.processor_vla0 import make_vla0_pre_post_processors
 from vla0.config import PolicyConfig
 from vla0.errors import UserError
+from vla0.lock import partial_path, remove_stale_partials
 
 
 def _link_or_copy(src: Path, dst: Path) -> None:
@@ -48,19 +50,25 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, *, server_url: st
                                                device=device, push_to_hub=False)  # fmt: skip
     except ValueError as e:
         raise UserError(f"cannot describe {src} as a LeRobot policy: {e}") from e
-    work = out.with_name(out.name + ".partial")
-    shutil.rmtree(work, ignore_errors=True)
-    work.mkdir(parents=True)
-    config._save_pretrained(work)
-    pre, post = make_vla0_pre_post_processors(config)
-    pre.save_pretrained(work)
-    post.save_pretrained(work)
-    if not server_url:
-        (work / CHECKPOINT_DIR).mkdir()
-        for f in sorted(src.iterdir()):
-            if f.is_file():  # weights, processor, vla0_config.json; not training_state/
-                _link_or_copy(f.resolve(), work / CHECKPOINT_DIR / f.name)
-    if out.exists():
-        out.rmdir()  # empty (checked above)
-    work.rename(out)
+    remove_stale_partials(out)
+    work = partial_path(out)
+    try:
+        work.mkdir(parents=True)
+        config._save_pretrained(work)
+        pre, post = make_vla0_pre_post_processors(config)
+        pre.save_pretrained(work)
+        post.save_pretrained(work)
+        if not server_url:
+            (work / CHECKPOINT_DIR).mkdir()
+            for f in sorted(src.iterdir()):
+                if f.is_file():  # weights, processor, vla0_config.json; not training_state/
+                    _link_or_copy(f.resolve(), work / CHECKPOINT_DIR / f.name)
+        try:
+            if out.exists():
+                out.rmdir()  # empty (checked above)
+            work.rename(out)
+        except OSError:  # another export finished OUT meanwhile
+            raise UserError(f"{out} was written by another export meanwhile; choose a new --out") from None
+    finally:
+        shutil.rmtree(work, ignore_errors=True)  # gone already when the rename succeeded
     return out
