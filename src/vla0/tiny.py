@@ -176,7 +176,6 @@ def build_tiny_processor(tokenizer=None):
 
 def build_tiny_model(config: TinyModelConfig | None = None, tokenizer=None):
     """A random-weight ``Qwen2_5_VLForConditionalGeneration`` sized by ``config``."""
-    import torch
     from transformers import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
 
     cfg = config or TinyModelConfig()
@@ -185,25 +184,13 @@ def build_tiny_model(config: TinyModelConfig | None = None, tokenizer=None):
     if tokenizer is not None:
         ids = {t: tokenizer.convert_tokens_to_ids(t) for t in QWEN_SPECIAL_TOKENS}
         if cfg.vocab_size:
-            rows = -(-len(tokenizer) // 64) * 64  # embedding rows, padded as Qwen pads its own
+            rows = padded_rows(tokenizer)
     half_head = cfg.hidden_size // cfg.num_heads // 2
     # mrope_section (temporal, height, width) must sum to head_dim / 2.
     t_sec = half_head - 2 * (half_head * 3 // 8)
     mrope = [t_sec, half_head * 3 // 8, half_head * 3 // 8]
-    text_config = dict(
-        vocab_size=rows,
-        hidden_size=cfg.hidden_size,
-        intermediate_size=cfg.intermediate_size,
-        num_hidden_layers=cfg.num_layers,
-        num_attention_heads=cfg.num_heads,
-        num_key_value_heads=cfg.num_kv_heads,
-        max_position_embeddings=4096,
-        rope_parameters={"rope_type": "default", "rope_theta": 1000000.0, "mrope_section": mrope},
-        bos_token_id=ids["<|endoftext|>"],
-        eos_token_id=ids["<|im_end|>"],
-        pad_token_id=ids["<|endoftext|>"],
-        tie_word_embeddings=True,
-    )
+    text_config = text_sizes(cfg, rows, bos=ids["<|endoftext|>"], eos=ids["<|im_end|>"], pad=ids["<|endoftext|>"],
+                             rope_parameters={"rope_type": "default", "rope_theta": 1000000.0, "mrope_section": mrope})  # fmt: skip
     vision_config = dict(
         depth=cfg.vision_depth,
         hidden_size=cfg.vision_hidden_size,
@@ -218,15 +205,35 @@ def build_tiny_model(config: TinyModelConfig | None = None, tokenizer=None):
     )
     config = Qwen2_5_VLConfig(text_config=text_config, vision_config=vision_config, tie_word_embeddings=True,
                               **qwen_vision_token_ids(ids))  # fmt: skip
-    torch.manual_seed(cfg.seed)
-    return set_generation_ids(Qwen2_5_VLForConditionalGeneration(config), eos=ids["<|im_end|>"],
-                              pad=ids["<|endoftext|>"], bos=ids["<|endoftext|>"])  # fmt: skip
+    return seeded_model(Qwen2_5_VLForConditionalGeneration, config, cfg.seed, eos=ids["<|im_end|>"],
+                        pad=ids["<|endoftext|>"], bos=ids["<|endoftext|>"])  # fmt: skip
 
 
 def qwen_vision_token_ids(ids: dict[str, int]) -> dict[str, int]:
     """The model config's image/video/vision-bracket token ids, from Qwen's special-token ids."""
     return {"image_token_id": ids["<|image_pad|>"], "video_token_id": ids["<|video_pad|>"],
             "vision_start_token_id": ids["<|vision_start|>"], "vision_end_token_id": ids["<|vision_end|>"]}  # fmt: skip
+
+
+def padded_rows(tokenizer) -> int:
+    """Embedding rows for a tokenizer, padded to a multiple of 64 as Qwen pads its own."""
+    return -(-len(tokenizer) // 64) * 64
+
+
+def text_sizes(cfg: TinyModelConfig, rows: int, bos: int, eos: int, pad: int, **family) -> dict:
+    """The text model's part of a tiny config, the same for every family (``family``: its own keys)."""
+    return dict(vocab_size=rows, hidden_size=cfg.hidden_size, intermediate_size=cfg.intermediate_size,
+                num_hidden_layers=cfg.num_layers, num_attention_heads=cfg.num_heads,
+                num_key_value_heads=cfg.num_kv_heads, max_position_embeddings=4096, bos_token_id=bos,
+                eos_token_id=eos, pad_token_id=pad, tie_word_embeddings=True, **family)  # fmt: skip
+
+
+def seeded_model(model_class, config, seed: int, eos: int, pad: int, bos: int):
+    """The random model, its weights drawn from ``seed``, generating with the tokenizer's ids."""
+    import torch
+
+    torch.manual_seed(seed)
+    return set_generation_ids(model_class(config), eos=eos, pad=pad, bos=bos)
 
 
 def set_generation_ids(model, eos: int, pad: int, bos: int):

@@ -51,32 +51,18 @@ def build_qwen3_vl_processor(tokenizer):
 
 def build_qwen3_vl_model(cfg, tokenizer):
     """A random ``Qwen3VLForConditionalGeneration`` sized by a ``TinyModelConfig``."""
-    import torch
     from transformers import Qwen3VLConfig, Qwen3VLForConditionalGeneration
 
-    from vla0.tiny import QWEN_SPECIAL_TOKENS, qwen_vision_token_ids, set_generation_ids
+    from vla0.tiny import QWEN_SPECIAL_TOKENS, padded_rows, qwen_vision_token_ids, seeded_model, text_sizes
 
     ids = {t: tokenizer.convert_tokens_to_ids(t) for t in QWEN_SPECIAL_TOKENS}
-    rows = -(-len(tokenizer) // 64) * 64
+    rows = padded_rows(tokenizer)
     head_dim = cfg.hidden_size // cfg.num_heads
     half = head_dim // 2
     mrope = [half - 2 * (half * 3 // 8), half * 3 // 8, half * 3 // 8]  # (t, h, w), sums to head_dim / 2
-    text_config = dict(
-        vocab_size=rows,
-        hidden_size=cfg.hidden_size,
-        intermediate_size=cfg.intermediate_size,
-        num_hidden_layers=cfg.num_layers,
-        num_attention_heads=cfg.num_heads,
-        num_key_value_heads=cfg.num_kv_heads,
-        head_dim=head_dim,
-        max_position_embeddings=4096,
-        rope_parameters={"rope_type": "default", "rope_theta": 5000000.0, "mrope_section": mrope,
-                         "mrope_interleaved": True},  # fmt: skip
-        bos_token_id=ids["<|endoftext|>"],
-        eos_token_id=ids["<|im_end|>"],
-        pad_token_id=ids["<|endoftext|>"],
-        tie_word_embeddings=True,
-    )
+    text_config = text_sizes(cfg, rows, bos=ids["<|endoftext|>"], eos=ids["<|im_end|>"], pad=ids["<|endoftext|>"],
+                             head_dim=head_dim, rope_parameters={"rope_type": "default", "rope_theta": 5000000.0,
+                                                                 "mrope_section": mrope, "mrope_interleaved": True})  # fmt: skip
     vision_config = dict(
         depth=cfg.vision_depth,
         hidden_size=cfg.vision_hidden_size,
@@ -91,6 +77,5 @@ def build_qwen3_vl_model(cfg, tokenizer):
     )
     config = Qwen3VLConfig(text_config=text_config, vision_config=vision_config, tie_word_embeddings=True,
                            **qwen_vision_token_ids(ids))  # fmt: skip
-    torch.manual_seed(cfg.seed)
-    return set_generation_ids(Qwen3VLForConditionalGeneration(config), eos=ids["<|im_end|>"],
-                              pad=ids["<|endoftext|>"], bos=ids["<|endoftext|>"])  # fmt: skip
+    return seeded_model(Qwen3VLForConditionalGeneration, config, cfg.seed, eos=ids["<|im_end|>"],
+                        pad=ids["<|endoftext|>"], bos=ids["<|endoftext|>"])  # fmt: skip

@@ -76,26 +76,14 @@ def build_smolvlm_processor(tokenizer):
 
 def build_smolvlm_model(cfg, tokenizer):
     """A random ``SmolVLMForConditionalGeneration`` sized by a ``TinyModelConfig``."""
-    import torch
     from transformers import SmolVLMConfig, SmolVLMForConditionalGeneration
 
+    from vla0.tiny import padded_rows, seeded_model, text_sizes
+
     ids = {t: tokenizer.convert_tokens_to_ids(t) for t in SMOLVLM_SPECIAL_TOKENS}
-    rows = -(-len(tokenizer) // 64) * 64
-    text_config = dict(
-        model_type="llama",
-        vocab_size=rows,
-        hidden_size=cfg.hidden_size,
-        intermediate_size=cfg.intermediate_size,
-        num_hidden_layers=cfg.num_layers,
-        num_attention_heads=cfg.num_heads,
-        num_key_value_heads=cfg.num_kv_heads,
-        max_position_embeddings=4096,
-        rope_parameters={"rope_type": "default", "rope_theta": 100000.0},
-        bos_token_id=ids["<|im_start|>"],
-        eos_token_id=ids["<end_of_utterance>"],
-        pad_token_id=ids["<|im_end|>"],
-        tie_word_embeddings=True,
-    )
+    rows = padded_rows(tokenizer)
+    text_config = text_sizes(cfg, rows, bos=ids["<|im_start|>"], eos=ids["<end_of_utterance>"], pad=ids["<|im_end|>"],
+                             model_type="llama", rope_parameters={"rope_type": "default", "rope_theta": 100000.0})  # fmt: skip
     vision_config = dict(
         hidden_size=cfg.vision_hidden_size,
         intermediate_size=cfg.vision_intermediate_size,
@@ -107,9 +95,6 @@ def build_smolvlm_model(cfg, tokenizer):
     config = SmolVLMConfig(text_config=text_config, vision_config=vision_config, scale_factor=SCALE_FACTOR,
                            image_token_id=ids["<image>"], tie_word_embeddings=True,
                            pad_token_id=ids["<|im_end|>"])  # fmt: skip
-    torch.manual_seed(cfg.seed)
-    from vla0.tiny import set_generation_ids
-
-    return set_generation_ids(SmolVLMForConditionalGeneration(config), eos=ids["<end_of_utterance>"],
-                              pad=ids["<|im_end|>"], bos=ids["<|im_start|>"])  # fmt: skip
+    return seeded_model(SmolVLMForConditionalGeneration, config, cfg.seed, eos=ids["<end_of_utterance>"],
+                        pad=ids["<|im_end|>"], bos=ids["<|im_start|>"])  # fmt: skip
 
