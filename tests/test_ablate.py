@@ -22,24 +22,15 @@ from vla0.ablate import (
     report,
 )
 from vla0.cli import main
+from vla0.commands.train import _flatten as flatten
 from vla0.errors import UserError
 
 ENV = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl"}
 
 
-def _flatten(d, prefix=""):
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flatten(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
 def _resolved(args, capsys):
     assert main([*args, "--print-config"]) == 0
-    return _flatten(json.loads(capsys.readouterr().out))
+    return flatten(json.loads(capsys.readouterr().out))
 
 
 def test_each_trained_variant_differs_from_full_in_exactly_one_setting(tmp_path, capsys):
