@@ -397,7 +397,7 @@ class MetaWorldAblation:
     cameras: list[str] = field(default_factory=lambda: ["corner", "topview"])
     horizon: int = 4
     bins: int = 1000  # the paper's B for full: bins-250 / bins-4000 sit below and above it, as in Table 2
-    steps: int = 1000  # the quickstart's budget (600 left full at 50% against the goal-blind 35%: docs/ablations.md)
+    steps: int = 1000  # the quickstart's budget: full 90% against the goal-blind 35% (600 steps: 50%; docs/ablations.md)
     batch_size: int = 32
     lr: float = 1e-3
     warmup_steps: int = 100
