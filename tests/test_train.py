@@ -361,3 +361,20 @@ def test_lora_with_gradient_checkpointing_saves_a_merged_policy(dataset, tiny_mo
     from vla0.policy import Policy
 
     assert Policy.from_pretrained(last, device="cpu").action_dim == 4
+
+
+def test_resume_finds_a_checkpoint_published_just_before_a_kill(tmp_path):
+    """Killed after a checkpoint was renamed into place but before ``last`` was repointed: the
+    whole new checkpoint is the one to resume from; a half-written one (no trainer state) is not."""
+    from vla0.run_folder import STATE_DIR, TRAINER_STATE, last_checkpoint
+
+    ckpts = tmp_path / "checkpoints"
+    assert last_checkpoint(tmp_path) is None
+    for step in (10, 20, 100):
+        (ckpts / f"step_{step:06d}" / STATE_DIR).mkdir(parents=True)
+        if step != 100:  # step 100 has no trainer state: not a whole checkpoint
+            (ckpts / f"step_{step:06d}" / STATE_DIR / TRAINER_STATE).write_text(json.dumps({"step": step}))
+    (ckpts / ".tmp-step_000030").mkdir()
+    assert last_checkpoint(tmp_path) == (ckpts / "step_000020").resolve()  # no `last` link at all
+    (ckpts / "last").symlink_to("step_000010")  # the link one behind
+    assert last_checkpoint(tmp_path) == (ckpts / "step_000020").resolve()

@@ -28,13 +28,15 @@ def checkpoint_dir(out: Path) -> Path:
 
 
 def last_checkpoint(out: Path) -> Path | None:
-    link = checkpoint_dir(out) / "last"
-    if not link.exists():
+    """The newest complete checkpoint: the highest ``step_N`` holding its trainer state. Not the
+    ``last`` link alone: a kill between renaming a checkpoint into place and repointing ``last``
+    leaves the link one checkpoint behind (or missing) while the new one is whole."""
+    ckpts = checkpoint_dir(out)
+    if not ckpts.is_dir():
         return None
-    target = link.resolve()
-    if not (target / STATE_DIR / TRAINER_STATE).is_file():
-        return None
-    return target
+    done = [(int(p.name[5:]), p) for p in ckpts.glob("step_*")
+            if p.name[5:].isdigit() and (p / STATE_DIR / TRAINER_STATE).is_file()]  # fmt: skip
+    return max(done)[1].resolve() if done else None
 
 
 def _publish(tmp: Path, final: Path) -> None:
