@@ -510,18 +510,14 @@ def _same_import(out: Path, digest: str, config: PolicyConfig) -> bool:
 
 def _check_processor(folder: Path, config: PolicyConfig, shown: Path) -> None:
     """The processor builds the prompt this config asks for (vision ids, pixel budget) before anything is published."""
-    import jinja2
     from transformers import AutoProcessor
 
     from vla0.encoder import SampleEncoder
-    from vla0.model import template_error
 
     try:
         processor = AutoProcessor.from_pretrained(str(folder))
     except (OSError, ValueError, TypeError, KeyError) as e:
         raise UserError(f"the processor in {MODEL_DIR}/ cannot be loaded: {_first_line(e)}") from None
-    except jinja2.TemplateError as e:
-        raise template_error(shown, e) from None
     try:
         SampleEncoder(processor, config)
     except UserError as e:  # it names the temporary folder the import is written into

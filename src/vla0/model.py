@@ -126,8 +126,6 @@ def load_vlm(name_or_path: str, dtype=None, device=None, strict: bool | None = N
     looks_local = name_or_path.startswith((".", "/", "~")) or Path(name_or_path).exists()
     if looks_local and not Path(name_or_path).expanduser().is_dir():
         raise UserError(f"model folder {name_or_path} does not exist")
-    import jinja2
-
     if looks_local:
         _check_folder_files(Path(name_or_path).expanduser())
     strict = looks_local if strict is None else strict
@@ -140,8 +138,6 @@ def load_vlm(name_or_path: str, dtype=None, device=None, strict: bool | None = N
         raise UserError(f"{name_or_path}: config.json is not a valid model config: {_one_line(e)}") from e
     except (OSError, ValueError, TypeError, KeyError) as e:
         raise UserError(f"cannot load the VLM {name_or_path!r}: {_one_line(e)}") from e
-    except jinja2.TemplateError as e:
-        raise template_error(name_or_path, e) from e
     except RuntimeError as e:  # transformers raises it for weights whose shapes differ from config.json
         raise UserError(f"the weights in {name_or_path} do not match its config.json (shapes differ)") from e
     if strict:

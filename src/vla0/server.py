@@ -67,9 +67,14 @@ def is_loopback(host: str) -> bool:
         return False
 
 
+def host_port(host: str, port: int) -> str:
+    """host:port, an IPv6 literal in brackets ([::1]:8000)."""
+    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+
+
 def ws_url(host: str, port: int) -> str:
-    """The address a client connects to: an IPv6 literal goes in brackets (ws://[::1]:8000)."""
-    return f"ws://[{host}]:{port}" if ":" in host else f"ws://{host}:{port}"
+    """The address a client connects to (ws://[::1]:8000 for IPv6)."""
+    return f"ws://{host_port(host, port)}"
 
 
 def check_bind(host: str, token: str | None) -> None:

@@ -102,14 +102,12 @@ def check_device(device: str | None) -> None:
         raise UserError(f"--device {device}: MPS is not available here (give --device cpu)")
 
 
-def _address(host: str, port: int) -> str:
-    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
-
-
 def check_listen(host: str, port: int) -> None:
     """Bind and release the address once (as the server will, SO_REUSEADDR): a taken port or a
     foreign address is refused before minutes of loading weights."""
     import socket
+
+    from vla0.server import host_port
 
     try:
         infos = socket.getaddrinfo(host or None, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
@@ -120,7 +118,7 @@ def check_listen(host: str, port: int) -> None:
                     sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 1)  # as asyncio binds
                 sock.bind(address)
     except OSError as e:
-        raise UserError(f"cannot listen on {_address(host, port)}: {e.strerror or e}") from None
+        raise UserError(f"cannot listen on {host_port(host, port)}: {e.strerror or e}") from None
 
 
 def run(args) -> int:
@@ -128,7 +126,7 @@ def run(args) -> int:
     import logging
 
     from vla0.commands.evaluate import load_checkpoint
-    from vla0.server import PolicyServer, check_bind, listen_host
+    from vla0.server import PolicyServer, check_bind, host_port, listen_host
 
     args.host = listen_host(args.host)  # --host [::1] as in a URL
     token = read_token(args)
@@ -148,5 +146,5 @@ def run(args) -> int:
     try:
         asyncio.run(server.serve(args.host, args.port))
     except OSError as e:  # the port was taken meanwhile, the address is not this machine's
-        raise UserError(f"cannot listen on {_address(args.host, args.port)}: {e.strerror or e}") from None
+        raise UserError(f"cannot listen on {host_port(args.host, args.port)}: {e.strerror or e}") from None
     return 0
