@@ -1,4 +1,4 @@
-"""Shared fixtures, built once per session.
+"""Shared fixtures, built once per test process (`make test` runs two: pytest-xdist).
 
 ``tiny_model_dir`` / ``tiny_model``: a tiny random Qwen2.5-VL with a small byte-level vocabulary
 (512 rows, Qwen2's pre-tokenisation: digits and spaces single): fast, for every behaviour

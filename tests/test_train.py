@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from lerobot_utils import make_dataset
 
 from vla0.dataset import DataConfig, ShardedBatchSampler, frames_of, open_dataset, open_frames, to_sample
@@ -61,6 +62,31 @@ def test_video_dataset_with_odd_keys(video_dataset):
     s = to_sample(open_frames(info, 2)[3], info)
     assert s["actions"].shape == (2, 3)
     assert tuple(s["images"]["cam.left top"].shape) == (3, 32, 32)
+
+
+@pytest.mark.parametrize("video", [False, True])
+def test_future_actions_are_lerobots_delta_timestamps_query(tmp_path, video):
+    """open_frames gathers the H future actions itself (lerobot's query decodes the images of every
+    row it reads): every frame, episode ends included, must equal lerobot's own query, tensor for tensor."""
+    from vla0.dataset import load_lerobot
+
+    root = make_dataset(tmp_path / "d", lengths=[5, 9, 3], dims=2, video=video)
+    horizon = 4
+    _, info = open_dataset(DataConfig(dataset=str(root), val_episodes=1), None, horizon=3)
+    ours = open_frames(info, horizon)
+    delta = {"action": [k / info.fps for k in range(horizon)]}
+    theirs = load_lerobot(info.repo_id, info.root, delta_timestamps=delta, return_uint8=True)
+    assert len(ours) == len(theirs) == 17
+    for i in range(17):
+        a, b = theirs[i], ours[i]
+        assert set(a) - {"action_is_pad"} == set(b)
+        for key in b:
+            if isinstance(b[key], torch.Tensor):
+                assert b[key].dtype == a[key].dtype and torch.equal(b[key], a[key]), (i, key)
+            else:
+                assert b[key] == a[key], (i, key)
+    assert torch.equal(ours[13]["action"], ours[13]["action"][:1].expand(4, 2))  # the last frame of episode 1
+    assert not torch.equal(ours[12]["action"][0], ours[12]["action"][1])
 
 
 def test_sharded_sampler_is_disjoint_and_deterministic():

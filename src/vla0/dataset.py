@@ -297,11 +297,48 @@ def frames_of(ds, episodes: list[int]) -> np.ndarray:
     return np.flatnonzero(np.isin(ep, episodes))
 
 
-def open_frames(info: DatasetInfo, horizon: int, video_backend: str = "pyav"):
+class FutureActions(torch.utils.data.Dataset):
+    """A LeRobot dataset whose frame ``t`` holds the actions ``t .. t+H-1`` of its episode, the
+    last one repeated past the episode's end: what lerobot's ``delta_timestamps`` query gives
+    (indices clamped to ``[dataset_from_index, dataset_to_index)``), gathered here from the
+    action column held in memory. Lerobot's own query reads the H rows whole, so it also decodes
+    every camera image of the H - 1 rows ahead and drops them (5x the PNGs per frame at H = 4;
+    ~60% of the data-loading time of the Meta-World recipe)."""
+
+    def __init__(self, lerobot_ds, action_key: str, horizon: int):
+        self.ds = lerobot_ds
+        self.action_key = action_key
+        columns = lerobot_ds.hf_dataset.with_format("numpy")
+        actions = np.asarray(columns[action_key])
+        self.actions = actions.reshape(len(actions), -1)
+        index = np.asarray(columns["index"], dtype=np.int64)  # each row's frame index in the whole dataset
+        episode = np.asarray(columns["episode_index"])
+        meta = lerobot_ds.meta.episodes
+        start = dict(zip(meta["episode_index"], meta["dataset_from_index"]))
+        end = dict(zip(meta["episode_index"], meta["dataset_to_index"]))
+        first = np.array([start[int(e)] for e in episode], dtype=np.int64)[:, None]
+        last = np.array([end[int(e)] for e in episode], dtype=np.int64)[:, None] - 1
+        wanted = np.clip(index[:, None] + np.arange(horizon)[None, :], first, last)  # [N, H] frame indices
+        order = np.argsort(index, kind="stable")
+        rows = order[np.clip(np.searchsorted(index, wanted, sorter=order), 0, len(index) - 1)]
+        if not np.array_equal(index[rows], wanted):
+            raise UserError(f"dataset {lerobot_ds.repo_id}: frames named by its episodes' index ranges are missing "
+                            "from its data files; re-save it with lerobot")  # fmt: skip
+        self.rows = rows  # [N, H]: the rows holding frame t's actions t .. t+H-1
+
+    def __len__(self) -> int:
+        return len(self.ds)
+
+    def __getitem__(self, index: int) -> dict:
+        frame = self.ds[index]
+        frame[self.action_key] = torch.from_numpy(self.actions[self.rows[index]])
+        return frame
+
+
+def open_frames(info: DatasetInfo, horizon: int, video_backend: str = "pyav") -> FutureActions:
     """The dataset again, now returning H future actions per frame and uint8 images."""
-    delta = {info.action_key: [i / info.fps for i in range(horizon)]}
-    return load_lerobot(info.repo_id, info.root, delta_timestamps=delta, video_backend=video_backend,
-                        return_uint8=True)  # fmt: skip
+    ds = load_lerobot(info.repo_id, info.root, video_backend=video_backend, return_uint8=True)
+    return FutureActions(ds, info.action_key, horizon)
 
 
 def to_sample(frame: dict, info: DatasetInfo, with_actions: bool = True) -> dict:
