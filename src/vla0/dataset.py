@@ -3,7 +3,8 @@
 ``open_dataset`` checks a dataset before any training starts (keys, cameras, finite and
 non-constant actions, episode lengths), computes the per-dimension action min/max, and
 splits held-out episodes. ``FrameDataset`` turns frame ``t`` into a sample whose target is
-actions ``t .. t+H-1`` (lerobot repeats the last action past an episode's end), encoded by
+actions ``t .. t+H-1`` (``FutureActions``: the last action repeated past an episode's end, as
+lerobot's ``delta_timestamps`` query does), encoded by
 the same ``SampleEncoder`` the policy uses at run time. ``ShardedBatchSampler`` gives each
 rank its own slice of every global batch, deterministically from (seed, position), which
 makes resumed runs replay exactly what an uninterrupted run would have seen.
