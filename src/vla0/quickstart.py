@@ -45,7 +45,7 @@ class QuickstartConfig:
     crop_scale: float = 1.0  # no crop: at 112 px the paper's 0.875 random crop hurt (docs/benchmarks.md)
     jitter: bool = True  # colour jitter in training
     horizon: int = 4
-    bins: int = 100
+    bins: int = 1000  # the paper's B; B = 100 left button-press-topdown at 65-85% over seeds (docs/benchmarks.md)
     steps: int = 1000
     batch_size: int = 32
     lr: float = 1e-3
