@@ -303,8 +303,8 @@ class FutureActions(torch.utils.data.Dataset):
     last one repeated past the episode's end: what lerobot's ``delta_timestamps`` query gives
     (indices clamped to ``[dataset_from_index, dataset_to_index)``), gathered here from the
     action column held in memory. Lerobot's own query reads the H rows whole, so it also decodes
-    every camera image of the H - 1 rows ahead and drops them (5x the PNGs per frame at H = 4;
-    ~60% of the data-loading time of the Meta-World recipe)."""
+    every camera image of the H - 1 rows ahead and drops them (5x the PNGs per frame at H = 4:
+    29.5 against 6.6 ms per quickstart frame, ``benchmarks/data_loading.py``)."""
 
     def __init__(self, lerobot_ds, action_key: str, horizon: int):
         self.ds = lerobot_ds
