@@ -204,6 +204,29 @@ def test_demos_killed_midway_then_the_same_command_finishes(tmp_path, monkeypatc
 
 
 @pytest.mark.slow
+def test_demos_in_simulator_processes_are_the_one_process_dataset(tmp_path):
+    """--num-envs plays seeds ahead in other processes; the kept seeds, the rejected ones and
+    every frame are those of one process. reach-v3's expert needs 51, 45, 47, 36, 45, 45 steps
+    on seeds 0-5: with 46 allowed, seeds 0 and 2 fail and seeds 4-5 are played ahead."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    kw = dict(image_size=32, cameras=["corner"], max_steps=46, progress=False)
+    one = generate_demos(["reach-v3"], 3, tmp_path / "one", **kw)
+    three = generate_demos(["reach-v3"], 3, tmp_path / "three", num_envs=3, **kw)
+    assert one["tasks"]["reach-v3"]["seeds"] == [1, 3, 4] and one["tasks"]["reach-v3"]["rejected_seeds"] == [0, 2]
+    assert three == one
+    a, b = LeRobotDataset(REPO_ID, root=tmp_path / "one"), LeRobotDataset(REPO_ID, root=tmp_path / "three")
+    assert len(a) == len(b) == sum(one["tasks"]["reach-v3"]["steps"])
+    for i in range(len(a)):
+        x, y = a[i], b[i]
+        assert x.keys() == y.keys()
+        for k in x:
+            assert (x[k] == y[k]) if isinstance(x[k], str) else np.array_equal(np.asarray(x[k]), np.asarray(y[k])), (i, k)
+    with pytest.raises(UserError, match="--num-envs must be >= 1, got 0"):
+        generate_demos(["reach-v3"], 3, tmp_path / "zero", num_envs=0, **kw)
+
+
+@pytest.mark.slow
 def test_expert_solves_held_out_seeds(tmp_path):
     summary = mw.run(mw.ExpertPolicy, ["reach-v3", "button-press-topdown-v3"], 4, out_dir=tmp_path, progress=False)
     tasks = summary["suites"]["metaworld"]["tasks"]

@@ -13,11 +13,19 @@ from vla0.quickstart import QuickstartConfig, quickstart  # noqa: E402
 
 
 @pytest.mark.slow
-def test_shrunk_quickstart_writes_table_plot_and_videos(tmp_path):
+def test_shrunk_quickstart_writes_table_plot_and_videos(tmp_path, capsys):
     cfg = QuickstartConfig(out=str(tmp_path / "qs"), tasks=["button-press-topdown-v3"], demos=2, episodes=2,
                            untrained_episodes=1, steps=3, batch_size=4, num_workers=0, max_steps=150, videos=1)  # fmt: skip
     text = quickstart(cfg)
     out = tmp_path / "qs"
+    # the baselines were played by the helper process during the training, and only read back after it
+    helper_log = (out / "eval" / "baselines.log").read_text()
+    printed = capsys.readouterr().out
+    for row, n in (("untrained", 1), ("goal-blind", 2), ("expert", 2)):
+        assert f"evaluating {row} on {n} held-out seeds" in helper_log
+        assert f"vla0 eval metaworld: {n} episodes, 0 already done in {out / 'eval' / row}" in helper_log
+        assert f"vla0 eval metaworld: {n} episodes, {n} already done in {out / 'eval' / row}" in printed
+    assert "vla0 eval metaworld: 2 episodes, 0 already done in " + str(out / "eval" / "trained") in printed
     for row in ("| trained |", "| untrained |", "| goal-blind |", "| expert |"):
         assert row in text
     assert "| expert | 2/2 (100%)" in text  # success detection and the action path, end to end

@@ -449,7 +449,8 @@ def _metaworld_demos(cfg: MetaWorldAblation, out: Path) -> Path:
     _log(f"recording {cfg.demos} expert demonstrations per task -> {folder}")
     run_command(vla0_command(["demos", "metaworld", "--tasks", ",".join(cfg.tasks), "--episodes", str(cfg.demos),
                               "--out", str(folder), "--image-size", str(cfg.image_size),
-                              "--cameras", ",".join(cfg.cameras), "--max-steps", str(cfg.max_steps)]),
+                              "--cameras", ",".join(cfg.cameras), "--max-steps", str(cfg.max_steps),
+                              "--num-envs", str(cfg.jobs * cfg.num_envs)]),  # the cores the sweep may use
                 out / "logs" / "demos.log", "recording the demonstrations")  # fmt: skip
     return folder
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import json
 import time
 from dataclasses import dataclass, field
@@ -56,7 +57,8 @@ class QuickstartConfig:
     max_steps: int = 150  # per evaluation episode (the experts need 40-120 steps)
     videos: int = 2  # rollout videos of the trained policy per task
     decode: str = "speculative"  # evaluation: token for token greedy's actions, in fewer forwards (docs/decoding.md)
-    num_envs: int = 2  # simulator processes per evaluation: the same episodes, both cores busy
+    num_envs: int = 2  # simulator processes recording demos and per evaluation: the same results, both cores busy
+    baselines_beside_training: bool = True  # play the untrained, goal-blind and expert rows in a low-priority process during training (speed only; the built-in tiny model only)
     use_state: bool = False  # proprioception as text in the prompt (off in the paper)
     threads: int = 1
     seed: int = 0  # training seed (data order, augmentation, masking); the tiny model's weights stay seed 0
@@ -101,7 +103,8 @@ def make_demos(cfg: QuickstartConfig, out: Path) -> Path:
     if not (folder / mw.DEMOS_META_FILE).is_file():
         _log(f"recording {cfg.demos} expert demonstrations per task: {', '.join(cfg.tasks)}")
     # a finished dataset of these settings is reused, an unfinished one restarted, other settings refused
-    generate_demos(cfg.tasks, cfg.demos, folder, image_size=cfg.image_size, cameras=cfg.cameras)
+    generate_demos(cfg.tasks, cfg.demos, folder, image_size=cfg.image_size, cameras=cfg.cameras,
+                   num_envs=cfg.num_envs)
     return folder
 
 
@@ -125,9 +128,10 @@ def check_demos_dataset(cfg: QuickstartConfig) -> Path:
     return folder
 
 
-def train_policy(cfg: QuickstartConfig, model: str, demos: Path, out: Path) -> Path:
+def run_config(cfg: QuickstartConfig, model: str, demos: Path, out: Path):
+    """The `vla0 train` configuration of the quickstart's training (OUT/train)."""
     from vla0.dataset import DataConfig
-    from vla0.train import RunConfig, TrainConfig, last_checkpoint, train
+    from vla0.train import RunConfig, TrainConfig
 
     run_dir = out / "train"
     policy = PolicyConfig(
@@ -139,7 +143,7 @@ def train_policy(cfg: QuickstartConfig, model: str, demos: Path, out: Path) -> P
         ensemble=EnsembleConfig(mode=cfg.ensemble, execute_steps=cfg.execute_steps),
     )
     policy.prompt.use_state = cfg.use_state
-    run = RunConfig(
+    return RunConfig(
         policy=policy,
         # Some experts never move a dimension (button-press keeps the gripper closed).
         data=DataConfig(dataset=str(demos), val_episodes=len(cfg.tasks), num_workers=cfg.num_workers,
@@ -149,6 +153,13 @@ def train_policy(cfg: QuickstartConfig, model: str, demos: Path, out: Path) -> P
                           keep_last=1, log_every=max(1, min(25, cfg.steps // 10)), val_samples=32,
                           threads=cfg.threads, seed=cfg.seed),  # fmt: skip
     )
+
+
+def train_policy(cfg: QuickstartConfig, model: str, demos: Path, out: Path) -> Path:
+    from vla0.train import last_checkpoint, train
+
+    run = run_config(cfg, model, demos, out)
+    run_dir = Path(run.train.out)
     done = last_checkpoint(run_dir)
     if done is not None and done.name == f"step_{cfg.steps:06d}":
         return done
@@ -156,35 +167,107 @@ def train_policy(cfg: QuickstartConfig, model: str, demos: Path, out: Path) -> P
     return train(run, resume=done is not None)
 
 
-def evaluate_all(cfg: QuickstartConfig, ckpt: Path, model: str, demos: Path, out: Path) -> dict[str, dict]:
+def baselines(cfg: QuickstartConfig, model: str, demos: Path, policy_config: PolicyConfig) -> dict[str, tuple]:
+    """The rows that need no training: name -> (policy, identity of its evaluation folder)."""
     from vla0.model import VLA0Model
     from vla0.policy import Policy
     from vla0.sim import metaworld as mw
     from vla0.sim.runner import checkpoint_identity
 
+    untrained = Policy(VLA0Model.from_pretrained(model, policy_config), decode=cfg.decode)
+    digest = hashlib.sha256(json.dumps(policy_config.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
+    return {
+        "untrained": (untrained, {**checkpoint_identity(model), "weights": "untrained", "config_digest": digest}),
+        # a partial, not a lambda: --num-envs sends it to the simulator processes
+        "goal-blind": (functools.partial(mw.goal_blind_policy, demos), {"policy": "blind", "demos": str(demos.resolve())}),
+        "expert": (mw.ExpertPolicy, {"policy": "expert"}),
+    }  # fmt: skip
+
+
+def evaluate(cfg: QuickstartConfig, name: str, policy, identity: dict, demos: Path, out: Path, *,
+             num_envs: int, progress: bool = True) -> dict:
+    """One row: ``policy`` on the held-out seeds of every task, in OUT/eval/<name> (resumed)."""
+    from vla0.policy import Policy
+    from vla0.sim import metaworld as mw
+
+    n = min(cfg.episodes, cfg.untrained_episodes) if name == "untrained" else cfg.episodes
+    _log(f"evaluating {name} on {n} held-out seeds per task")
+    cams = cfg.cameras if isinstance(policy, Policy) else ()  # the baselines need no images
+    return mw.run(policy, tasks=cfg.tasks, episodes=n, max_steps=cfg.max_steps, image_size=cfg.image_size,
+                  cameras=cams, demos=demos, out_dir=out / "eval" / name, meta=identity, num_envs=num_envs,
+                  progress=progress)  # fmt: skip
+
+
+def play_baselines(cfg: QuickstartConfig, model: str, demos: Path, out: Path, policy_config: dict, log: Path) -> None:
+    """The baseline rows, in a process of their own beside the training (``start_baselines``):
+    lowest CPU priority, so that training keeps its core and they take what it leaves idle
+    (one thread, one simulator; the same episodes as --num-envs N). Output goes to ``log``."""
+    import torch
+
+    _quiet_child(log)
+    torch.set_num_threads(cfg.threads)
+    for name, (policy, identity) in baselines(cfg, model, demos, PolicyConfig.from_dict(policy_config)).items():
+        evaluate(cfg, name, policy, identity, demos, out, num_envs=1, progress=False)
+
+
+def _quiet_child(log: Path) -> None:
+    """This process writes to ``log``, runs at the lowest priority, and ends with its parent."""
+    import os
+    import signal
+    import sys
+
+    fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    sys.stdout.flush(), sys.stderr.flush()
+    os.dup2(fd, 1), os.dup2(fd, 2)
+    os.nice(19)
+    if sys.platform.startswith("linux"):  # a parent killed with SIGKILL takes its helper with it
+        import ctypes
+
+        ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+def start_baselines(cfg: QuickstartConfig, model: str, demos: Path, out: Path):
+    """A spawned process playing the baseline rows during training, or None when they run after it."""
+    import multiprocessing
+
+    from vla0.train import policy_from_dataset
+
+    if not cfg.baselines_beside_training or cfg.model:  # a user's model: one copy in memory at a time
+        return None
+    policy_config = policy_from_dataset(run_config(cfg, model, demos, out)).to_dict()
+    log = out / "eval" / "baselines.log"
+    log.parent.mkdir(parents=True, exist_ok=True)
+    _log(f"evaluating the baselines (untrained, goal-blind, expert) beside the training; their output: {log}")
+    process = multiprocessing.get_context("spawn").Process(
+        target=play_baselines, args=(cfg, model, demos, out, policy_config, log), daemon=True)
+    process.start()
+    return process
+
+
+def evaluate_all(cfg: QuickstartConfig, ckpt: Path, model: str, demos: Path, out: Path,
+                 helper=None) -> dict[str, dict]:
+    """Every row; what ``helper`` (``start_baselines``) finished is read back, the rest played here."""
+    from vla0.policy import Policy
+    from vla0.sim.runner import checkpoint_identity
+
     trained = Policy.from_pretrained(ckpt, device="cpu", decode=cfg.decode)
-    untrained_cfg = PolicyConfig.from_dict(trained.config.to_dict())
-    untrained = Policy(VLA0Model.from_pretrained(model, untrained_cfg), decode=cfg.decode)
-    policies = {
-        "trained": trained,
-        "untrained": untrained,
-        "goal-blind": functools.partial(mw.goal_blind_policy, demos),  # picklable: --num-envs sends it to workers
-        "expert": mw.ExpertPolicy,
-    }
-    common = dict(tasks=cfg.tasks, episodes=cfg.episodes, max_steps=cfg.max_steps, image_size=cfg.image_size,
-                  cameras=cfg.cameras, demos=demos, progress=True)  # fmt: skip
-    names = {"trained": checkpoint_identity(ckpt), "untrained": {**checkpoint_identity(model), "weights": "untrained"},
-             "goal-blind": {"policy": "blind", "demos": str(demos.resolve())}, "expert": {"policy": "expert"}}  # fmt: skip
-    summaries = {}
-    for name, policy in policies.items():
-        n = min(cfg.episodes, cfg.untrained_episodes) if name == "untrained" else cfg.episodes
-        _log(f"evaluating {name} on {n} held-out seeds per task")
-        cams = cfg.cameras if isinstance(policy, Policy) else ()  # the baselines need no images
-        summaries[name] = mw.run(policy, out_dir=out / "eval" / name, meta=names[name], num_envs=cfg.num_envs,
-                                 **{**common, "episodes": n, "cameras": cams})  # fmt: skip
-    if cfg.videos:  # the log of these runs stays under eval/, the videos themselves in OUT/videos/
-        mw.run(trained, out_dir=out / "eval" / "trained-videos", video_dir=out / "videos", meta=names["trained"],
-               **{**common, "episodes": min(cfg.videos, cfg.episodes)}, video=True)  # fmt: skip
+    if helper is not None:
+        if helper.is_alive():
+            _log("waiting for the baselines' process to finish")
+        helper.join()
+        if helper.exitcode != 0:
+            _log(f"the baselines' process exited with {helper.exitcode} (see {out / 'eval' / 'baselines.log'}); "
+                 "playing what it left here")  # fmt: skip
+    rows = {"trained": (trained, checkpoint_identity(ckpt))}
+    rows.update(baselines(cfg, model, demos, PolicyConfig.from_dict(trained.config.to_dict())))
+    summaries = {name: evaluate(cfg, name, policy, identity, demos, out, num_envs=cfg.num_envs)
+                 for name, (policy, identity) in rows.items()}  # fmt: skip
+    if cfg.videos:  # the log of these runs stays under eval/, the videos themselves in OUT/videos
+        from vla0.sim import metaworld as mw
+
+        mw.run(trained, out_dir=out / "eval" / "trained-videos", video_dir=out / "videos", meta=rows["trained"][1],
+               tasks=cfg.tasks, episodes=min(cfg.videos, cfg.episodes), max_steps=cfg.max_steps,
+               image_size=cfg.image_size, cameras=cfg.cameras, demos=demos, progress=True, video=True)  # fmt: skip
     return summaries
 
 
@@ -257,9 +340,14 @@ def quickstart(cfg: QuickstartConfig) -> str:
     model = build_model(cfg, out)
     demos = make_demos(cfg, out)
     t_demo = time.time()
-    ckpt = train_policy(cfg, model, demos, out)
-    t_train = time.time()
-    summaries = evaluate_all(cfg, ckpt, model, demos, out)
+    helper = start_baselines(cfg, model, demos, out)
+    try:
+        ckpt = train_policy(cfg, model, demos, out)
+        t_train = time.time()
+        summaries = evaluate_all(cfg, ckpt, model, demos, out, helper)
+    finally:
+        if helper is not None and helper.is_alive():  # an error or Ctrl-C: the helper's log resumes later
+            helper.terminate()
     t_eval = time.time()
     text = tables(cfg, summaries, validation_metrics(out / "train"), out)
     text += (f"\nTimes: setup + demos {t_demo - t0:.0f} s, training {t_train - t_demo:.0f} s, "

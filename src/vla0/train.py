@@ -361,6 +361,16 @@ def _train(cfg: RunConfig, resume: bool, accelerator, out: Path) -> Path:
     return last_checkpoint(out)
 
 
+def policy_from_dataset(cfg: RunConfig) -> PolicyConfig:
+    """The policy config a new run of ``cfg`` trains and saves: ``cfg.policy`` completed from
+    its dataset as ``train`` completes it (``cfg`` itself is left as it is)."""
+    pc = PolicyConfig.from_dict(cfg.policy.to_dict())
+    _, info = open_dataset(cfg.data, cameras=pc.images.cameras or None, horizon=pc.action.horizon,
+                           with_state=pc.prompt.use_state)  # fmt: skip
+    _fill_from_dataset(pc, info, resumed=False)
+    return pc
+
+
 def _fill_from_dataset(pc: PolicyConfig, info, resumed: bool) -> None:
     """Complete the policy config from the dataset (cameras, action/state statistics, frame size).
 

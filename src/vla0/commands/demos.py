@@ -38,6 +38,9 @@ def add_metaworld_parser(simulators) -> None:
                    help="steps before an episode counts as failed (default %(default)s)")
     p.add_argument("--max-tries", type=int, default=None, help="seeds tried per task (default 2 * episodes + 10)")
     p.add_argument("--video", action="store_true", help="store images as AV1 videos instead of PNG frames")
+    p.add_argument("--num-envs", type=int, default=1,
+                   help="simulator processes playing seeds at once; the same dataset as 1, about N times "
+                        "faster on N free cores (default %(default)s)")
     p.add_argument("--repo-id", default="vla0/metaworld-demos",
                    help="dataset name recorded in its metadata (default %(default)s)")
     p.set_defaults(func=run_metaworld)
@@ -55,7 +58,7 @@ def run_metaworld(args) -> int:
     record = generate_demos(mw.check_tasks(args.tasks), args.episodes, args.out, seed_start=args.seed_start,
                                image_size=args.image_size, cameras=mw.camera_names(args.cameras),
                                video=args.video, max_steps=args.max_steps, max_tries=args.max_tries,
-                               repo_id=args.repo_id)
+                               repo_id=args.repo_id, num_envs=args.num_envs)
     for task, entry in record["tasks"].items():
         seeds = entry["seeds"]
         print(f"{task}: {len(seeds)} episodes (seeds {seeds[0]}..{seeds[-1]}), "

@@ -6,13 +6,19 @@ Only successful expert episodes are kept; their seeds, the rejected seeds and th
 go to ``meta/vla0_demos.json`` (read back by ``vla0.sim.metaworld.load_demos_meta``). The
 dataset is built in ``OUT.partial/dataset`` and renamed to ``OUT`` when finished, so a kill
 never leaves a half-made ``OUT``; the same call again starts an unfinished one over.
+``num_envs=N`` plays N seeds at once in spawned simulator processes and keeps their episodes
+in seed order: the same dataset as one process, in about 1/N of the time on N cores (the
+single process keeps one core busy; PNG encoding and the renderer's threads take little).
 """
 
 from __future__ import annotations
 
 import json
+import multiprocessing
 import shutil
-from collections.abc import Sequence
+from collections import deque
+from collections.abc import Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -62,12 +68,13 @@ def generate_demos(tasks: str | Sequence[str], episodes: int, out_dir: str | Pat
                    seed_start: int = DEMO_SEED_START, image_size: int = DEFAULT_IMAGE_SIZE,
                    cameras: Sequence[str] = DEFAULT_CAMERAS, video: bool = False,
                    max_steps: int = DEFAULT_MAX_STEPS, max_tries: int | None = None,
-                   repo_id: str = "vla0/metaworld-demos", progress: bool = True) -> dict:
+                   repo_id: str = "vla0/metaworld-demos", progress: bool = True, num_envs: int = 1) -> dict:
     """Record ``episodes`` successful expert episodes per task as a LeRobot v3.0 dataset.
 
     Seeds count up from ``seed_start`` per task; a seed whose episode fails is skipped
     (and listed), at most ``max_tries`` seeds per task (default 2 * episodes + 10).
-    Returns the record also written to ``meta/vla0_demos.json``.
+    Returns the record also written to ``meta/vla0_demos.json``. ``num_envs`` simulator
+    processes play seeds ahead (speed only: the same dataset, bit for bit).
 
     All or nothing: the dataset is written into ``OUT.partial/dataset`` (its record says
     ``complete: false``) and moved to ``out_dir`` when it is finished, so a kill or an
@@ -79,6 +86,8 @@ def generate_demos(tasks: str | Sequence[str], episodes: int, out_dir: str | Pat
         raise UserError(f"--episodes must be >= 1, got {episodes}")
     if not cameras:
         raise UserError("at least one camera is needed")
+    if num_envs < 1:
+        raise UserError(f"--num-envs must be >= 1, got {num_envs}")
     check_max_steps(max_steps)
     max_tries = max_tries or 2 * episodes + 10
     out = Path(out_dir)
@@ -91,7 +100,7 @@ def generate_demos(tasks: str | Sequence[str], episodes: int, out_dir: str | Pat
     with FolderLock(work, "vla0 demos metaworld"):
         record = _finished_demos(out, settings)  # another process may have finished it meanwhile
         if record is None:
-            record = _record_demos(tasks, episodes, work / "dataset", settings, progress)
+            record = _record_demos(tasks, episodes, work / "dataset", settings, progress, num_envs)
             if out.exists():
                 out.rmdir()  # empty (checked): the finished dataset takes its place
             (work / "dataset").rename(out)
@@ -115,7 +124,40 @@ def _finished_demos(out: Path, settings: dict) -> dict | None:
     return record
 
 
-def _record_demos(tasks: list[str], episodes: int, staging: Path, settings: dict, progress: bool) -> dict:
+def _play(task: str, seed: int, image_size: int, cameras: Sequence[str], max_steps: int) -> tuple:
+    """One expert episode: (success, steps, frames); runs in a simulator process too."""
+    with MetaWorldEnv(task, seed, image_size=image_size, cameras=cameras) as env:
+        return mw.rollout(ExpertPolicy(task), env, max_steps, record=True)
+
+
+def _episodes(pool: ProcessPoolExecutor | None, ahead_n: int, task: str, seeds: Sequence[int],
+              settings: dict) -> Iterator[tuple]:
+    """(seed, success, steps, frames) for ``seeds`` in order. With a pool, ``ahead_n`` seeds
+    are played at once; seeds played but not consumed are dropped."""
+    args = (settings["image_size"], settings["cameras"], settings["max_steps"])
+    if pool is None:
+        expert = ExpertPolicy(task)
+        for seed in seeds:
+            with MetaWorldEnv(task, seed, image_size=args[0], cameras=args[1]) as env:
+                yield (seed, *mw.rollout(expert, env, args[2], record=True))
+        return
+    todo, ahead = iter(seeds), deque()
+    try:
+        for seed in todo:
+            ahead.append((seed, pool.submit(_play, task, seed, *args)))
+            if len(ahead) > ahead_n:  # ahead_n playing while this process writes the one before
+                seed, future = ahead.popleft()
+                yield (seed, *future.result())
+        while ahead:
+            seed, future = ahead.popleft()
+            yield (seed, *future.result())
+    finally:
+        for _, future in ahead:
+            future.cancel()
+
+
+def _record_demos(tasks: list[str], episodes: int, staging: Path, settings: dict, progress: bool,
+                  num_envs: int = 1) -> dict:
     import datasets
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm import tqdm
@@ -143,37 +185,46 @@ def _record_demos(tasks: list[str], episodes: int, staging: Path, settings: dict
     seed_start = s["seed_start"]
     bars_were_on = not datasets.are_progress_bars_disabled()
     datasets.disable_progress_bars()  # save_episode's `Map` bar, once per episode, under ours
+    # spawned, not forked: MuJoCo's GL contexts and torch's threads do not survive a fork
+    pool = ProcessPoolExecutor(num_envs, mp_context=multiprocessing.get_context("spawn")) if num_envs > 1 else None
     try:
         for task in tasks:
             entry = record["tasks"][task] = {"instruction": INSTRUCTIONS[task], "seeds": [], "episode_index": [],
                                              "steps": [], "rejected_seeds": []}
-            expert = ExpertPolicy(task)
-            for seed in range(seed_start, seed_start + max_tries):
-                if len(entry["seeds"]) == episodes:
-                    break
-                if seed >= EVAL_SEED_START > seed_start:
-                    raise UserError(f"demo seeds reached {EVAL_SEED_START}, the start of the evaluation seeds")
-                with MetaWorldEnv(task, seed, image_size=image_size, cameras=cameras) as env:
-                    success, steps, frames = mw.rollout(expert, env, max_steps, record=True)
-                if not success:
-                    entry["rejected_seeds"].append(seed)
-                    bar.set_postfix(rejected=sum(len(v["rejected_seeds"]) for v in record["tasks"].values()))
-                    continue
-                for obs, action in frames:
-                    frame = {f"observation.images.{c}": obs[IMAGES][c] for c in cameras}
-                    frame.update({"observation.state": obs[STATE], "observation.environment_state": obs[RAW_OBS].astype(np.float32),
-                                  "action": action.astype(np.float32), "seed": np.array([seed], dtype=np.int64),
-                                  "task": obs[INSTRUCTION]})
-                    dataset.add_frame(frame)
-                dataset.save_episode()
-                entry["episode_index"].append(dataset.meta.total_episodes - 1)
-                entry["seeds"].append(seed)
-                entry["steps"].append(steps)
-                bar.update(1)
+            last = seed_start + max_tries
+            if seed_start < EVAL_SEED_START:
+                last = min(last, EVAL_SEED_START)  # never played: the evaluation's seeds
+            played = _episodes(pool, num_envs, task, range(seed_start, last), s)
+            try:
+                for seed, success, steps, frames in played:
+                    if not success:
+                        entry["rejected_seeds"].append(seed)
+                        bar.set_postfix(rejected=sum(len(v["rejected_seeds"]) for v in record["tasks"].values()))
+                        continue
+                    for obs, action in frames:
+                        frame = {f"observation.images.{c}": obs[IMAGES][c] for c in cameras}
+                        frame.update({"observation.state": obs[STATE],
+                                      "observation.environment_state": obs[RAW_OBS].astype(np.float32),
+                                      "action": action.astype(np.float32), "seed": np.array([seed], dtype=np.int64),
+                                      "task": obs[INSTRUCTION]})  # fmt: skip
+                        dataset.add_frame(frame)
+                    dataset.save_episode()
+                    entry["episode_index"].append(dataset.meta.total_episodes - 1)
+                    entry["seeds"].append(seed)
+                    entry["steps"].append(steps)
+                    bar.update(1)
+                    if len(entry["seeds"]) == episodes:
+                        break
+            finally:
+                played.close()
+            if len(entry["seeds"]) < episodes and last < seed_start + max_tries:
+                raise UserError(f"demo seeds reached {EVAL_SEED_START}, the start of the evaluation seeds")
             if len(entry["seeds"]) < episodes:
                 raise UserError(f"the expert solved only {len(entry['seeds'])} of {max_tries} seeds of {task} "
                                 f"(wanted {episodes}); the unfinished dataset is in {staging}")
     finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
         bar.close()
         if bars_were_on:
             datasets.enable_progress_bars()
