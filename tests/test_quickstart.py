@@ -49,7 +49,24 @@ def test_shrunk_quickstart_writes_table_plot_and_videos(tmp_path, capsys):
     assert len(trained["policy_digest"]) == 16 and trained["execute_steps"] == cfg.execute_steps
     assert json.loads((out / "eval" / "expert" / "run.json").read_text())["policy"] == "expert"
     # a second run reuses what is done (no new demos or training) and gives the same table
+    capsys.readouterr()
     assert quickstart(cfg).split("Times:")[0] == text.split("Times:")[0]
+    assert "beside the training" not in capsys.readouterr().out  # nothing to train: no helper
+    # a helper that died leaves its rows to the main process, which plays them itself
+    import multiprocessing
+    import shutil
+    import sys
+
+    from vla0.quickstart import evaluate_all
+
+    shutil.rmtree(out / "eval" / "expert")
+    dead = multiprocessing.get_context("spawn").Process(target=sys.exit, args=(3,))
+    dead.start()
+    ckpt = out / "train" / "checkpoints" / "last"
+    summaries = evaluate_all(cfg, ckpt, str(out / "base-model"), out / "demos", out, dead)
+    assert summaries["expert"]["suites"]["metaworld"]["tasks"]["button-press-topdown-v3"]["successes"] == 2
+    printed = capsys.readouterr().out
+    assert "the baselines' process exited with 3" in printed and "2 episodes, 0 already done in " + str(out / "eval" / "expert") in printed
 
     # --demos-dataset reuses a recorded dataset, if it fits the run
     from vla0.quickstart import make_demos

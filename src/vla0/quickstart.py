@@ -155,16 +155,23 @@ def run_config(cfg: QuickstartConfig, model: str, demos: Path, out: Path):
     )
 
 
+def finished_training(cfg: QuickstartConfig, out: Path) -> Path | None:
+    """The final checkpoint of OUT/train if its training is complete."""
+    from vla0.train import last_checkpoint
+
+    done = last_checkpoint(out / "train")
+    return done if done is not None and done.name == f"step_{cfg.steps:06d}" else None
+
+
 def train_policy(cfg: QuickstartConfig, model: str, demos: Path, out: Path) -> Path:
     from vla0.train import last_checkpoint, train
 
-    run = run_config(cfg, model, demos, out)
-    run_dir = Path(run.train.out)
-    done = last_checkpoint(run_dir)
-    if done is not None and done.name == f"step_{cfg.steps:06d}":
+    done = finished_training(cfg, out)
+    if done is not None:
         return done
+    run = run_config(cfg, model, demos, out)
     _log(f"training {cfg.steps} steps at batch {cfg.batch_size} (lr {cfg.lr}, H={cfg.horizon}, B={cfg.bins})")
-    return train(run, resume=done is not None)
+    return train(run, resume=last_checkpoint(out / "train") is not None)
 
 
 def baselines(cfg: QuickstartConfig, model: str, demos: Path, policy_config: PolicyConfig) -> dict[str, tuple]:
@@ -217,8 +224,9 @@ def _quiet_child(log: Path) -> None:
     import sys
 
     fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
-    sys.stdout.flush(), sys.stderr.flush()
-    os.dup2(fd, 1), os.dup2(fd, 2)
+    for stream, target in ((sys.stdout, 1), (sys.stderr, 2)):
+        stream.flush()
+        os.dup2(fd, target)
     os.nice(19)
     if sys.platform.startswith("linux"):  # a parent killed with SIGKILL takes its helper with it
         import ctypes
@@ -234,6 +242,8 @@ def start_baselines(cfg: QuickstartConfig, model: str, demos: Path, out: Path):
 
     if not cfg.baselines_beside_training or cfg.model:  # a user's model: one copy in memory at a time
         return None
+    if finished_training(cfg, out) is not None:
+        return None  # no training to sit beside: they are played (or read back) after it, at full speed
     policy_config = policy_from_dataset(run_config(cfg, model, demos, out)).to_dict()
     log = out / "eval" / "baselines.log"
     log.parent.mkdir(parents=True, exist_ok=True)
