@@ -136,10 +136,8 @@ def _episodes(pool: ProcessPoolExecutor | None, ahead_n: int, task: str, seeds: 
     are played at once; seeds played but not consumed are dropped."""
     args = (settings["image_size"], settings["cameras"], settings["max_steps"])
     if pool is None:
-        expert = ExpertPolicy(task)
         for seed in seeds:
-            with MetaWorldEnv(task, seed, image_size=args[0], cameras=args[1]) as env:
-                yield (seed, *mw.rollout(expert, env, args[2], record=True))
+            yield (seed, *_play(task, seed, *args))
         return
     todo, ahead = iter(seeds), deque()
     try:
