@@ -28,6 +28,7 @@ import os
 import shlex
 import subprocess
 import sys
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -178,8 +179,14 @@ def evaluated(eval_dir: Path, episodes: int | None) -> bool:
     return json.loads(path.read_text())["summary"]["episodes"] == episodes
 
 
+_LOG_LOCK = threading.Lock()
+
+
 def _log(msg: str) -> None:
-    print(f"[ablate {time.strftime('%H:%M:%S')}] {msg}", flush=True)
+    # whole lines: the runs that --jobs starts in threads log at the same moments
+    with _LOG_LOCK:
+        sys.stdout.write(f"[ablate {time.strftime('%H:%M:%S')}] {msg}\n")
+        sys.stdout.flush()
 
 
 def run_command(cmd: list[str], log: Path, what: str) -> None:
