@@ -121,6 +121,76 @@ def test_report_puts_the_goal_blind_baseline_beside_the_variants(full, blind, ve
     assert "baselines" not in report(variants, [0, 1, 2], _table(full, full, blind), "t", "cmd")[1]
 
 
+def test_a_partial_report_names_its_seeds_and_what_is_missing():
+    variants = [VARIANTS["full"], VARIANTS["no-masking"], VARIANTS["bins-250"]]
+    keys = [("metaworld", "a-v3"), ("metaworld", "b-v3")]
+    table = {"full": {"keys": keys, "counts": np.array([[[20, 20], [16, 20]], [[18, 20], [14, 20]]]), "seeds": [0, 1]},
+             "no-masking": {"keys": keys, "counts": np.array([[[20, 20], [15, 20]]]), "seeds": [0]},
+             "goal-blind": {"keys": keys, "counts": np.array([[[8, 20], [6, 20]]]), "seeds": []}}  # fmt: skip
+    text, record = report(variants, [0, 1, 2], table, "t", "cmd", baselines=(GOAL_BLIND,))
+    rows = [line.split(" | ") for line in text.splitlines() if line.startswith("| ")][1:]
+    assert [r[0] for r in rows] == ["| full (seeds 0, 1)", "| no-masking (seed 0)", "| *goal-blind* (baseline)"]
+    assert rows[0][2:4] == ["95.0", "75.0"] and rows[1][2:4] == ["100.0", "75.0"]
+    assert "PARTIAL" in text and record["partial"] and record["variants"]["full"]["seeds"] == [0, 1]
+    assert "Not finished yet: full (seed 2); no-masking (seeds 1, 2); bins-250 (seeds 0, 1, 2)." in text
+    assert record["missing"] == {"full": [2], "no-masking": [1, 2], "bins-250": [0, 1, 2]}
+    # every row complete: the table of a finished run, no marks
+    whole = {k: {**v, "seeds": [0, 1, 2]} for k, v in _table([[[20, 20], [16, 20]]] * 3, [[[20, 20], [15, 20]]] * 3,
+                                                            [[[8, 20], [6, 20]]]).items()}  # fmt: skip
+    text, record = report(variants[:2], [0, 1, 2], whole, "t", "cmd", baselines=(GOAL_BLIND,))
+    assert "PARTIAL" not in text and "Not finished" not in text and not record["partial"]
+    assert "| full | - |" in text
+    with pytest.raises(UserError, match="no variant has a finished evaluation yet"):
+        report([VARIANTS["bins-250"]], [0], table, "t", "cmd")
+
+
+def test_report_only_tables_the_carried_run_without_running_anything(tmp_path, capsys):
+    """docs/ablation-run (the documented run's finished evaluations, as the runner wrote them)
+    -> `--report-only`: a row per finished variant x seed, counted from the episode logs; no
+    lock, no model, no demos."""
+    from vla0.lock import FolderLock
+
+    carried = Path(__file__).parents[1] / "docs" / "ablation-run"
+    out = tmp_path / "abl"
+    out.mkdir()
+    shutil.copy(carried / "ablate.json", out)
+    shutil.copytree(carried / "evals", out / "evals")
+    with FolderLock(out, "a running vla0 ablate metaworld"):  # beside the driver
+        assert main(["ablate", "metaworld", "--out", str(out), "--report-only", "true"]) == 0
+    text = capsys.readouterr().out
+    assert sorted(p.name for p in out.iterdir()) == [".vla0.lock", "ablate.json", "ablations.json", "ablations.md",
+                                                     "ablations.png", "evals"]  # fmt: skip
+    assert (out / "ablations.md").read_text() in text
+    record = json.loads((out / "ablations.json").read_text())
+    for d in sorted((out / "evals").iterdir()):
+        episodes = [json.loads(line) for line in (d / "episodes.jsonl").read_text().splitlines()]
+        name, _, seed = d.name.rpartition("-seed")
+        entry = record["baselines"]["goal-blind"] if d.name == "goal-blind" else record["variants"][name]
+        if d.name != "goal-blind":
+            assert int(seed) in entry["seeds"]
+        k = 0 if d.name == "goal-blind" else entry["seeds"].index(int(seed))
+        for task, counts in entry["counts"].items():
+            mine = [e for e in episodes if e["task"] == task.split("/")[1]]
+            assert counts[k] == [sum(e["success"] for e in mine), len(mine)], (d.name, task)
+
+
+@pytest.mark.parametrize("setup, flags, message", [
+    ("none", [], "holds no ablation (ablate.json is missing); run it without --report-only first"),
+    ("carried", ["--bins", "250"], "holds an ablation with other settings: bins 1000 -> 250; use another --out"),
+    ("empty", [], "no variant has a finished evaluation yet"),
+])  # fmt: skip
+def test_bad_report_only_folders_are_one_line(tmp_path, capsys, setup, flags, message):
+    out = tmp_path / "abl"
+    if setup != "none":
+        out.mkdir()
+        shutil.copy(Path(__file__).parents[1] / "docs" / "ablation-run" / "ablate.json", out)
+    if setup == "carried":
+        shutil.copytree(Path(__file__).parents[1] / "docs" / "ablation-run" / "evals", out / "evals")
+    assert main(["ablate", "metaworld", "--out", str(out), "--report-only", "true", *flags]) == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1].endswith(message)
+    assert setup != "none" or not out.exists()
+
+
 def _ablate(out: Path, demos: Path, *extra) -> list[str]:
     return [sys.executable, "-m", "vla0.cli", "ablate", "metaworld", "--out", str(out), "--tasks",
             "button-press-topdown-v3", "--demos-dataset", str(demos), "--image-size", "56", "--episodes", "1",

@@ -142,8 +142,9 @@ def vla0_command(args: list[str]) -> list[str]:
     return [sys.executable, "-m", "vla0.cli", *args]
 
 
-def claim(out: Path, settings: dict) -> None:
-    """``out`` belongs to these settings: a folder made with others is refused, naming the field."""
+def claim(out: Path, settings: dict, create: bool = True) -> None:
+    """``out`` belongs to these settings: a folder made with others is refused, naming the field.
+    ``create=False``: the folder must already hold an ablation (for ``--report-only``)."""
     path = out / SETTINGS_FILE
     if path.is_file():
         old = json.loads(path.read_text())
@@ -152,6 +153,8 @@ def claim(out: Path, settings: dict) -> None:
                 raise UserError(f"{out} holds an ablation with other settings: {key} {old.get(key)!r} -> "
                                 f"{settings.get(key)!r}; use another --out")  # fmt: skip
         return
+    if not create:
+        raise UserError(f"{out} holds no ablation ({SETTINGS_FILE} is missing); run it without --report-only first")
     out.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(settings, indent=2))
@@ -274,30 +277,56 @@ def _counts(per_seed: list[dict]) -> dict:
     return {"keys": keys, "counts": np.array([[[r[k]["successes"], r[k]["episodes"]] for k in keys] for r in per_seed])}
 
 
-def collect(variants: list[Variant], seeds: list[int], out: Path, baselines: tuple[Variant, ...] = ()) -> dict:
-    """Per variant (and baseline, evaluated once): ``counts [S, T, 2]`` from the evaluation folders, and the tasks."""
-    table = {v.name: _counts([_eval_rows(out / "evals" / f"{v.name}-seed{seed}") for seed in seeds]) for v in variants}
+def collect(variants: list[Variant], seeds: list[int], out: Path, baselines: tuple[Variant, ...] = (),
+            finished_only: bool = False, episodes: int | None = None) -> dict:  # fmt: skip
+    """Per variant (and baseline, evaluated once): ``counts [S, T, 2]`` from the evaluation folders,
+    the tasks, and the seeds counted. ``finished_only``: the seeds whose evaluation has finished
+    (``episodes`` of them, or written results when unknown); variants with none are left out."""
+
+    def done(d: Path) -> bool:
+        return evaluated(d, episodes) if episodes is not None else (d / "results.json").is_file()
+
+    table = {}
+    for v in variants:
+        counted = [s for s in seeds if not finished_only or done(out / "evals" / f"{v.name}-seed{s}")]
+        if counted:
+            table[v.name] = {**_counts([_eval_rows(out / "evals" / f"{v.name}-seed{s}") for s in counted]),
+                             "seeds": counted}  # fmt: skip
     for b in baselines:
-        table[b.name] = _counts([_eval_rows(out / "evals" / b.name)])
+        if not finished_only or done(out / "evals" / b.name):
+            table[b.name] = {**_counts([_eval_rows(out / "evals" / b.name)]), "seeds": []}
     return table
 
 
 def report(variants: list[Variant], seeds: list[int], table: dict, title: str, command: str,
            group_by_suite: bool = False, baselines: tuple[Variant, ...] = ()) -> tuple[str, dict]:  # fmt: skip
     """The markdown table (the paper's layout) and the JSON record; baselines (evaluated once,
-    no training) are rows below the variants, and decide whether the benchmark can show anything."""
+    no training) are rows below the variants, and decide whether the benchmark can show anything.
+    A table that lacks some variant x seed (``collect(finished_only=True)``) is marked partial,
+    and each row names the training seeds it counts."""
+    if not any(v.name in table for v in variants):
+        raise UserError("no variant has a finished evaluation yet")
+    counted = {v.name: table[v.name].get("seeds", seeds) for v in variants if v.name in table}
+    missing = {v.name: [s for s in seeds if s not in counted.get(v.name, [])] for v in variants}
+    missing = {name: m for name, m in missing.items() if m}
+    partial = bool(missing)
+    variants = [v for v in variants if v.name in table]
+    baselines = tuple(b for b in baselines if b.name in table)
     first = table[variants[0].name]["keys"]
     columns = first
     header = [k[1] if not group_by_suite else f"{k[0]}/{k[1]}" for k in columns]
+    n_episodes = int(table[variants[0].name]["counts"][0, 0, 1])
+    over = (f"mean over the training seeds named in each row, of {len(seeds)}: PARTIAL, only the evaluations that "
+            "have finished" if partial else
+            f"mean over {len(seeds)} training seed(s): {', '.join(map(str, seeds))}")  # fmt: skip
     lines = [f"# {title}", "", f"`{command}`", "",
-             f"Success % per task (mean over {len(seeds)} training seed(s): {', '.join(map(str, seeds))}; "
-             f"{int(table[variants[0].name]['counts'][0, 0, 1])} episodes per task and seed), the mean over tasks with "
+             f"Success % per task ({over}; {n_episodes} episodes per task and seed), the mean over tasks with "
              "its 95% interval over training seeds and episodes (hierarchical bootstrap), and the paper's LIBERO "
              "average (Table 2) for reference.", "",
              "| variant | differs from full by (flags) | " + " | ".join(header) + " | mean [95% interval] | "
              "vs full | paper (LIBERO avg) | paper vs full |",
              "|---|---|" + "---|" * len(header) + "---|---|---|---|"]  # fmt: skip
-    record = {"title": title, "command": command, "seeds": seeds, "variants": {}}
+    record = {"title": title, "command": command, "seeds": seeds, "partial": partial, "variants": {}}
     full_mean = None
     for v, baseline in [(v, False) for v in variants] + [(b, True) for b in baselines]:
         counts = table[v.name]["counts"]
@@ -318,11 +347,18 @@ def report(variants: list[Variant], seeds: list[int], table: dict, title: str, c
             record.setdefault("baselines", {})[v.name] = entry
             continue
         paper_delta = "" if v.paper is None or v.name == "full" else f"{v.paper - PAPER_FULL:+.1f}"
-        lines.append(f"| {v.name} | {v.flags} | {cells} | **{100 * mean:.1f}** [{100 * lo:.1f}, {100 * hi:.1f}] | "
+        entry["seeds"] = counted[v.name]
+        name = v.name if not partial else f"{v.name} (seed{'s' * (len(counted[v.name]) > 1)} " \
+            f"{', '.join(map(str, counted[v.name]))})"  # fmt: skip
+        lines.append(f"| {name} | {v.flags} | {cells} | **{100 * mean:.1f}** [{100 * lo:.1f}, {100 * hi:.1f}] | "
                      f"{delta} | {v.paper if v.paper is not None else ''} | {paper_delta} |")  # fmt: skip
         record["variants"][v.name] = {"train_flags": list(v.train), "eval_flags": list(v.eval), "paper": v.paper,
                                       **entry}  # fmt: skip
     lines += ["", "Rows differ from `full` in exactly one setting; `no-ensemble` evaluates the `full` models."]
+    if partial:
+        lines += ["", "Not finished yet: " + "; ".join(f"{name} (seed{'s' * (len(m) > 1)} {', '.join(map(str, m))})"
+                                                      for name, m in missing.items()) + "."]  # fmt: skip
+        record["missing"] = missing
     if full_mean is not None and baselines:
         verdict = headroom(record)
         record["headroom"] = verdict
@@ -369,8 +405,9 @@ def plot(record: dict, path: Path) -> None:
 
 
 def write_report(out: Path, variants: list[Variant], seeds: list[int], title: str, command: str,
-                 group_by_suite: bool = False, baselines: tuple[Variant, ...] = ()) -> str:  # fmt: skip
-    table = collect(variants, seeds, out, baselines)
+                 group_by_suite: bool = False, baselines: tuple[Variant, ...] = (), finished_only: bool = False,
+                 episodes: int | None = None) -> str:  # fmt: skip
+    table = collect(variants, seeds, out, baselines, finished_only, episodes)
     text, record = report(variants, seeds, table, title, command, group_by_suite, baselines)
     (out / "ablations.md").write_text(text)
     (out / "ablations.json").write_text(json.dumps(record, indent=2))
@@ -381,7 +418,7 @@ def write_report(out: Path, variants: list[Variant], seeds: list[int], title: st
 def settings_of(cfg) -> dict:
     """What changes results; the variant and seed lists may grow between runs of one folder."""
     d = dataclasses.asdict(cfg)
-    for k in ("out", "variants", "seeds", "jobs", "workers", "num_envs"):  # speed only
+    for k in ("out", "variants", "seeds", "jobs", "workers", "num_envs", "report_only"):  # speed / reporting only
         d.pop(k, None)
     return d
 
@@ -415,6 +452,7 @@ class MetaWorldAblation:
     jobs: int = 2  # runs at once: on 2 cores two one-process runs train 1.35x the samples/s of one run with a worker
     workers: int = 0  # data-loading processes per training (speed only: the same batches); 1 with --jobs 1
     num_envs: int = 1  # simulator processes per evaluation (speed only: the same episodes); 2 with --jobs 1
+    report_only: bool = False  # run nothing: the table of the evaluations finished so far (while a run goes on)
 
     def __post_init__(self):
         for name in ("seeds", "demos", "episodes", "steps", "jobs", "num_envs"):
@@ -496,6 +534,11 @@ def ablate_metaworld(cfg: MetaWorldAblation, command: str = "vla0 ablate metawor
     variants = parse_variants(cfg.variants)
     seeds = list(range(cfg.seeds))
     out = Path(cfg.out)
+    title = f"VLA-0 ablations on Meta-World ({', '.join(tasks)}), tiny Qwen2.5-VL, CPU"
+    if cfg.report_only:  # no lock: it only reads finished evaluations, beside a running driver
+        claim(out, {"benchmark": "metaworld", **settings_of(cfg)}, create=False)
+        return write_report(out, variants, seeds, title, command, baselines=(GOAL_BLIND,), finished_only=True,
+                            episodes=cfg.episodes * len(tasks))  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
     with FolderLock(out, "vla0 ablate metaworld"):
         claim(out, {"benchmark": "metaworld", **settings_of(cfg)})
@@ -514,7 +557,6 @@ def ablate_metaworld(cfg: MetaWorldAblation, command: str = "vla0 ablate metawor
         blind.evals.append((GOAL_BLIND, eval_cmd(GOAL_BLIND, "blind", blind_dir), blind_dir))
         jobs = [blind, *plan(variants, seeds, out, cfg.steps, train_cmd, eval_cmd)]
         run_jobs(jobs, out, cfg.episodes * len(tasks), cfg.jobs)
-        title = f"VLA-0 ablations on Meta-World ({', '.join(tasks)}), tiny Qwen2.5-VL, CPU"
         text = write_report(out, variants, seeds, title, command, baselines=(GOAL_BLIND,))
         _log(f"done in {time.time() - t0:.0f} s: {out / 'ablations.md'}")
         return text
@@ -537,6 +579,7 @@ class LiberoAblation:
     fast_render: bool = False
     device: str = ""  # for evaluation ("" = cuda if available)
     jobs: int = 1
+    report_only: bool = False  # run nothing: the table of the evaluations finished so far (while a run goes on)
 
     def __post_init__(self):
         for name in ("seeds", "episodes", "jobs"):
@@ -552,6 +595,10 @@ def ablate_libero(cfg: LiberoAblation, command: str = "vla0 ablate libero") -> s
     variants = parse_variants(cfg.variants)
     seeds = list(range(cfg.seeds))
     out = Path(cfg.out)
+    title = "VLA-0 ablations on LIBERO"
+    if cfg.report_only:
+        claim(out, {"benchmark": "libero", **settings_of(cfg)}, create=False)
+        return write_report(out, variants, seeds, title, command, group_by_suite=True, finished_only=True)
     out.mkdir(parents=True, exist_ok=True)
     try:
         extra, launcher = shlex.split(cfg.train_flags), shlex.split(cfg.launcher)
@@ -577,7 +624,6 @@ def ablate_libero(cfg: LiberoAblation, command: str = "vla0 ablate libero") -> s
 
         jobs = plan(variants, seeds, out, cfg.steps or None, train_cmd, eval_cmd)
         run_jobs(jobs, out, None, cfg.jobs)
-        title = "VLA-0 ablations on LIBERO"
         text = write_report(out, variants, seeds, title, command, group_by_suite=True)
         _log(f"done in {time.time() - t0:.0f} s: {out / 'ablations.md'}")
         return text

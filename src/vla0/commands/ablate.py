@@ -6,7 +6,8 @@
 Each variant is a set of `vla0 train` / `vla0 eval` flags that differs from `full` in one
 setting; `--variants` picks them (full, no-ensemble, no-masking, bins-250, bins-4000,
 untiled). The same command again resumes: finished runs are reused, a half-trained one
-continues from its checkpoint. Writes OUT/ablations.md, .json and .png."""
+continues from its checkpoint. Writes OUT/ablations.md, .json and .png; `--report-only true`
+writes them from the evaluations finished so far and runs nothing."""
 
 from __future__ import annotations
 
