@@ -280,3 +280,11 @@ def test_libero_driver_end_to_end_on_the_tiny_model(tmp_path, tiny_model_dir):
     assert again.returncode == 0, again.stderr[-2000:]
     assert "full seed 0: trained (" in again.stdout and "training ->" not in again.stdout
     assert json.loads((out / "ablations.json").read_text())["variants"] == record["variants"]
+    # the table of what has finished: here everything, so the run's own table, unmarked
+    table = (out / "ablations.md").read_text()
+    shutil.rmtree(out / "evals" / "no-ensemble-seed0")
+    partial = subprocess.run([*cmd, "--report-only", "true"], env=ENV, capture_output=True, text=True)
+    assert partial.returncode == 0, partial.stderr[-2000:]
+    assert "| full (seed 0) |" in partial.stdout and "Not finished yet: no-ensemble (seed 0)." in partial.stdout
+    assert "training ->" not in partial.stdout and "evaluating ->" not in partial.stdout
+    assert "| full | - |" in table and "PARTIAL" not in table
