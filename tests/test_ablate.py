@@ -131,6 +131,7 @@ def test_a_partial_report_names_its_seeds_and_what_is_missing():
     rows = [line.split(" | ") for line in text.splitlines() if line.startswith("| ")][1:]
     assert [r[0] for r in rows] == ["| full (seeds 0, 1)", "| no-masking (seed 0)", "| *goal-blind* (baseline)"]
     assert rows[0][2:4] == ["95.0", "75.0"] and rows[1][2:4] == ["100.0", "75.0"]
+    assert rows[1][5] == "-2.5"  # against full's seed 0 (90%), not its mean over seeds 0 and 1 (85%)
     assert "PARTIAL" in text and record["partial"] and record["variants"]["full"]["seeds"] == [0, 1]
     assert "Not finished yet: full (seed 2); no-masking (seeds 1, 2); bins-250 (seeds 0, 1, 2)." in text
     assert record["missing"] == {"full": [2], "no-masking": [1, 2], "bins-250": [0, 1, 2]}

@@ -317,7 +317,7 @@ def report(variants: list[Variant], seeds: list[int], table: dict, title: str, c
     header = [k[1] if not group_by_suite else f"{k[0]}/{k[1]}" for k in columns]
     n_episodes = int(table[variants[0].name]["counts"][0, 0, 1])
     over = (f"mean over the training seeds named in each row, of {len(seeds)}: PARTIAL, only the evaluations that "
-            "have finished" if partial else
+            "have finished; vs full: against full on the same seeds" if partial else
             f"mean over {len(seeds)} training seed(s): {', '.join(map(str, seeds))}")  # fmt: skip
     lines = [f"# {title}", "", f"`{command}`", "",
              f"Success % per task ({over}; {n_episodes} episodes per task and seed), the mean over tasks with "
@@ -337,6 +337,11 @@ def report(variants: list[Variant], seeds: list[int], table: dict, title: str, c
         if v.name == "full":
             full_mean = mean
         delta = "" if full_mean is None or v.name == "full" else f"{100 * (mean - full_mean):+.1f}"
+        if partial and full_mean is not None and not baseline and v.name != "full":
+            # against full's mean over the same training seeds (a finished table: all of them)
+            same = [i for i, s in enumerate(counted["full"]) if s in counted[v.name]]
+            delta = f"{100 * (mean - seed_rates(table['full']['counts'])[same].mean()):+.1f}" if len(same) == len(
+                counted[v.name]) else ""  # fmt: skip
         cells = " | ".join(f"{100 * r:.1f}" for r in per_task)
         entry = {"what": v.what, "mean": mean, "interval95": [lo, hi],
                  "tasks": {"/".join(k): float(r) for k, r in zip(first, per_task)},
