@@ -336,12 +336,9 @@ def report(variants: list[Variant], seeds: list[int], table: dict, title: str, c
         per_task = seed_rates(counts).mean(axis=0)
         if v.name == "full":
             full_mean = mean
-        delta = "" if full_mean is None or v.name == "full" else f"{100 * (mean - full_mean):+.1f}"
-        if partial and full_mean is not None and not baseline and v.name != "full":
-            # against full's mean over the same training seeds (a finished table: all of them)
-            same = [i for i, s in enumerate(counted["full"]) if s in counted[v.name]]
-            delta = f"{100 * (mean - seed_rates(table['full']['counts'])[same].mean()):+.1f}" if len(same) == len(
-                counted[v.name]) else ""  # fmt: skip
+        # against full on the same training seeds (a finished table: all of them; a baseline: full's mean)
+        ref = None if full_mean is None or v.name == "full" else full_mean if baseline else _full_on(table, v.name)
+        delta = "" if ref is None else f"{100 * (mean - ref):+.1f}"
         cells = " | ".join(f"{100 * r:.1f}" for r in per_task)
         entry = {"what": v.what, "mean": mean, "interval95": [lo, hi],
                  "tasks": {"/".join(k): float(r) for k, r in zip(first, per_task)},
@@ -353,22 +350,35 @@ def report(variants: list[Variant], seeds: list[int], table: dict, title: str, c
             continue
         paper_delta = "" if v.paper is None or v.name == "full" else f"{v.paper - PAPER_FULL:+.1f}"
         entry["seeds"] = counted[v.name]
-        name = v.name if not partial else f"{v.name} (seed{'s' * (len(counted[v.name]) > 1)} " \
-            f"{', '.join(map(str, counted[v.name]))})"  # fmt: skip
+        name = v.name if not partial else f"{v.name} ({_seed_list(counted[v.name])})"
         lines.append(f"| {name} | {v.flags} | {cells} | **{100 * mean:.1f}** [{100 * lo:.1f}, {100 * hi:.1f}] | "
                      f"{delta} | {v.paper if v.paper is not None else ''} | {paper_delta} |")  # fmt: skip
         record["variants"][v.name] = {"train_flags": list(v.train), "eval_flags": list(v.eval), "paper": v.paper,
                                       **entry}  # fmt: skip
     lines += ["", "Rows differ from `full` in exactly one setting; `no-ensemble` evaluates the `full` models."]
     if partial:
-        lines += ["", "Not finished yet: " + "; ".join(f"{name} (seed{'s' * (len(m) > 1)} {', '.join(map(str, m))})"
-                                                      for name, m in missing.items()) + "."]  # fmt: skip
+        lines += ["", "Not finished yet: " + "; ".join(f"{name} ({_seed_list(m)})" for name, m in missing.items()) + "."]
         record["missing"] = missing
     if full_mean is not None and baselines:
         verdict = headroom(record)
         record["headroom"] = verdict
         lines += ["", verdict]
     return "\n".join(lines) + "\n", record
+
+
+def _seed_list(seeds: list[int]) -> str:
+    return f"seed{'s' * (len(seeds) > 1)} {', '.join(map(str, seeds))}"
+
+
+def _full_on(table: dict, name: str) -> float | None:
+    """full's mean over the training seeds that ``name`` counts; None if full lacks one of them."""
+    full_seeds = table["full"].get("seeds")
+    seeds = table[name].get("seeds", full_seeds)
+    if full_seeds is None or seeds == full_seeds:
+        return float(seed_rates(table["full"]["counts"]).mean())
+    if not set(seeds) <= set(full_seeds):
+        return None
+    return float(seed_rates(table["full"]["counts"])[[full_seeds.index(s) for s in seeds]].mean())
 
 
 def headroom(record: dict) -> str:
