@@ -15,8 +15,7 @@ from vla0.quickstart import QuickstartConfig, quickstart  # noqa: E402
 @pytest.mark.slow
 def test_shrunk_quickstart_writes_table_plot_and_videos(tmp_path, capsys):
     cfg = QuickstartConfig(out=str(tmp_path / "qs"), tasks=["button-press-topdown-v3"], demos=2, episodes=2,
-                           untrained_episodes=1, steps=3, batch_size=4, num_workers=0, max_steps=150, videos=1,
-                           threads=1)  # fmt: skip
+                           untrained_episodes=1, steps=3, batch_size=4, num_workers=0, max_steps=150, videos=1)  # fmt: skip
     text = quickstart(cfg)
     out = tmp_path / "qs"
     # the baselines were played by the helper process during the training, and only read back after it

@@ -60,7 +60,7 @@ class QuickstartConfig:
     num_envs: int = 2  # simulator processes recording demos and per evaluation: the same results, both cores busy
     baselines_beside_training: bool = True  # play the untrained, goal-blind and expert rows in a low-priority process during training (speed only; the built-in tiny model only)
     use_state: bool = False  # proprioception as text in the prompt (off in the paper)
-    threads: int = 2  # torch threads of the training and the trained policy; the numbers depend on it, not on the core count (docs/benchmarks.md)
+    threads: int = 1
     seed: int = 0  # training seed (data order, augmentation, masking); the tiny model's weights stay seed 0
 
     def __post_init__(self):
@@ -212,7 +212,7 @@ def play_baselines(cfg: QuickstartConfig, model: str, demos: Path, out: Path, po
     import torch
 
     _quiet_child(log)
-    torch.set_num_threads(1)  # it takes what the training leaves idle
+    torch.set_num_threads(cfg.threads)
     for name, (policy, identity) in baselines(cfg, model, demos, PolicyConfig.from_dict(policy_config)).items():
         evaluate(cfg, name, policy, identity, demos, out, num_envs=1, progress=False)
 
