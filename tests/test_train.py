@@ -121,6 +121,13 @@ def test_unknown_camera_lists_available(dataset):
         open_dataset(DataConfig(dataset=str(dataset)), ["observation.images.top"], horizon=4)
 
 
+def test_a_short_camera_name_means_its_observation_images_key(dataset):
+    _, info = open_dataset(DataConfig(dataset=str(dataset)), ["front"], horizon=4)
+    assert info.cameras == ["observation.images.front"]
+    with pytest.raises(UserError, match=r"camera\(s\) \['top'\] not in dataset"):
+        open_dataset(DataConfig(dataset=str(dataset)), ["top"], horizon=4)
+
+
 def test_nan_constant_and_short_episodes_rejected(tmp_path):
     nan = make_dataset(tmp_path / "nan", episodes=1, length=5, dims=2,
                        action_fn=lambda e, t: [t, np.nan if t == 3 else 1.0])  # fmt: skip

@@ -228,6 +228,9 @@ def open_dataset(cfg: DataConfig, cameras: list[str] | None, horizon: int, with_
     cameras = list(cameras or preset.get("cameras") or camera_keys)
     if not cameras:
         raise UserError(f"dataset {cfg.dataset} has no camera features; features: {sorted(features)}")
+    # a short name, as `vla0 demos` / `eval` take them: corner -> observation.images.corner
+    cameras = [f"observation.images.{c}" if c not in features and f"observation.images.{c}" in camera_keys else c
+               for c in cameras]  # fmt: skip
     missing = [c for c in cameras if c not in features]
     if missing:
         raise UserError(f"camera(s) {missing} not in dataset {cfg.dataset}; its cameras are {camera_keys}")
