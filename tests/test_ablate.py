@@ -192,6 +192,19 @@ def test_bad_report_only_folders_are_one_line(tmp_path, capsys, setup, flags, me
     assert setup != "none" or not out.exists()
 
 
+@pytest.mark.parametrize("flags, message", [
+    (["--lr", "0"], "--lr must be > 0, got 0.0"),
+    (["--seeds", "0"], "--seeds must be >= 1, got 0"),
+    (["--max-chunks", "0"], "--max-chunks must be >= 1, got 0"),
+    (["--workers", "-1"], "--workers must be >= 0, got -1"),
+    (["--execute-steps", "6"], "--execute-steps 6 is more than the 4 actions a call predicts (--horizon)"),
+])  # fmt: skip
+def test_bad_ablate_flags_are_one_line_before_any_work(tmp_path, capsys, flags, message):
+    assert main(["ablate", "metaworld", "--out", str(tmp_path / "abl"), *flags]) == 2
+    assert capsys.readouterr().err == f"vla0 ablate: error: {message}\n"
+    assert not (tmp_path / "abl").exists()
+
+
 def _ablate(out: Path, demos: Path, *extra) -> list[str]:
     return [sys.executable, "-m", "vla0.cli", "ablate", "metaworld", "--out", str(out), "--tasks",
             "button-press-topdown-v3", "--demos-dataset", str(demos), "--image-size", "56", "--episodes", "1",

@@ -113,10 +113,10 @@ def test_lerobot_refusing_old_data_gives_the_conversion_message(good, tmp_path, 
 
 # (bad DataConfig fields -> message), rejected on construction, before any dataset or model is read
 BAD_FIELDS = [
-    ({"num_workers": -1}, r"data\.num_workers must be >= 0, got -1"),
-    ({"val_episodes": -2}, r"data\.val_episodes must be >= 0, got -2"),
-    ({"video_backend": "ffmpeg"}, r"data\.video_backend must be one of pyav, torchcodec, got 'ffmpeg'"),
-    ({"keys": "physical-intelligence/libero"}, r"data\.keys must be one of auto, lerobot, lerobot/libero, got"),
+    ({"num_workers": -1}, r"--data\.num-workers must be >= 0, got -1"),
+    ({"val_episodes": -2}, r"--data\.val-episodes must be >= 0, got -2"),
+    ({"video_backend": "ffmpeg"}, r"--data\.video-backend must be one of pyav, torchcodec, got 'ffmpeg'"),
+    ({"keys": "physical-intelligence/libero"}, r"--data\.keys must be one of auto, lerobot, lerobot/libero, got"),
 ]
 
 
@@ -147,6 +147,6 @@ def test_cli_names_the_damaged_file(good, tiny_model_dir, tmp_path):
 def test_cli_refuses_negative_workers_before_the_model_loads(good, tiny_model_dir, tmp_path):
     r = _train(good, tiny_model_dir, tmp_path / "run", "--data.num-workers", "-1")
     assert r.returncode == 2, r.stderr[-2000:]
-    assert r.stderr.strip().splitlines()[-1] == "vla0 train: error: data.num_workers must be >= 0, got -1"
+    assert r.stderr.strip().splitlines()[-1] == "vla0 train: error: --data.num-workers must be >= 0, got -1"
     assert "Traceback" not in r.stderr
     assert not (tmp_path / "run").exists()  # refused before the run folder or the model was touched

@@ -91,6 +91,22 @@ def test_quickstart_rejects_bad_settings():
         QuickstartConfig(decode="beam")
 
 
+@pytest.mark.parametrize("flags, message", [
+    (["--lr", "-1"], "--lr must be > 0, got -1.0"),
+    (["--batch-size", "0"], "--batch-size must be >= 1, got 0"),
+    (["--bins", "0"], "--bins must be >= 1, got 0"),
+    (["--warmup-steps", "-5"], "--warmup-steps must be >= 0, got -5"),
+    (["--videos", "-1"], "--videos must be >= 0, got -1"),
+    (["--execute-steps", "5"], "--execute-steps 5 is more than the 4 actions a call predicts (--horizon)"),
+])
+def test_bad_quickstart_flags_are_one_line_before_any_work(flags, message, tmp_path, capsys):
+    from vla0.cli import main
+
+    assert main(["quickstart", "--out", str(tmp_path / "qs"), *flags]) == 2
+    assert capsys.readouterr().err == f"vla0 quickstart: error: {message}\n"
+    assert not (tmp_path / "qs").exists()  # refused before a folder, a demo or a model was made
+
+
 def test_quickstart_execute_steps_flag_and_its_old_name():
     from vla0.cli import build_parser
     from vla0.cliconfig import apply_flags

@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vla0.errors import UserError
+from vla0.errors import UserError, check_flags
 
 SETTINGS_FILE = "ablate.json"
 
@@ -470,11 +470,10 @@ class MetaWorldAblation:
     report_only: bool = False  # run nothing: the table of the evaluations finished so far (while a run goes on)
 
     def __post_init__(self):
-        for name in ("seeds", "demos", "episodes", "steps", "jobs", "num_envs"):
-            if getattr(self, name) < 1:
-                raise UserError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
-        if self.workers < 0:
-            raise UserError(f"--workers must be >= 0, got {self.workers}")
+        check_flags(self, at_least={1: ("seeds", "demos", "episodes", "steps", "jobs", "num_envs", "batch_size", "horizon",
+                                        "bins", "execute_steps", "max_chunks", "max_steps", "image_size"),
+                                    0: ("workers", "warmup_steps")},
+                    positive=("lr",))  # checked before the demos are recorded or anything trains
         from vla0.decode import DECODES, check_choice
 
         check_choice("decode", self.decode, DECODES)

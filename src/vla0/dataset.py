@@ -51,12 +51,12 @@ class DataConfig:
 
     def __post_init__(self):
         if self.keys not in KEY_CHOICES:
-            raise UserError(f"data.keys must be one of {', '.join(KEY_CHOICES)}, got {self.keys!r}")
+            raise UserError(f"--data.keys must be one of {', '.join(KEY_CHOICES)}, got {self.keys!r}")
         if self.video_backend not in VIDEO_BACKENDS:
-            raise UserError(f"data.video_backend must be one of {', '.join(VIDEO_BACKENDS)}, got {self.video_backend!r}")
+            raise UserError(f"--data.video-backend must be one of {', '.join(VIDEO_BACKENDS)}, got {self.video_backend!r}")
         for name in ("num_workers", "val_episodes"):
             if getattr(self, name) < 0:
-                raise UserError(f"data.{name} must be >= 0, got {getattr(self, name)}")
+                raise UserError(f"--data.{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
 
 
 @dataclass

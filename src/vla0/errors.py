@@ -5,3 +5,18 @@ exception a UserError was raised from."""
 
 class UserError(Exception):
     """A problem with the user's input (bad path, unknown key, bad value)."""
+
+
+def check_flags(cfg, at_least: dict[int, tuple[str, ...]] = None, positive: tuple[str, ...] = ()) -> None:
+    """Refuse, as one line naming the flag, a field of ``cfg`` below its minimum
+    (``at_least={1: ("steps",), 0: ("videos",)}``) or a ``positive`` one that is not > 0."""
+    for minimum, names in (at_least or {}).items():
+        for name in names:
+            if getattr(cfg, name) < minimum:
+                raise UserError(f"--{name.replace('_', '-')} must be >= {minimum}, got {getattr(cfg, name)}")
+    for name in positive:
+        if not getattr(cfg, name) > 0:
+            raise UserError(f"--{name.replace('_', '-')} must be > 0, got {getattr(cfg, name)}")
+    if hasattr(cfg, "execute_steps") and hasattr(cfg, "horizon") and cfg.execute_steps > cfg.horizon:
+        raise UserError(f"--execute-steps {cfg.execute_steps} is more than the {cfg.horizon} actions a call "
+                        f"predicts (--horizon)")  # fmt: skip

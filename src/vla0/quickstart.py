@@ -24,7 +24,7 @@ import numpy as np
 
 from vla0.config import ActionConfig, MaskingConfig, PolicyConfig
 from vla0.ensemble import EnsembleConfig
-from vla0.errors import UserError
+from vla0.errors import UserError, check_flags
 from vla0.images import ImageConfig
 
 TINY = {"vocab_size": 512, "hidden_size": 128, "num_layers": 3, "num_heads": 4, "num_kv_heads": 2,
@@ -66,10 +66,10 @@ class QuickstartConfig:
     def __post_init__(self):
         if self.demos < 2:
             raise UserError("--demos must be at least 2 (one is held out for validation)")
-        if self.episodes < 1 or self.steps < 1:
-            raise UserError("--episodes and --steps must be positive")
-        if self.num_envs < 1:
-            raise UserError(f"--num-envs must be >= 1, got {self.num_envs}")
+        check_flags(self, at_least={1: ("episodes", "steps", "num_envs", "batch_size", "horizon", "bins", "execute_steps",
+                                        "max_steps", "image_size", "threads"),
+                                    0: ("untrained_episodes", "videos", "warmup_steps", "num_workers")},
+                    positive=("lr",))  # checked before anything is recorded or trained
         from vla0.decode import DECODES, check_choice
 
         check_choice("--decode", self.decode, DECODES)

@@ -83,20 +83,20 @@ class TrainConfig:
             if getattr(self, name) < 1:
                 raise UserError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.steps is not None and self.steps < 1:
-            raise UserError(f"steps must be >= 1, got {self.steps}")
+            raise UserError(f"--train.steps must be >= 1, got {self.steps}")
         if self.epochs is not None and self.epochs <= 0:
-            raise UserError(f"epochs must be > 0, got {self.epochs}")
+            raise UserError(f"--train.epochs must be > 0, got {self.epochs}")
         if self.steps is not None and self.epochs is not None:
             raise UserError("give --steps or --epochs, not both")
         if not self.lr > 0:
-            raise UserError(f"lr must be > 0, got {self.lr}")
+            raise UserError(f"--train.lr must be > 0, got {self.lr}")
         for name in ("keep_last", "warmup_steps", "val_every", "threads", "lora_rank", "weight_decay", "max_grad_norm"):
             if getattr(self, name) < 0:
-                raise UserError(f"{name} must be >= 0, got {getattr(self, name)}")
+                raise UserError(f"--train.{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
         if self.val_samples < 1:
-            raise UserError(f"val_samples must be >= 1, got {self.val_samples}")
+            raise UserError(f"--train.val-samples must be >= 1, got {self.val_samples}")
         if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
-            raise UserError(f"betas must be two numbers in [0, 1), got {self.betas}")
+            raise UserError(f"--train.betas must be two numbers in [0, 1), got {self.betas}")
 
 
 @dataclass
