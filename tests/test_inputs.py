@@ -229,10 +229,10 @@ def test_execute_steps_beyond_the_horizon_is_refused(tiny_model):
     from vla0.ensemble import EnsembleConfig
     from vla0.policy import Policy
 
-    with pytest.raises(UserError, match="execute_steps 5 > horizon 4"):
+    with pytest.raises(UserError, match=r"execute_steps 5 is more than the 4 actions a call predicts \(horizon\)"):
         Policy(tiny_model, EnsembleConfig(execute_steps=5))
     policy = Policy(tiny_model, EnsembleConfig(execute_steps=4))
-    with pytest.raises(UserError, match="execute_steps 6 > horizon 4"):
+    with pytest.raises(UserError, match=r"execute_steps 6 is more than the 4 actions"):
         policy.with_ensemble(execute_steps=6)
 
 

@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vla0.ensemble import check_execute_steps
 from vla0.errors import UserError, check_flags
 
 SETTINGS_FILE = "ablate.json"
@@ -474,6 +475,7 @@ class MetaWorldAblation:
                                         "bins", "execute_steps", "max_chunks", "max_steps", "image_size"),
                                     0: ("workers", "warmup_steps")},
                     positive=("lr",))  # checked before the demos are recorded or anything trains
+        check_execute_steps(self.execute_steps, self.horizon, ("--execute-steps", "--horizon"))
         from vla0.decode import DECODES, check_choice
 
         check_choice("decode", self.decode, DECODES)

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vla0.errors import UserError
+
 MODES = ("none", "v1", "v2", "act")
 
 
@@ -38,6 +40,13 @@ class EnsembleConfig:
             raise ValueError(f"max_chunks must be >= 1, got {self.max_chunks}")
         if not 0 < self.decay <= 1:
             raise ValueError(f"decay must be in (0, 1], got {self.decay}")
+
+
+def check_execute_steps(execute_steps: int, horizon: int, names: tuple[str, str] = ("execute_steps", "horizon")) -> None:
+    """Refuse executing more actions per model call than a chunk holds (the queue would run dry
+    mid-way and repeat the model call); ``names`` are how the caller spells the two settings."""
+    if execute_steps > horizon:
+        raise UserError(f"{names[0]} {execute_steps} is more than the {horizon} actions a call predicts ({names[1]})")
 
 
 class ActionEnsembler:

@@ -17,6 +17,3 @@ def check_flags(cfg, at_least: dict[int, tuple[str, ...]] = None, positive: tupl
     for name in positive:
         if not getattr(cfg, name) > 0:
             raise UserError(f"--{name.replace('_', '-')} must be > 0, got {getattr(cfg, name)}")
-    if hasattr(cfg, "execute_steps") and hasattr(cfg, "horizon") and cfg.execute_steps > cfg.horizon:
-        raise UserError(f"--execute-steps {cfg.execute_steps} is more than the {cfg.horizon} actions a call "
-                        f"predicts (--horizon)")  # fmt: skip

@@ -23,7 +23,7 @@ import torch
 from vla0.codec import DecodeResult
 from vla0.config import PolicyConfig
 from vla0.decode import DECODES, DecodeStats, check_choice
-from vla0.ensemble import EnsembleConfig
+from vla0.ensemble import EnsembleConfig, check_execute_steps
 from vla0.errors import UserError
 from vla0.model import VLA0Model
 from vla0.observations import as_observation
@@ -37,9 +37,7 @@ class Policy(ChunkPolicy):
     def __init__(self, model: VLA0Model, ensemble: EnsembleConfig | None = None, decode: str = "greedy"):
         ensemble = ensemble or model.config.ensemble
         horizon = model.config.action.horizon
-        if ensemble.execute_steps > horizon:  # the queue would run dry mid-way and repeat the model call
-            raise UserError(f"execute_steps {ensemble.execute_steps} > horizon {horizon}: a chunk has only "
-                            f"{horizon} actions to execute")  # fmt: skip
+        check_execute_steps(ensemble.execute_steps, horizon)
         super().__init__(ensemble)
         self.model = model
         self.last_decode: DecodeResult | None = None

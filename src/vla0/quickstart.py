@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from vla0.config import ActionConfig, MaskingConfig, PolicyConfig
-from vla0.ensemble import EnsembleConfig
+from vla0.ensemble import EnsembleConfig, check_execute_steps
 from vla0.errors import UserError, check_flags
 from vla0.images import ImageConfig
 
@@ -70,6 +70,7 @@ class QuickstartConfig:
                                         "max_steps", "image_size", "threads"),
                                     0: ("untrained_episodes", "videos", "warmup_steps", "num_workers")},
                     positive=("lr",))  # checked before anything is recorded or trained
+        check_execute_steps(self.execute_steps, self.horizon, ("--execute-steps", "--horizon"))
         from vla0.decode import DECODES, check_choice
 
         check_choice("--decode", self.decode, DECODES)
