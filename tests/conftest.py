@@ -137,3 +137,11 @@ def overfit_trajectory(model_dir, horizon: int, dims: int, bins: int, length: in
         opt.zero_grad()
     model.vlm.eval()
     return model, episode
+
+
+@pytest.fixture(scope="session")
+def trained_trajectory(tiny_model_dir):
+    """``overfit_trajectory`` at H 4, 3-D, B 100, 8 observations -> (model, episode): trained once
+    per test process for the speculative-decoding tests (tests/test_decode.py, test_serve_decode.py)."""
+    return overfit_trajectory(tiny_model_dir, horizon=4, dims=3, bins=100, length=8)
+

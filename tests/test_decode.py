@@ -10,7 +10,7 @@ import re
 
 import numpy as np
 import pytest
-from conftest import make_policy_config, overfit_trajectory, random_sample
+from conftest import make_policy_config, random_sample
 
 from vla0.decode import (
     ActionTokens,
@@ -58,10 +58,13 @@ def untrained(request, tiny_model_dir, qwen_model_dir):
 
 
 @pytest.fixture(scope="module")
-def trained(tiny_model_dir):
-    """A tiny model overfit to one episode: observation t -> actions t..t+H-1 of one smooth
-    trajectory, so that consecutive chunks overlap as a trained policy's do."""
-    return overfit_trajectory(tiny_model_dir, H, D, BINS, EPISODE)
+def trained(trained_trajectory):
+    """A tiny model overfit to one smooth trajectory (observation t -> actions t..t+H-1), so that
+    consecutive chunks overlap as a trained policy's do (shared with the other decoding tests)."""
+    model, episode = trained_trajectory
+    assert (model.config.action.horizon, len(model.config.action.low), model.config.action.bins, len(episode)) == \
+        (H, D, BINS, EPISODE)  # fmt: skip
+    return trained_trajectory
 
 
 # ---------------------------------------------------------------- greedy == generate

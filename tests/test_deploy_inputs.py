@@ -170,6 +170,7 @@ def test_import_authors_refuses_bad_out_in_one_line(tiny_model_dir, folders, out
     assert not re.search(r"\.partial", " ".join(p.name for p in folders.rglob("*")))
 
 
+@pytest.mark.slow  # a second export process importing LeRobot (~12 s)
 def test_two_exports_into_one_out_never_write_into_each_other(folders, monkeypatch):
     """A second export (another process) finishing OUT while this one is half-way: it builds in a
     folder of its own, this one then refuses in one line and leaves no partial folder behind."""

@@ -384,6 +384,7 @@ def test_serve_refuses_bad_start_up_flags_in_one_line(checkpoint, capsys, flags,
     assert err.startswith("vla0 serve: error: ") and message in err and "\n" not in err
 
 
+@pytest.mark.slow  # a `vla0 serve` process (~10 s); the in-process server tests above are the fast ones
 def test_the_serve_command_serves_with_a_token_file_and_stops_on_ctrl_c(checkpoint, local, tmp_path):
     (tmp_path / "token").write_text("t0ken-from-file\n")
     cmd = [sys.executable, "-m", "vla0.cli", "serve", "--policy", str(checkpoint), "--port", "0",

@@ -13,7 +13,6 @@ import threading
 
 import numpy as np
 import pytest
-from conftest import overfit_trajectory
 
 from vla0.cli import main
 from vla0.client import PolicyClient
@@ -26,10 +25,13 @@ ENSEMBLE = EnsembleConfig(mode="v1", execute_steps=1)
 
 
 @pytest.fixture(scope="module")
-def trained(tiny_model_dir):
+def trained(trained_trajectory):
     """A tiny model overfit to one smooth trajectory (observation t -> actions t..t+H-1), so that
-    consecutive chunks overlap as a trained policy's do (as in tests/test_decode.py)."""
-    return overfit_trajectory(tiny_model_dir, H, D, BINS, EPISODE)
+    consecutive chunks overlap as a trained policy's do (shared with the other decoding tests)."""
+    model, episode = trained_trajectory
+    assert (model.config.action.horizon, len(model.config.action.low), model.config.action.bins, len(episode)) == \
+        (H, D, BINS, EPISODE)  # fmt: skip
+    return trained_trajectory
 
 
 @pytest.fixture(scope="module")

@@ -368,11 +368,11 @@ def test_cli_bad_input_is_one_clear_line(dataset, tiny_model_dir, tmp_path, caps
     assert main(_train_cmd(dataset, tiny_model_dir, tmp_path / "y", 2, ["--train.lr", "fast"])[3:]) == 2
     err = capsys.readouterr().err
     assert "--train.lr" in err and "Traceback" not in err
-    r = subprocess.run(_train_cmd(dataset, tiny_model_dir, tmp_path / "x", 2, ["--cameras", "observation.images.nope"]),
-                       env=ENV, capture_output=True, text=True)  # fmt: skip
-    assert r.returncode == 2
-    assert "vla0 train: error: camera(s) ['observation.images.nope'] not in dataset" in r.stderr
-    assert "Traceback" not in r.stderr
+    # a camera the dataset lacks: refused once the dataset is open, before the model loads
+    assert main(_train_cmd(dataset, tiny_model_dir, tmp_path / "x", 2, ["--cameras", "observation.images.nope"])[3:]) == 2
+    err = capsys.readouterr().err
+    assert "vla0 train: error: camera(s) ['observation.images.nope'] not in dataset" in err
+    assert "Traceback" not in err
 
 
 def test_lora_with_gradient_checkpointing_saves_a_merged_policy(dataset, tiny_model_dir, tmp_path):
