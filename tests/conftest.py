@@ -139,9 +139,12 @@ def overfit_trajectory(model_dir, horizon: int, dims: int, bins: int, length: in
     return model, episode
 
 
-@pytest.fixture(scope="session")
-def trained_trajectory(tiny_model_dir):
-    """``overfit_trajectory`` at H 4, 3-D, B 100, 8 observations -> (model, episode): trained once
-    per test process for the speculative-decoding tests (tests/test_decode.py, test_serve_decode.py)."""
-    return overfit_trajectory(tiny_model_dir, horizon=4, dims=3, bins=100, length=8)
+TRAJECTORY = (4, 3, 100, 8)  # H, D, B and observations of the episode the decoding tests train on
 
+
+@pytest.fixture(scope="session")
+def trained(tiny_model_dir):
+    """A tiny model overfit to one smooth trajectory (``overfit_trajectory`` at ``TRAJECTORY``)
+    -> (model, episode), trained once per test process for tests/test_decode.py and
+    tests/test_serve_decode.py: consecutive chunks overlap as a trained policy's do."""
+    return overfit_trajectory(tiny_model_dir, *TRAJECTORY)

@@ -10,7 +10,7 @@ import re
 
 import numpy as np
 import pytest
-from conftest import make_policy_config, random_sample
+from conftest import TRAJECTORY, make_policy_config, random_sample
 
 from vla0.decode import (
     ActionTokens,
@@ -25,8 +25,7 @@ from vla0.errors import UserError
 from vla0.model import AllowedTokens, VLA0Model
 from vla0.policy import Policy
 
-H, D, BINS = 4, 3, 100  # the trained policy's chunk: 12 numbers
-EPISODE = 8  # observations in the trained episode
+H, D, BINS, EPISODE = TRAJECTORY  # the trained policy's chunk: 12 numbers; 8 observations
 
 
 def reference_generate(model: VLA0Model, batch: dict, max_new: int) -> list[list[int]]:
@@ -55,16 +54,6 @@ def untrained(request, tiny_model_dir, qwen_model_dir):
     model = VLA0Model.from_pretrained(str(folder), make_policy_config(folder, horizon=2, dims=3, bins=BINS))
     model.vlm.eval()
     return model
-
-
-@pytest.fixture(scope="module")
-def trained(trained_trajectory):
-    """A tiny model overfit to one smooth trajectory (observation t -> actions t..t+H-1), so that
-    consecutive chunks overlap as a trained policy's do (shared with the other decoding tests)."""
-    model, episode = trained_trajectory
-    assert (model.config.action.horizon, len(model.config.action.low), model.config.action.bins, len(episode)) == \
-        (H, D, BINS, EPISODE)  # fmt: skip
-    return trained_trajectory
 
 
 # ---------------------------------------------------------------- greedy == generate

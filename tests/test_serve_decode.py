@@ -13,6 +13,7 @@ import threading
 
 import numpy as np
 import pytest
+from conftest import TRAJECTORY
 
 from vla0.cli import main
 from vla0.client import PolicyClient
@@ -20,18 +21,8 @@ from vla0.ensemble import EnsembleConfig
 from vla0.policy import Policy
 from vla0.server import PolicyServer, ServerThread
 
-H, D, BINS, EPISODE = 4, 3, 100, 8
+H, D, BINS, EPISODE = TRAJECTORY  # of the trained fixture (conftest)
 ENSEMBLE = EnsembleConfig(mode="v1", execute_steps=1)
-
-
-@pytest.fixture(scope="module")
-def trained(trained_trajectory):
-    """A tiny model overfit to one smooth trajectory (observation t -> actions t..t+H-1), so that
-    consecutive chunks overlap as a trained policy's do (shared with the other decoding tests)."""
-    model, episode = trained_trajectory
-    assert (model.config.action.horizon, len(model.config.action.low), model.config.action.bins, len(episode)) == \
-        (H, D, BINS, EPISODE)  # fmt: skip
-    return trained_trajectory
 
 
 @pytest.fixture(scope="module")
