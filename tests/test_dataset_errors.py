@@ -126,21 +126,25 @@ def test_bad_data_fields_are_refused_on_construction(fields, message):
         DataConfig(dataset="x", **fields)
 
 
+def _train_args(data, model, out, *extra):
+    return ["train", "--preset", "debug", "--dataset", str(data), "--model", str(model), "--out", str(out),
+            "--steps", "1", "--train.tensorboard", "false", *extra]  # fmt: skip
+
+
 def _train(data, model, out, *extra):
-    return subprocess.run(
-        [sys.executable, "-m", "vla0.cli", "train", "--preset", "debug", "--dataset", str(data), "--model", str(model),
-         "--out", str(out), "--steps", "1", "--train.tensorboard", "false", *extra],
-        capture_output=True, text=True, cwd=out.parent,
-    )  # fmt: skip
+    return subprocess.run([sys.executable, "-m", "vla0.cli", *_train_args(data, model, out, *extra)],
+                          capture_output=True, text=True, cwd=out.parent)  # fmt: skip
 
 
-def test_cli_names_the_damaged_file(good, tiny_model_dir, tmp_path):
+def test_cli_names_the_damaged_file(good, tiny_model_dir, tmp_path, capsys):
+    from vla0.cli import main
+
     root = shutil.copytree(good, tmp_path / "ds")
     _truncate(DATA_FILE)(root)
-    r = _train(root, tiny_model_dir, tmp_path / "run")
-    assert r.returncode == 2, r.stderr[-2000:]
-    assert f"vla0 train: error: {root / DATA_FILE} is not a readable parquet file" in r.stderr
-    assert "Traceback" not in r.stderr
+    assert main(_train_args(root, tiny_model_dir, tmp_path / "run")) == 2
+    err = capsys.readouterr().err
+    assert f"vla0 train: error: {root / DATA_FILE} is not a readable parquet file" in err
+    assert "Traceback" not in err
 
 
 @pytest.mark.slow  # a second process start; the check itself is the fast test above
