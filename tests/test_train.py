@@ -378,10 +378,11 @@ def test_cli_bad_input_is_one_clear_line(dataset, tiny_model_dir, tmp_path, caps
 def test_lora_with_gradient_checkpointing_saves_a_merged_policy(dataset, tiny_model_dir, tmp_path):
     from safetensors import safe_open
 
-    out = tmp_path / "lora"
-    r = subprocess.run(_train_cmd(dataset, tiny_model_dir, out, 2, ["--train.lora-rank", "4",
-                       "--train.gradient-checkpointing", "true"]), env=ENV, capture_output=True, text=True)  # fmt: skip
-    assert r.returncode == 0, r.stderr[-3000:]
+    from vla0.cli import main
+
+    out = tmp_path / "lora"  # in-process: the runs in a process of their own are the slow tests above
+    assert main(_train_cmd(dataset, tiny_model_dir, out, 2, ["--train.lora-rank", "4",
+                                                             "--train.gradient-checkpointing", "true"])[3:]) == 0  # fmt: skip
     last = out / "checkpoints" / "last"
     with safe_open(str(last / "model.safetensors"), "pt") as f, \
             safe_open(str(tiny_model_dir / "model.safetensors"), "pt") as g:  # fmt: skip

@@ -264,7 +264,12 @@ def _train(cfg: RunConfig, resume: bool, accelerator, out: Path) -> Path:
     full_weights = resume_from if resume_from is not None and not tc.lora_rank else None
     model = VLA0Model.from_pretrained(str(full_weights or model_path), pc)
     if tc.gradient_checkpointing:
-        model.vlm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+        # newer transformers call it activation_checkpointing_enable (the old name warns)
+        enable = getattr(model.vlm, "activation_checkpointing_enable", None)
+        if enable is not None:
+            enable(activation_checkpointing_kwargs={"use_reentrant": False})
+        else:
+            model.vlm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
     if tc.lora_rank:
         model.vlm = _add_lora(model.vlm, tc.lora_rank)
         model.loss_module.vlm = model.vlm
