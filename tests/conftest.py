@@ -112,15 +112,8 @@ def overfit_model(model_dir, cfg, steps: int, lr: float):
     return model, samples, losses
 
 
-def overfit_trajectory(model_dir, horizon: int, dims: int, bins: int, length: int):
-    """A fresh tiny model overfit to one episode: observation t -> actions t..t+H-1 of one smooth
-    trajectory (3-D), so that consecutive chunks overlap as a trained policy's do -> (model, episode)."""
-    from vla0.model import VLA0Model
-
-    assert dims == 3, "the trajectory has 3 dimensions"
-    torch.manual_seed(0)
-    model = VLA0Model.from_pretrained(str(model_dir), make_policy_config(model_dir, horizon=horizon, dims=dims,
-                                                                          bins=bins))  # fmt: skip
+def trajectory_episode(horizon: int, length: int):
+    """One smooth 3-D trajectory and ``length`` observations of random images -> (episode, trajectory)."""
     rng = np.random.default_rng(0)
     t = np.arange(length + horizon)
     trajectory = np.stack([np.sin(t / 3), np.cos(t / 4), np.linspace(-0.8, 0.8, t.size)], 1)
@@ -128,6 +121,22 @@ def overfit_trajectory(model_dir, horizon: int, dims: int, bins: int, length: in
     for i in range(length):
         image = rng.integers(0, 256, (64, 64, 3), dtype=np.uint8)
         episode.append({"images": {"image": image, "wrist_image": image}, "instruction": f"step {i}"})
+    return episode, trajectory
+
+
+def trajectory_model(model_dir, horizon: int, dims: int, bins: int):
+    from vla0.model import VLA0Model
+
+    assert dims == 3, "the trajectory has 3 dimensions"
+    return VLA0Model.from_pretrained(str(model_dir), make_policy_config(model_dir, horizon=horizon, dims=dims, bins=bins))
+
+
+def overfit_trajectory(model_dir, horizon: int, dims: int, bins: int, length: int):
+    """A fresh tiny model overfit to one episode: observation t -> actions t..t+H-1 of one smooth
+    trajectory (3-D), so that consecutive chunks overlap as a trained policy's do -> (model, episode)."""
+    torch.manual_seed(0)
+    model = trajectory_model(model_dir, horizon, dims, bins)
+    episode, trajectory = trajectory_episode(horizon, length)
     batch = model.collate([model.encode({**o, "actions": trajectory[i : i + horizon]}) for i, o in enumerate(episode)])
     opt = torch.optim.AdamW(model.vlm.parameters(), lr=3e-3, weight_decay=0.0)
     model.vlm.train()
@@ -143,8 +152,24 @@ TRAJECTORY = (4, 3, 100, 8)  # H, D, B and observations of the episode the decod
 
 
 @pytest.fixture(scope="session")
-def trained(tiny_model_dir):
+def trained(tiny_model_dir, tmp_path_factory):
     """A tiny model overfit to one smooth trajectory (``overfit_trajectory`` at ``TRAJECTORY``)
-    -> (model, episode), trained once per test process for tests/test_decode.py and
-    tests/test_serve_decode.py: consecutive chunks overlap as a trained policy's do."""
-    return overfit_trajectory(tiny_model_dir, *TRAJECTORY)
+    -> (model, episode), for tests/test_decode.py and tests/test_serve_decode.py: consecutive
+    chunks overlap as a trained policy's do. Trained once per test run: under pytest-xdist the
+    first worker to need it saves its weights for the others (the same tensors, loaded)."""
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        return overfit_trajectory(tiny_model_dir, *TRAJECTORY)
+    from filelock import FileLock
+
+    weights = tmp_path_factory.getbasetemp().parent / "trained-trajectory.pt"  # this run's, seen by all its workers
+    with FileLock(f"{weights}.lock"):
+        if not weights.is_file():
+            model, episode = overfit_trajectory(tiny_model_dir, *TRAJECTORY)
+            torch.save(model.vlm.state_dict(), f"{weights}.tmp")
+            os.replace(f"{weights}.tmp", weights)
+            return model, episode
+    horizon, dims, bins, length = TRAJECTORY
+    model = trajectory_model(tiny_model_dir, horizon, dims, bins)
+    model.vlm.load_state_dict(torch.load(weights, weights_only=True))
+    model.vlm.eval()
+    return model, trajectory_episode(horizon, length)[0]
