@@ -45,6 +45,7 @@ class QuickstartConfig:
     image_size: int = 112
     crop_scale: float = 1.0  # no crop: at 112 px the paper's 0.875 random crop hurt (docs/benchmarks.md)
     jitter: bool = True  # colour jitter in training
+    tile: bool = False  # cameras as separate images: 91.7% against tiled's 81.7% over 3 seeds (docs/ablations.md)
     horizon: int = 4
     bins: int = 1000  # the paper's B; B = 100 left button-press-topdown at 65-85% over seeds (docs/benchmarks.md)
     steps: int = 1000
@@ -139,7 +140,7 @@ def run_config(cfg: QuickstartConfig, model: str, demos: Path, out: Path):
         model=model,
         action=ActionConfig(horizon=cfg.horizon, bins=cfg.bins),
         images=ImageConfig(cameras=[f"observation.images.{c}" for c in cfg.cameras], size=cfg.image_size,
-                           crop_scale=cfg.crop_scale, jitter=cfg.jitter, tile=True),  # fmt: skip
+                           crop_scale=cfg.crop_scale, jitter=cfg.jitter, tile=cfg.tile),  # fmt: skip
         masking=MaskingConfig(),
         ensemble=EnsembleConfig(mode=cfg.ensemble, execute_steps=cfg.execute_steps),
     )
