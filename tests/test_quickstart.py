@@ -46,6 +46,7 @@ def test_shrunk_quickstart_writes_table_plot_and_videos(tmp_path, capsys):
     # every evaluation folder records what produced it: the trained one its checkpoint and digest
     trained = json.loads((out / "eval" / "trained" / "run.json").read_text())
     assert trained["policy"] == str((out / "train" / "checkpoints" / "last").resolve())
+    assert json.loads((out / "train" / "checkpoints" / "last" / "vla0_config.json").read_text())["images"]["tile"] is cfg.tile
     assert len(trained["policy_digest"]) == 16 and trained["execute_steps"] == cfg.execute_steps
     assert json.loads((out / "eval" / "expert" / "run.json").read_text())["policy"] == "expert"
     # a second run reuses what is done (no new demos or training) and gives the same table
@@ -116,3 +117,18 @@ def test_quickstart_execute_steps_flag_and_its_old_name():
         cfg = apply_flags(QuickstartConfig(), args)
         assert (cfg.execute_steps, cfg.steps) == (3, 5)
     assert QuickstartConfig().execute_steps == 2
+
+
+def test_quickstart_tile_flag_reaches_the_training(tmp_path):
+    from pathlib import Path
+
+    from vla0.cli import build_parser
+    from vla0.cliconfig import apply_flags
+    from vla0.quickstart import run_config
+
+    def tile(flags):
+        cfg = apply_flags(QuickstartConfig(), build_parser().parse_args(["quickstart", *flags]))
+        return run_config(cfg, "model", Path("demos"), tmp_path).policy.images.tile
+
+    assert tile([]) is False  # separate images by default (docs/ablations.md: untiled did best at 112 px)
+    assert tile(["--tile", "true"]) is True
