@@ -311,7 +311,7 @@ def test_lerobot_rollout_drives_a_simulated_so101(trained_folder, tmp_path):
     folder = trained_folder[0]
     log = tmp_path / "actions.jsonl"
     run([BIN / "lerobot-rollout", "--strategy.type=base", f"--policy.path={folder}", "--robot.type=sim_so101",
-         f"--robot.log_file={log}", "--task=pick up the cube", "--duration=3", "--fps=5", "--device=cpu",
+         f"--robot.log_file={log}", "--task=pick up the cube", "--duration=10", "--fps=5", "--device=cpu",  # wall clock: a loaded machine gave 1 action in 3 s
          "--play_sounds=false", "--return_to_initial_position=false"], env={"PYTHONPATH": str(PLUGINS)})  # fmt: skip
     lines = [json.loads(line) for line in log.read_text().splitlines()]
     assert len(lines) >= 2

@@ -130,5 +130,5 @@ def test_quickstart_tile_flag_reaches_the_training(tmp_path):
         cfg = apply_flags(QuickstartConfig(), build_parser().parse_args(["quickstart", *flags]))
         return run_config(cfg, "model", Path("demos"), tmp_path).policy.images.tile
 
-    assert tile([]) is False  # separate images by default (docs/ablations.md: untiled did best at 112 px)
-    assert tile(["--tile", "true"]) is True
+    assert tile([]) is True  # one tiled image by default (docs/benchmarks.md: untiled seed 0 did worse here)
+    assert tile(["--tile", "false"]) is False

@@ -45,7 +45,7 @@ class QuickstartConfig:
     image_size: int = 112
     crop_scale: float = 1.0  # no crop: at 112 px the paper's 0.875 random crop hurt (docs/benchmarks.md)
     jitter: bool = True  # colour jitter in training
-    tile: bool = False  # cameras as separate images: 91.7% against tiled's 81.7% over 3 seeds (docs/ablations.md)
+    tile: bool = True  # the cameras tiled into one image; false: separate images (did better in docs/ablations.md, worse here: docs/benchmarks.md)
     horizon: int = 4
     bins: int = 1000  # the paper's B; B = 100 left button-press-topdown at 65-85% over seeds (docs/benchmarks.md)
     steps: int = 1000
