@@ -132,3 +132,20 @@ def test_quickstart_tile_flag_reaches_the_training(tmp_path):
 
     assert tile([]) is True  # one tiled image by default (docs/benchmarks.md: untiled seed 0 did worse here)
     assert tile(["--tile", "false"]) is False
+
+
+def test_a_rerun_with_other_settings_is_refused_before_any_work(tmp_path):
+    from vla0.quickstart import claim_folder
+
+    out = tmp_path / "qs"
+    claim_folder(QuickstartConfig(out=str(out)), out)
+    claim_folder(QuickstartConfig(out=str(out), num_envs=1, num_workers=0, videos=0), out)  # speed only: resumes
+    for change, match in ((dict(tile=False), r"--tile True -> False"),
+                          (dict(bins=100, seed=1), r"--bins 1000 -> 100, --seed 0 -> 1"),
+                          (dict(tasks=["reach-v3"]), r"--tasks \['button-press-topdown-v3', 'drawer-open-v3'\] -> \['reach-v3'\]")):  # fmt: skip
+        with pytest.raises(UserError, match=match):
+            claim_folder(QuickstartConfig(out=str(out), **change), out)
+    assert json.loads((out / "quickstart_config.json").read_text())["tile"] is True  # the record is untouched
+    (out / "quickstart_config.json").write_text("{")
+    with pytest.raises(UserError, match="not readable JSON"):
+        claim_folder(QuickstartConfig(out=str(out)), out)

@@ -338,6 +338,31 @@ def plot(cfg: QuickstartConfig, summaries: dict[str, dict], run_dir: Path, path:
     plt.close(fig)
 
 
+SPEED_ONLY = ("out", "num_workers", "num_envs", "baselines_beside_training", "videos")  # change no number
+
+
+def claim_folder(cfg: QuickstartConfig, out: Path) -> None:
+    """Record OUT's settings in OUT/quickstart_config.json; refuse a rerun with other settings.
+
+    A rerun reuses the finished demos, training and evaluations, so one with another setting
+    (``--tile false`` on a tiled run) would report the old run under the new flags.
+    """
+    path = out / "quickstart_config.json"
+    mine = dataclasses.asdict(cfg)
+    if path.is_file():
+        try:
+            saved = json.loads(path.read_text())
+        except (OSError, ValueError) as e:
+            raise UserError(f"{path} is not readable JSON ({e}): give another --out") from None
+        changed = [k for k in mine if k in saved and k not in SPEED_ONLY and saved[k] != mine[k]]
+        if changed:
+            diffs = ", ".join(f"--{k.replace('_', '-')} {saved[k]} -> {mine[k]}" for k in changed)
+            raise UserError(f"--out {out} holds a quickstart made with other settings ({diffs}): "
+                            "give another --out, or its settings to resume it")  # fmt: skip
+    out.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(mine, indent=2))
+
+
 def quickstart(cfg: QuickstartConfig) -> str:
     import torch
 
@@ -346,8 +371,7 @@ def quickstart(cfg: QuickstartConfig) -> str:
     torch.set_num_threads(cfg.threads)
     mw.check_tasks(cfg.tasks)
     out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "quickstart_config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
+    claim_folder(cfg, out)
     t0 = time.time()
     model = build_model(cfg, out)
     demos = make_demos(cfg, out)
