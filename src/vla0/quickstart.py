@@ -360,7 +360,9 @@ def claim_folder(cfg: QuickstartConfig, out: Path) -> None:
             raise UserError(f"--out {out} holds a quickstart made with other settings ({diffs}): "
                             "give another --out, or its settings to resume it")  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(mine, indent=2))
+    tmp = path.with_suffix(".tmp")  # a kill mid-write must not leave a torn record that blocks the rerun
+    tmp.write_text(json.dumps(mine, indent=2))
+    tmp.replace(path)
 
 
 def quickstart(cfg: QuickstartConfig) -> str:
