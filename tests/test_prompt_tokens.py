@@ -84,16 +84,24 @@ def reference_supervised(model, sample):
     return full_ids, rest[: rest.index(im_end) + 1], action_text
 
 
+@pytest.fixture(scope="module")
+def qwen_vlm(qwen_model_dir):
+    """The real-vocabulary model and processor, loaded once for the label-mask cases (each ~2 s)."""
+    from vla0.model import load_vlm
+
+    return load_vlm(str(qwen_model_dir))
+
+
 @pytest.mark.parametrize(
     "cameras, tile, vision_tokens",
     [(("image",), True, 4), (("image", "wrist_image"), False, 8), (("image", "wrist_image"), True, 8)],
     ids=["one-image", "two-images", "tiled"],
 )
-def test_label_mask_is_exactly_action_text_plus_end_of_turn(qwen_model_dir, cameras, tile, vision_tokens):
+def test_label_mask_is_exactly_action_text_plus_end_of_turn(qwen_model_dir, qwen_vlm, cameras, tile, vision_tokens):
     from vla0.model import VLA0Model
 
     cfg = make_policy_config(qwen_model_dir, tile=tile, cameras=cameras, size=56)
-    model = VLA0Model.from_pretrained(str(qwen_model_dir), cfg)
+    model = VLA0Model(*qwen_vlm, cfg)  # the same size each time: the processor's pinning is unchanged
     rng = np.random.default_rng(1)
     samples = [random_sample(rng, cameras), random_sample(rng, cameras)]
     samples[1]["instruction"] = "a much longer instruction so that the batch needs padding on one row"

@@ -149,3 +149,24 @@ def test_a_rerun_with_other_settings_is_refused_before_any_work(tmp_path):
     (out / "quickstart_config.json").write_text("{")
     with pytest.raises(UserError, match="not readable JSON"):
         claim_folder(QuickstartConfig(out=str(out)), out)
+
+
+def test_untrained_episodes_0_leaves_that_row_out_of_the_table_and_plot(tmp_path):
+    """--untrained-episodes 0 used to play everything, then fail in the table with a KeyError."""
+    from vla0.quickstart import baselines, plot, tables
+    from vla0.sim.results import EpisodeLog, EpisodeResult, summarize
+
+    cfg = QuickstartConfig(out=str(tmp_path), tasks=["button-press-topdown-v3"], untrained_episodes=0)
+    assert list(baselines(cfg, "no-model-is-loaded", tmp_path / "demos", None)) == ["goal-blind", "expert"]
+    played = [EpisodeResult("metaworld", "button-press-topdown-v3", i, 10_000 + i, i < 3, 40 + i,
+                            {"calls": 10, "repaired_calls": 1}) for i in range(4)]  # fmt: skip
+    for r in played:
+        EpisodeLog(tmp_path / "eval" / "trained").append(r)
+    summaries = {"trained": summarize(played), "expert": summarize(played[:2])}
+    text = tables(cfg, summaries, {}, tmp_path)
+    assert "| trained | 3/4 (75%) | 42 | 10.0% of 40 |" in text
+    assert "| untrained | not played (--untrained-episodes 0) | - | - |" in text
+    (tmp_path / "train").mkdir()
+    (tmp_path / "train" / "metrics.jsonl").write_text('{"step": 1, "loss": 2.0}\n{"step": 2, "loss": 1.0}\n')
+    plot(cfg, summaries, tmp_path / "train", tmp_path / "quickstart.png")
+    assert (tmp_path / "quickstart.png").stat().st_size > 10_000

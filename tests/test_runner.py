@@ -257,3 +257,28 @@ def test_a_torn_last_line_is_tolerated_and_dropped_by_the_next_append(tmp_path):
     assert sorted(r.episode for r in log.read()) == [0, 1, 2, 3, 4]
     log.path.write_text(log.path.read_text() + _line(0, success=False) + "\n")  # a rerun replaces
     assert {r.episode: r.success for r in log.read()}[0] is False and len(log.read()) == 5
+
+
+def _claim_ablation(out):
+    from vla0.ablate import claim
+
+    claim(out, {"benchmark": "metaworld"})
+
+
+def _claim_quickstart(out):
+    from vla0.quickstart import QuickstartConfig, claim_folder
+
+    claim_folder(QuickstartConfig(out=str(out)), out)
+
+
+@pytest.mark.parametrize("claim, name", [(lambda out: runner.claim_folder(out, {"policy": "zero"}), runner.IDENTITY_FILE),
+                                         (_claim_ablation, "ablate.json"),
+                                         (_claim_quickstart, "quickstart_config.json")])  # fmt: skip
+@pytest.mark.parametrize("broken", ["{", "[1, 2]", "\xff"])
+def test_every_folder_record_that_is_broken_is_one_line(tmp_path, claim, name, broken):
+    """The three folder claims share vla0.records: a torn or hand-edited record is one line naming it."""
+    out = tmp_path / "out"
+    EpisodeLog(out).append(EpisodeResult("metaworld", "reach-v3", 0, 10_000, True, 5))  # the runner reads it then
+    (out / name).write_bytes(broken.encode("latin-1"))
+    with pytest.raises(UserError, match=f"{out / name} (is not readable JSON|must hold a JSON object)"):
+        claim(out)

@@ -38,6 +38,7 @@ import numpy as np
 
 from vla0.ensemble import check_execute_steps
 from vla0.errors import UserError, check_flags
+from vla0.records import differing_fields, read_record, write_record
 
 SETTINGS_FILE = "ablate.json"
 
@@ -147,19 +148,17 @@ def claim(out: Path, settings: dict, create: bool = True) -> None:
     """``out`` belongs to these settings: a folder made with others is refused, naming the field.
     ``create=False``: the folder must already hold an ablation (for ``--report-only``)."""
     path = out / SETTINGS_FILE
-    if path.is_file():
-        old = json.loads(path.read_text())
-        for key in sorted(set(old) | set(settings)):
-            if old.get(key) != settings.get(key):
-                raise UserError(f"{out} holds an ablation with other settings: {key} {old.get(key)!r} -> "
-                                f"{settings.get(key)!r}; use another --out")  # fmt: skip
+    old = read_record(path)
+    if old is not None:
+        diffs = sorted(differing_fields(old, settings))
+        if diffs:
+            key = diffs[0]
+            raise UserError(f"{out} holds an ablation with other settings: {key} {old.get(key)!r} -> "
+                            f"{settings.get(key)!r}; use another --out")  # fmt: skip
         return
     if not create:
         raise UserError(f"{out} holds no ablation ({SETTINGS_FILE} is missing); run it without --report-only first")
-    out.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(settings, indent=2))
-    tmp.replace(path)
+    write_record(path, settings)
 
 
 def trained_to(run_dir: Path, steps: int | None) -> str:

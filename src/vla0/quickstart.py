@@ -26,6 +26,7 @@ from vla0.config import ActionConfig, MaskingConfig, PolicyConfig
 from vla0.ensemble import EnsembleConfig, check_execute_steps
 from vla0.errors import UserError, check_flags
 from vla0.images import ImageConfig
+from vla0.records import differing_fields, read_record, write_record
 
 TINY = {"vocab_size": 512, "hidden_size": 128, "num_layers": 3, "num_heads": 4, "num_kv_heads": 2,
         "intermediate_size": 256, "vision_hidden_size": 96, "vision_depth": 2, "vision_heads": 4,
@@ -183,14 +184,15 @@ def baselines(cfg: QuickstartConfig, model: str, demos: Path, policy_config: Pol
     from vla0.sim import metaworld as mw
     from vla0.sim.runner import checkpoint_identity
 
-    untrained = Policy(VLA0Model.from_pretrained(model, policy_config), decode=cfg.decode)
-    digest = hashlib.sha256(json.dumps(policy_config.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
-    return {
-        "untrained": (untrained, {**checkpoint_identity(model), "weights": "untrained", "config_digest": digest}),
-        # a partial, not a lambda: --num-envs sends it to the simulator processes
-        "goal-blind": (functools.partial(mw.goal_blind_policy, demos), {"policy": "blind", "demos": str(demos.resolve())}),
-        "expert": (mw.ExpertPolicy, {"policy": "expert"}),
-    }  # fmt: skip
+    rows = {}
+    if cfg.untrained_episodes:  # --untrained-episodes 0: no untrained row (and no model loaded for it)
+        untrained = Policy(VLA0Model.from_pretrained(model, policy_config), decode=cfg.decode)
+        digest = hashlib.sha256(json.dumps(policy_config.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
+        rows["untrained"] = (untrained, {**checkpoint_identity(model), "weights": "untrained", "config_digest": digest})
+    # a partial, not a lambda: --num-envs sends it to the simulator processes
+    rows["goal-blind"] = (functools.partial(mw.goal_blind_policy, demos), {"policy": "blind", "demos": str(demos.resolve())})
+    rows["expert"] = (mw.ExpertPolicy, {"policy": "expert"})
+    return rows  # fmt: skip
 
 
 def evaluate(cfg: QuickstartConfig, name: str, policy, identity: dict, demos: Path, out: Path, *,
@@ -249,7 +251,8 @@ def start_baselines(cfg: QuickstartConfig, model: str, demos: Path, out: Path):
     policy_config = policy_from_dataset(run_config(cfg, model, demos, out)).to_dict()
     log = out / "eval" / "baselines.log"
     log.parent.mkdir(parents=True, exist_ok=True)
-    _log(f"evaluating the baselines (untrained, goal-blind, expert) beside the training; their output: {log}")
+    names = ("untrained, " if cfg.untrained_episodes else "") + "goal-blind, expert"
+    _log(f"evaluating the baselines ({names}) beside the training; their output: {log}")
     process = multiprocessing.get_context("spawn").Process(
         target=play_baselines, args=(cfg, model, demos, out, policy_config, log), daemon=True)
     process.start()
@@ -306,6 +309,8 @@ def tables(cfg: QuickstartConfig, summaries: dict[str, dict], val: dict, out: Pa
                 repaired = f"{100 * rep / max(1, calls):.1f}% of {calls}"
             lines.append(f"| {name} | {t['successes']}/{t['episodes']} ({100 * t['success_rate']:.0f}%) | "
                          f"{t['mean_steps']:.0f} | {repaired} |")  # fmt: skip
+        if "untrained" not in summaries:
+            lines.append("| untrained | not played (--untrained-episodes 0) | - | - |")
     if val:
         lines.append(f"\nHeld-out demo frames ({val['val/samples']}): action L1 {val['val/l1']:.4f} "
                      f"({val['val/l1_bins']:.2f} bins), repaired outputs {100 * val['val/repair_rate']:.1f}%, "
@@ -330,8 +335,8 @@ def plot(cfg: QuickstartConfig, summaries: dict[str, dict], run_dir: Path, path:
         rates = [100 * summaries[name]["suites"]["metaworld"]["tasks"][t]["success_rate"] for t in cfg.tasks]
         ax2.bar(np.arange(len(cfg.tasks)) + i * width, rates, width, label=name)
     ax2.set_xticks(np.arange(len(cfg.tasks)) + width * (len(names) - 1) / 2, cfg.tasks, fontsize=8)
-    untrained = min(cfg.episodes, cfg.untrained_episodes)
-    ax2.set(ylabel="success %", ylim=(0, 125), title=f"held-out seeds ({cfg.episodes} per task, untrained {untrained})")
+    untrained = f", untrained {min(cfg.episodes, cfg.untrained_episodes)}" if "untrained" in summaries else ""
+    ax2.set(ylabel="success %", ylim=(0, 125), title=f"held-out seeds ({cfg.episodes} per task{untrained})")
     ax2.legend(fontsize=8, ncol=len(names), loc="upper center")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
@@ -349,20 +354,14 @@ def claim_folder(cfg: QuickstartConfig, out: Path) -> None:
     """
     path = out / "quickstart_config.json"
     mine = dataclasses.asdict(cfg)
-    if path.is_file():
-        try:
-            saved = json.loads(path.read_text())
-        except (OSError, ValueError) as e:
-            raise UserError(f"{path} is not readable JSON ({e}): give another --out") from None
-        changed = [k for k in mine if k in saved and k not in SPEED_ONLY and saved[k] != mine[k]]
+    saved = read_record(path, fix="give another --out")
+    if saved is not None:  # a field newer than the record was at its default when the record was made
+        changed = differing_fields(saved, mine, ignore=SPEED_ONLY, missing_ok=True)
         if changed:
             diffs = ", ".join(f"--{k.replace('_', '-')} {saved[k]} -> {mine[k]}" for k in changed)
             raise UserError(f"--out {out} holds a quickstart made with other settings ({diffs}): "
                             "give another --out, or its settings to resume it")  # fmt: skip
-    out.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")  # a kill mid-write must not leave a torn record that blocks the rerun
-    tmp.write_text(json.dumps(mine, indent=2))
-    tmp.replace(path)
+    write_record(path, mine)
 
 
 def quickstart(cfg: QuickstartConfig) -> str:

@@ -50,6 +50,7 @@ import numpy as np
 
 from vla0.errors import UserError
 from vla0.lock import FolderLock
+from vla0.records import differing_fields, read_record, write_record
 from vla0.sim.results import EpisodeLog, EpisodeResult
 
 IDENTITY_FILE = "run.json"
@@ -133,24 +134,21 @@ def claim_folder(out: Path, identity: dict) -> None:
     identity = json.loads(json.dumps(identity))  # tuples -> lists, as read back
     path = out / IDENTITY_FILE
     has_episodes = bool(EpisodeLog(out).read())
-    if path.exists() and has_episodes:
-        diff = identity_difference(json.loads(path.read_text()), identity)
+    old = read_record(path) if has_episodes else None
+    if old is not None:
+        diff = identity_difference(old, identity)
         if diff:
             raise UserError(f"{out} holds episodes made by another run: {diff}; use another --out")
         return
     if has_episodes:
         raise UserError(f"{out} holds episodes but no {IDENTITY_FILE} (an older vla0 made it), so nothing "
                         "says what produced them; use another --out")  # fmt: skip
-    out.mkdir(parents=True, exist_ok=True)  # a new folder, or one whose run ended before its first episode
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(identity, indent=2))
-    tmp.replace(path)
+    write_record(path, identity)  # a new folder, or one whose run ended before its first episode
 
 
 def identity_difference(old: dict, new: dict) -> str | None:
     """'field: old vs new' for the first field that differs (new's order first), or None."""
-    keys = list(new) + [k for k in old if k not in new]
-    diffs = [k for k in keys if old.get(k) != new.get(k)]
+    diffs = differing_fields(old, new)
     if not diffs:
         return None
     k = diffs[0]
