@@ -75,7 +75,7 @@ def test_shrunk_quickstart_writes_table_plot_and_videos(tmp_path, capsys):
     reuse = QuickstartConfig(out=str(tmp_path / "qs2"), tasks=cfg.tasks, demos_dataset=str(out / "demos"))
     assert make_demos(reuse, tmp_path / "qs2") == out / "demos" and not (tmp_path / "qs2" / "demos").exists()
     for change, match in ((dict(tasks=["drawer-open-v3"]), "no demos of drawer-open-v3"),
-                          (dict(image_size=64), "rendered at 112 px"), (dict(cameras=["gripperPOV"]), "no camera"),
+                          (dict(image_size=64), f"rendered at {cfg.image_size} px"), (dict(cameras=["gripperPOV"]), "no camera"),
                           (dict(demos_dataset=str(tmp_path)), "not a vla0 Meta-World demo dataset")):  # fmt: skip
         with pytest.raises(UserError, match=match):
             make_demos(QuickstartConfig(**{**vars(reuse), **change}), tmp_path / "qs2")

@@ -43,13 +43,13 @@ class QuickstartConfig:
     episodes: int = 20  # evaluation episodes per task and policy (held-out seeds)
     untrained_episodes: int = 5  # the untrained model runs every episode to max_steps: the slowest row
     cameras: list[str] = field(default_factory=lambda: ["corner", "topview"])
-    image_size: int = 112
+    image_size: int = 84  # 112 px at 1,500 steps did as well but trains 1.3x slower: over 30 min on AVX2 CPUs (docs/benchmarks.md)
     crop_scale: float = 1.0  # no crop: at 112 px the paper's 0.875 random crop hurt (docs/benchmarks.md)
     jitter: bool = True  # colour jitter in training
     tile: bool = True  # the cameras tiled into one image; false: separate images (did better in docs/ablations.md, worse here: docs/benchmarks.md)
     horizon: int = 4
     bins: int = 1000  # the paper's B; B = 100 left button-press-topdown at 65-85% over seeds (docs/benchmarks.md)
-    steps: int = 1000
+    steps: int = 1500  # 1,000 left seed 0 of button-press-topdown exactly at 80% (docs/benchmarks.md)
     batch_size: int = 32
     lr: float = 1e-3
     warmup_steps: int = 100
