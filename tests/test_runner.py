@@ -140,6 +140,15 @@ def test_videos_go_to_the_video_dir_and_decode(tmp_path):
         assert len([f for f in c.decode(video=0)]) == 3
 
 
+def test_video_episodes_records_the_first_n_of_each_task_only(tmp_path):
+    """The quickstart records its videos while it evaluates: of episode 0 of each task, not of all."""
+    run_episodes(FakeSim(), Counting(), items(episodes=3), tmp_path / "log", {"policy": "p"}, what="vla0 eval fake",
+                 video=True, video_dir=tmp_path / "videos", progress=False, video_episodes=1)  # fmt: skip
+    assert sorted(p.name for p in (tmp_path / "videos").iterdir()) == ["lose_0.mp4", "win_0.mp4"]
+    with_video = sorted((r.task, r.episode) for r in EpisodeLog(tmp_path / "log").read() if "video" in r.extra)
+    assert with_video == [("lose", 0), ("win", 0)]
+
+
 # ---------------------------------------------------------------- what produced a folder
 
 

@@ -43,13 +43,13 @@ class QuickstartConfig:
     episodes: int = 20  # evaluation episodes per task and policy (held-out seeds)
     untrained_episodes: int = 5  # the untrained model runs every episode to max_steps: the slowest row
     cameras: list[str] = field(default_factory=lambda: ["corner", "topview"])
-    image_size: int = 84  # 112 px at 1,500 steps did as well but trains 1.3x slower: over 30 min on AVX2 CPUs (docs/benchmarks.md)
+    image_size: int = 112  # 84 px trains 1.3x faster but left seed 0 of button-press-topdown at 15/20 (docs/benchmarks.md)
     crop_scale: float = 1.0  # no crop: at 112 px the paper's 0.875 random crop hurt (docs/benchmarks.md)
     jitter: bool = True  # colour jitter in training
     tile: bool = True  # the cameras tiled into one image; false: separate images (did better in docs/ablations.md, worse here: docs/benchmarks.md)
     horizon: int = 4
     bins: int = 1000  # the paper's B; B = 100 left button-press-topdown at 65-85% over seeds (docs/benchmarks.md)
-    steps: int = 1500  # 1,000 left seed 0 of button-press-topdown exactly at 80% (docs/benchmarks.md)
+    steps: int = 1000  # 1,500 gave seed 0 20/20 but takes ~37 min on AVX2 CPUs (docs/benchmarks.md)
     batch_size: int = 32
     lr: float = 1e-3
     warmup_steps: int = 100
@@ -57,7 +57,7 @@ class QuickstartConfig:
     ensemble: str = "v1"
     execute_steps: int = 2  # actions executed per model call (was action_horizon)
     max_steps: int = 150  # per evaluation episode (the experts need 40-120 steps)
-    videos: int = 2  # rollout videos of the trained policy per task
+    videos: int = 2  # rollout videos of the trained policy per task: its first episodes, recorded as it plays them
     decode: str = "speculative"  # evaluation: token for token greedy's actions, in fewer forwards (docs/decoding.md)
     num_envs: int = 2  # simulator processes recording demos and per evaluation: the same results, both cores busy
     baselines_beside_training: bool = True  # play the untrained, goal-blind and expert rows in a low-priority process during training (speed only; the built-in tiny model only)
@@ -204,9 +204,10 @@ def evaluate(cfg: QuickstartConfig, name: str, policy, identity: dict, demos: Pa
     n = min(cfg.episodes, cfg.untrained_episodes) if name == "untrained" else cfg.episodes
     _log(f"evaluating {name} on {n} held-out seeds per task")
     cams = cfg.cameras if isinstance(policy, Policy) else ()  # the baselines need no images
+    videos = name == "trained" and cfg.videos > 0  # of its first episodes, recorded as they are played
     return mw.run(policy, tasks=cfg.tasks, episodes=n, max_steps=cfg.max_steps, image_size=cfg.image_size,
                   cameras=cams, demos=demos, out_dir=out / "eval" / name, meta=identity, num_envs=num_envs,
-                  progress=progress)  # fmt: skip
+                  progress=progress, video=videos, video_dir=out / "videos", video_episodes=cfg.videos)  # fmt: skip
 
 
 def play_baselines(cfg: QuickstartConfig, model: str, demos: Path, out: Path, policy_config: dict, log: Path) -> None:
@@ -275,15 +276,8 @@ def evaluate_all(cfg: QuickstartConfig, ckpt: Path, model: str, demos: Path, out
                  "playing what it left here")  # fmt: skip
     rows = {"trained": (trained, checkpoint_identity(ckpt))}
     rows.update(baselines(cfg, model, demos, PolicyConfig.from_dict(trained.config.to_dict())))
-    summaries = {name: evaluate(cfg, name, policy, identity, demos, out, num_envs=cfg.num_envs)
-                 for name, (policy, identity) in rows.items()}  # fmt: skip
-    if cfg.videos:  # the log of these runs stays under eval/, the videos themselves in OUT/videos
-        from vla0.sim import metaworld as mw
-
-        mw.run(trained, out_dir=out / "eval" / "trained-videos", video_dir=out / "videos", meta=rows["trained"][1],
-               tasks=cfg.tasks, episodes=min(cfg.videos, cfg.episodes), max_steps=cfg.max_steps,
-               image_size=cfg.image_size, cameras=cfg.cameras, demos=demos, progress=True, video=True)  # fmt: skip
-    return summaries
+    return {name: evaluate(cfg, name, policy, identity, demos, out, num_envs=cfg.num_envs)
+            for name, (policy, identity) in rows.items()}  # fmt: skip
 
 
 def validation_metrics(run_dir: Path) -> dict:

@@ -375,7 +375,7 @@ def run(policy, tasks: str | Sequence[str], episodes: int, seeds: Sequence[int] 
         image_size: int = DEFAULT_IMAGE_SIZE, cameras: Sequence[str] | None = None, video: bool = False,
         demos: str | Path | dict | None = None, meta: dict | None = None, progress: bool = True,
         full_state: bool = False, video_dir: str | Path | None = None, shard: tuple[int, int] = (0, 1),
-        num_envs: int = 1) -> dict:
+        num_envs: int = 1, video_episodes: int | None = None) -> dict:
     """Evaluate ``policy`` on ``episodes`` seeded episodes of each task; return the summary.
 
     ``policy`` has ``reset()`` and ``act(obs)``, or is a callable ``task -> policy`` (for
@@ -387,7 +387,8 @@ def run(policy, tasks: str | Sequence[str], episodes: int, seeds: Sequence[int] 
     (a privileged diagnostic, the demos' ``observation.environment_state``).
     ``meta`` names the policy (``{"policy": ..., "policy_digest": ...}``) and joins the
     folder's identity: a folder made by another policy or other settings is refused.
-    Videos go to ``video_dir`` (default ``out_dir/videos``). ``shard=(i, n)`` plays every n-th
+    Videos go to ``video_dir`` (default ``out_dir/videos``); ``video_episodes`` N: of the first N
+    episodes of each task only (default: every episode). ``shard=(i, n)`` plays every n-th
     (task, episode) from i, as LIBERO's; ``num_envs`` > 1 plays that many episodes at once in
     simulator processes, with the same results (``vla0.sim.runner``).
     """
@@ -424,4 +425,4 @@ def run(policy, tasks: str | Sequence[str], episodes: int, seeds: Sequence[int] 
     what = "vla0 eval metaworld" + (f" (shard {i}/{n})" if n > 1 else "")
     return run_episodes(MetaWorldSim(image_size, render_cameras, full_state), policy, items, out_dir, identity,
                         what=what, write=write, video=video, video_dir=video_dir, progress=progress,
-                        num_envs=num_envs)  # fmt: skip
+                        num_envs=num_envs, video_episodes=video_episodes)  # fmt: skip

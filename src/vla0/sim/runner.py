@@ -212,17 +212,19 @@ def shard_line(shard: tuple[int, int], source: str) -> str:
 
 def run_episodes(sim: Simulator, policy, items: Sequence[WorkItem], out_dir: str | Path, identity: dict, *,
                  what: str, write: Callable[[list[EpisodeResult]], Any] | None = None, video: bool = False,
-                 video_dir: str | Path | None = None, progress: bool = True, num_envs: int = 1):
+                 video_dir: str | Path | None = None, progress: bool = True, num_envs: int = 1,
+                 video_episodes: int | None = None):
     """Play every item not yet in ``out_dir``'s log; return ``write(results)`` (default: the results).
 
-    Videos go to ``video_dir`` (default ``out_dir/videos``), named by ``sim.video_name``.
+    Videos go to ``video_dir`` (default ``out_dir/videos``), named by ``sim.video_name``; with
+    ``video_episodes`` only episodes whose index is below it get one (the first N of each task).
     ``num_envs`` > 1 plays that many episodes at once (see the module docstring)."""
     if num_envs < 1:
         raise UserError(f"--num-envs must be >= 1, got {num_envs}")
     from tqdm import tqdm
 
     out = Path(out_dir)
-    videos = Path(video_dir) if video_dir is not None else out / "videos"
+    videos = VideoRequest(Path(video_dir) if video_dir is not None else out / "videos", video_episodes)
     with FolderLock(out, what):
         claim_folder(out, identity)
         log = EpisodeLog(out)
@@ -282,17 +284,28 @@ def _play_serially(sim: Simulator, policy, per_task: bool, todo: Sequence[WorkIt
             env.close()
 
 
-def play_item(sim: Simulator, env, policy, item: WorkItem, on_step, videos: Path | None) -> tuple:
+@dataclass(frozen=True)
+class VideoRequest:
+    """Where videos go, and which episodes get one (index below ``episodes``; None: every one)."""
+
+    folder: Path
+    episodes: int | None = None
+
+    def wants(self, item: WorkItem) -> bool:
+        return self.episodes is None or item.episode < self.episodes
+
+
+def play_item(sim: Simulator, env, policy, item: WorkItem, on_step, videos: VideoRequest | None) -> tuple:
     """One episode -> (success, steps, extra, seconds, the policy's counter deltas, video path or None)."""
     before = counters(policy)
-    frames = [] if videos is not None else None
+    frames = [] if videos is not None and videos.wants(item) else None
     t0 = time.time()
     success, steps, extra = sim.play(env, policy, item, on_step, frames)
     seconds = round(time.time() - t0, 2)
     counts = {k: v - before[k] for k, v in counters(policy).items()}
     path = None
     if frames:
-        path = videos / sim.video_name(item, success)
+        path = videos.folder / sim.video_name(item, success)
         write_video(path, frames, sim.fps)
     return success, steps, extra, seconds, counts, path
 
@@ -319,7 +332,7 @@ class _RemotePolicy:
         return self.conn.recv()
 
 
-def _worker(conn, sim: Simulator, policy, videos: Path | None) -> None:
+def _worker(conn, sim: Simulator, policy, videos: VideoRequest | None) -> None:
     """A simulator process: plays the items it is sent, one at a time, until it is sent None.
     ``policy`` None: the model's actions come from the main process; else a scripted policy
     (or ``task -> policy`` factory) that runs here."""
