@@ -192,7 +192,7 @@ def baselines(cfg: QuickstartConfig, model: str, demos: Path, policy_config: Pol
     # a partial, not a lambda: --num-envs sends it to the simulator processes
     rows["goal-blind"] = (functools.partial(mw.goal_blind_policy, demos), {"policy": "blind", "demos": str(demos.resolve())})
     rows["expert"] = (mw.ExpertPolicy, {"policy": "expert"})
-    return rows  # fmt: skip
+    return rows
 
 
 def evaluate(cfg: QuickstartConfig, name: str, policy, identity: dict, demos: Path, out: Path, *,

@@ -13,7 +13,6 @@ single process keeps one core busy; PNG encoding and the renderer's threads take
 
 from __future__ import annotations
 
-import json
 import multiprocessing
 import shutil
 from collections import deque
@@ -26,6 +25,7 @@ import numpy as np
 from vla0.errors import UserError
 from vla0.keys import IMAGES, INSTRUCTION, STATE
 from vla0.lock import FolderLock
+from vla0.records import read_record, write_record
 from vla0.sim import metaworld as mw
 from vla0.sim.metaworld import (
     ACTION_DIM,
@@ -114,7 +114,7 @@ def _finished_demos(out: Path, settings: dict) -> dict | None:
     if not out.exists() or (out.is_dir() and not any(out.iterdir())):
         return None
     meta = out / DEMOS_META_FILE
-    record = json.loads(meta.read_text()) if meta.is_file() else {}
+    record = read_record(meta, fix="choose a new output folder") or {}
     if "settings" not in record:
         raise UserError(f"{out} already exists and is not empty (and is no dataset of this vla0 version); "
                         "choose a new output folder")  # fmt: skip
@@ -162,7 +162,7 @@ def _record_demos(tasks: list[str], episodes: int, staging: Path, settings: dict
 
     if staging.exists():  # an unfinished run: the same settings start over, others are refused
         meta = staging / DEMOS_META_FILE
-        old = json.loads(meta.read_text()).get("settings", {}) if meta.is_file() else None
+        old = (read_record(meta, fix=f"delete {staging.parent} to start over") or {}).get("settings", {}) if meta.is_file() else None
         if old is not None and identity_difference(old, settings):
             raise UserError(f"{staging.parent} holds an unfinished demo dataset recorded with other settings: "
                             f"{identity_difference(old, settings)}; rerun with its settings, or delete "
@@ -178,7 +178,7 @@ def _record_demos(tasks: list[str], episodes: int, staging: Path, settings: dict
     record = {"suite": SUITE, "fps": FPS, "image_size": image_size, "cameras": list(cameras),
               "max_steps": max_steps, "eval_seed_start": EVAL_SEED_START, "settings": settings,
               "complete": False, "tasks": {}}  # fmt: skip
-    _write_record(staging, record)
+    write_record(staging / DEMOS_META_FILE, record)
     bar = tqdm(total=len(tasks) * episodes, desc="demos", unit="ep", disable=not progress)
     seed_start = s["seed_start"]
     bars_were_on = not datasets.are_progress_bars_disabled()
@@ -227,15 +227,9 @@ def _record_demos(tasks: list[str], episodes: int, staging: Path, settings: dict
         if bars_were_on:
             datasets.enable_progress_bars()
         dataset.finalize()
-        _write_record(staging, record)
+        write_record(staging / DEMOS_META_FILE, record)
     record["complete"] = True
-    _write_record(staging, record)
+    write_record(staging / DEMOS_META_FILE, record)
     return record
 
 
-def _write_record(dataset_dir: Path, record: dict) -> None:
-    path = dataset_dir / DEMOS_META_FILE
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(record, indent=2))
-    tmp.replace(path)
