@@ -49,7 +49,7 @@ class QuickstartConfig:
     tile: bool = True  # the cameras tiled into one image; false: separate images (did better in docs/ablations.md, worse here: docs/benchmarks.md)
     horizon: int = 4
     bins: int = 1000  # the paper's B; B = 100 left button-press-topdown at 65-85% over seeds (docs/benchmarks.md)
-    steps: int = 1000  # 1,500 gave seed 0 20/20 but takes ~37 min on AVX2 CPUs (docs/benchmarks.md)
+    steps: int = 1000  # 1,500: button-press 20/20/17 over seeds 0-2 (95%, vs 92%) but 40 min on an AVX2 CPU (docs/benchmarks.md)
     batch_size: int = 32
     lr: float = 1e-3
     warmup_steps: int = 100
