@@ -33,12 +33,31 @@ def tiny_model_dir(tmp_path_factory):
     return make_tiny_model(tmp_path_factory.mktemp("tiny"), TinyModelConfig(vocab_size=SMALL_VOCAB))
 
 
+def built_once_per_run(tmp_path_factory, name: str, build):
+    """``build(folder)`` once per test run: under pytest-xdist the first worker to need the folder
+    builds it (the others wait for it, then read it). For read-only fixtures that are slow to build."""
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        folder = tmp_path_factory.mktemp(name)
+        build(folder)
+        return folder
+    from filelock import FileLock
+
+    folder = tmp_path_factory.getbasetemp().parent / name  # this run's, seen by all its workers
+    with FileLock(f"{folder}.lock"):
+        done = folder.with_name(f"{name}.done")  # beside it: copies of the folder stay the build's files
+        if not done.is_file():
+            build(folder)
+            done.touch()
+    return folder
+
+
 @pytest.fixture(scope="session")
 def qwen_model_dir(tmp_path_factory):
-    """The real Qwen2 vocabulary: for token ids and the chat template."""
+    """The real Qwen2 vocabulary: for token ids and the chat template. Built once per run
+    (converting the 151,643-token tiktoken file takes seconds)."""
     from vla0.tiny import TinyModelConfig, make_tiny_model
 
-    return make_tiny_model(tmp_path_factory.mktemp("tiny-qwen"), TinyModelConfig())
+    return built_once_per_run(tmp_path_factory, "tiny-qwen", lambda folder: make_tiny_model(folder, TinyModelConfig()))
 
 
 @pytest.fixture(scope="session")
