@@ -131,6 +131,19 @@ def overfit_model(model_dir, cfg, steps: int, lr: float):
     return model, samples, losses
 
 
+@pytest.fixture(scope="session")
+def served_checkpoint(tiny_model_dir, tmp_path_factory):
+    """A saved checkpoint whose actions depend on instruction and images (2 steps x 3 dims, B = 20),
+    for tests/test_serve.py and tests/test_client.py (read only). Trained once per run."""
+
+    def build(folder):
+        model, _, _ = overfit_model(tiny_model_dir, make_policy_config(tiny_model_dir, horizon=2, dims=3, bins=20), 60,
+                                    3e-3)  # fmt: skip
+        model.save_pretrained(folder / "ckpt")
+
+    return built_once_per_run(tmp_path_factory, "served", build) / "ckpt"
+
+
 def trajectory_episode(horizon: int, length: int):
     """One smooth 3-D trajectory and ``length`` observations of random images -> (episode, trajectory)."""
     rng = np.random.default_rng(0)

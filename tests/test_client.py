@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import make_policy_config, overfit_model, random_sample
+from conftest import make_policy_config, random_sample
 
 from vla0.cli import main
 from vla0.client import PolicyClient, ServerTimeout, ServerUnavailable
@@ -29,13 +29,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tiny_model_dir, tmp_path_factory):
-    model, _, _ = overfit_model(
-        tiny_model_dir, make_policy_config(tiny_model_dir, horizon=2, dims=3, bins=20), 60, 3e-3
-    )
-    folder = tmp_path_factory.mktemp("client") / "ckpt"
-    model.save_pretrained(folder)
-    return folder
+def checkpoint(served_checkpoint):
+    return served_checkpoint  # conftest: trained once per run
 
 
 @pytest.fixture(scope="module")

@@ -17,7 +17,7 @@ import urllib.request
 import msgpack
 import numpy as np
 import pytest
-from conftest import make_policy_config, overfit_model, random_sample
+from conftest import random_sample
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
@@ -30,14 +30,8 @@ from vla0.wire import pack, unpack
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tiny_model_dir, tmp_path_factory):
-    """A checkpoint whose actions depend on instruction and images (2 steps x 3 dims)."""
-    model, _, _ = overfit_model(
-        tiny_model_dir, make_policy_config(tiny_model_dir, horizon=2, dims=3, bins=20), 60, 3e-3
-    )
-    folder = tmp_path_factory.mktemp("served") / "ckpt"
-    model.save_pretrained(folder)
-    return folder
+def checkpoint(served_checkpoint):
+    return served_checkpoint  # conftest: trained once per run
 
 
 @pytest.fixture(scope="module")
