@@ -46,6 +46,7 @@ def built_once_per_run(tmp_path_factory, name: str, build):
     with FileLock(f"{folder}.lock"):
         done = folder.with_name(f"{name}.done")  # beside it: copies of the folder stay the build's files
         if not done.is_file():
+            folder.mkdir(exist_ok=True)
             build(folder)
             done.touch()
     return folder
@@ -187,19 +188,13 @@ TRAJECTORY = (4, 3, 100, 8)  # H, D, B and observations of the episode the decod
 def trained(tiny_model_dir, tmp_path_factory):
     """A tiny model overfit to one smooth trajectory (``overfit_trajectory`` at ``TRAJECTORY``)
     -> (model, episode), for tests/test_decode.py and tests/test_serve_decode.py: consecutive
-    chunks overlap as a trained policy's do. Trained once per test run: under pytest-xdist the
-    first worker to need it saves its weights for the others (the same tensors, loaded)."""
-    if "PYTEST_XDIST_WORKER" not in os.environ:
-        return overfit_trajectory(tiny_model_dir, *TRAJECTORY)
-    from filelock import FileLock
+    chunks overlap as a trained policy's do. Trained once per run; every worker loads its weights."""
 
-    weights = tmp_path_factory.getbasetemp().parent / "trained-trajectory.pt"  # this run's, seen by all its workers
-    with FileLock(f"{weights}.lock"):
-        if not weights.is_file():
-            model, episode = overfit_trajectory(tiny_model_dir, *TRAJECTORY)
-            torch.save(model.vlm.state_dict(), f"{weights}.tmp")
-            os.replace(f"{weights}.tmp", weights)
-            return model, episode
+    def build(folder):
+        model, _ = overfit_trajectory(tiny_model_dir, *TRAJECTORY)
+        torch.save(model.vlm.state_dict(), folder / "weights.pt")
+
+    weights = built_once_per_run(tmp_path_factory, "trained-trajectory", build) / "weights.pt"
     horizon, dims, bins, length = TRAJECTORY
     model = trajectory_model(tiny_model_dir, horizon, dims, bins)
     model.vlm.load_state_dict(torch.load(weights, weights_only=True))

@@ -161,11 +161,12 @@ def _record_demos(tasks: list[str], episodes: int, staging: Path, settings: dict
     from tqdm import tqdm
 
     if staging.exists():  # an unfinished run: the same settings start over, others are refused
-        meta = staging / DEMOS_META_FILE
-        old = (read_record(meta, fix=f"delete {staging.parent} to start over") or {}).get("settings", {}) if meta.is_file() else None
-        if old is not None and identity_difference(old, settings):
+        found = read_record(staging / DEMOS_META_FILE, fix=f"delete {staging.parent} to start over")
+        old = None if found is None else found.get("settings", {})
+        difference = old is not None and identity_difference(old, settings)
+        if difference:
             raise UserError(f"{staging.parent} holds an unfinished demo dataset recorded with other settings: "
-                            f"{identity_difference(old, settings)}; rerun with its settings, or delete "
+                            f"{difference}; rerun with its settings, or delete "
                             f"{staging.parent} to start over")  # fmt: skip
         if old is None and not (staging / "meta" / "info.json").is_file():
             raise UserError(f"{staging} is not an unfinished vla0 demo dataset; delete it or choose another --out")

@@ -224,7 +224,7 @@ def run_episodes(sim: Simulator, policy, items: Sequence[WorkItem], out_dir: str
     from tqdm import tqdm
 
     out = Path(out_dir)
-    videos = VideoRequest(Path(video_dir) if video_dir is not None else out / "videos", video_episodes)
+    videos = VideoRequest(Path(video_dir) if video_dir is not None else out / "videos", video_episodes) if video else None
     with FolderLock(out, what):
         claim_folder(out, identity)
         log = EpisodeLog(out)
@@ -255,9 +255,9 @@ def run_episodes(sim: Simulator, policy, items: Sequence[WorkItem], out_dir: str
         played = wins = 0
         try:
             if num_envs > 1 and len(todo) > 1:
-                _play_vectorised(sim, policy, todo, num_envs, record, bar, videos if video else None)
+                _play_vectorised(sim, policy, todo, num_envs, record, bar, videos)
             else:
-                _play_serially(sim, policy, per_task, todo, record, bar, videos if video else None)
+                _play_serially(sim, policy, per_task, todo, record, bar, videos)
         finally:
             bar.close()
         results = log.read()
