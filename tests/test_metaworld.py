@@ -397,3 +397,63 @@ def test_two_policies_never_share_an_output_folder(tmp_path, capsys):
     assert "error: " in err and "policy was 'expert', now 'zero'" in err and len(err.strip().splitlines()) == 1
     assert main([*argv, "--policy", "expert", "--episodes", "2"]) == 0  # the same policy: resumes, adds one
     assert len(EpisodeLog(tmp_path).read()) == 2
+
+
+@pytest.mark.slow
+def test_render_contexts_kept_per_task_draw_what_a_fresh_mujoco_renderer_draws():
+    """The GL and render contexts are made once per process and task (``_Renderer``): episodes
+    of other seeds, interleaved with another task, get the pixels of a renderer of their own."""
+    import mujoco
+
+    rng = np.random.default_rng(0)
+    for task, seed in [("button-press-topdown-v3", 10000), ("drawer-open-v3", 10000), ("button-press-topdown-v3", 7)]:
+        with mw.MetaWorldEnv(task, seed, image_size=64, cameras=("corner", "topview")) as env:
+            env.reset()
+            model = env.env.model
+            model.vis.quality.offsamples = 0  # the settings of the contexts (no MSAA, shadows or reflections)
+            model.vis.global_.offwidth, model.vis.global_.offheight = 640, 480
+            with mujoco.Renderer(model, 64, 64) as fresh:
+                fresh.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+                fresh.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+                for _ in range(3):
+                    for cam, image in env.render().items():
+                        fresh.update_scene(env.env.data, camera=cam)
+                        expected = fresh.render()
+                        expected = expected[::-1, ::-1] if env._rotate[cam] else expected
+                        assert np.array_equal(image, expected), (task, seed, cam)
+                    env.step(rng.uniform(-1, 1, mw.ACTION_DIM))
+
+
+@pytest.mark.slow
+def test_a_rollout_renders_only_the_observations_a_model_call_reads():
+    """Rendering is most of a step's time: between model calls (``execute_steps`` 2) the env is
+    stepped without images, which changes nothing in the episode."""
+    from vla0.ensemble import EnsembleConfig
+    from vla0.keys import IMAGES
+    from vla0.policy_base import ChunkPolicy
+
+    class Circle(ChunkPolicy):  # the same actions whatever it sees; records what it was shown
+        def __init__(self):
+            super().__init__(EnsembleConfig(mode="none", execute_steps=2))
+            self.seen = []
+
+        def predict_chunk(self, obs, steps=None):
+            self.seen.append(sorted(obs[IMAGES]))
+            t = len(self.seen)
+            return np.array([[np.sin(t), np.cos(t), 0.1, 0.0]] * 2)
+
+    def play(render_always: bool):
+        with mw.MetaWorldEnv("reach-v3", 10000, image_size=56, cameras=("corner",)) as env:
+            renders, step = [0], env.step
+            if render_always:
+                env.step = lambda action, render=True: step(action)
+            draw = env.render
+            env.render = lambda: renders.__setitem__(0, renders[0] + 1) or draw()
+            policy = Circle()
+            success, steps, _ = mw.rollout(policy, env, max_steps=10)
+            return success, steps, env._raw.copy(), renders[0], policy.seen
+
+    lazy, always = play(False), play(True)
+    assert lazy[:2] == always[:2] and np.array_equal(lazy[2], always[2])  # the same episode, to the last number
+    assert lazy[4] == always[4] == [["corner"]] * 5  # every model call saw its image
+    assert (always[3], lazy[3]) == (11, 6)  # reset + every step, against reset + the steps before a call

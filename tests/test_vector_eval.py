@@ -66,11 +66,13 @@ def eval_metaworld(policy, out, num_envs, *flags, episodes=4, max_steps=8):
 
 @pytest.mark.slow
 def test_metaworld_four_envs_give_the_episodes_of_one(metaworld_checkpoint, tmp_path, capsys):
-    """Speculative decoding over 4 envs batched: each env drafts from its own previous chunk."""
+    """Speculative decoding over 4 envs batched: each env drafts from its own previous chunk. With
+    --policy-per-env a copy of the model decodes in each of 2 simulator processes: the same again."""
     for n in (1, 4):
         eval_metaworld(metaworld_checkpoint, tmp_path / f"n{n}", n, "--decode", "speculative")
+    eval_metaworld(metaworld_checkpoint, tmp_path / "per-env", 2, "--decode", "speculative", "--policy-per-env")
     one, four = records(tmp_path / "n1"), records(tmp_path / "n4")
-    assert one == four and len(one) == 4
+    assert one == four == records(tmp_path / "per-env") and len(one) == 4
     for r in one.values():
         e = r["extra"]
         assert e["calls"] == e["model_calls"] == r["steps"] == 8  # a call per step, no success

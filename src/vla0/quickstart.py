@@ -197,7 +197,9 @@ def baselines(cfg: QuickstartConfig, model: str, demos: Path, policy_config: Pol
 
 def evaluate(cfg: QuickstartConfig, name: str, policy, identity: dict, demos: Path, out: Path, *,
              num_envs: int, progress: bool = True) -> dict:
-    """One row: ``policy`` on the held-out seeds of every task, in OUT/eval/<name> (resumed)."""
+    """One row: ``policy`` on the held-out seeds of every task, in OUT/eval/<name> (resumed). The
+    built-in tiny model decodes in each simulator process (``policy_per_env``: the same episodes
+    as one batched call, measured in docs/benchmarks.md, in half the time on 2 cores)."""
     from vla0.policy import Policy
     from vla0.sim import metaworld as mw
 
@@ -207,7 +209,8 @@ def evaluate(cfg: QuickstartConfig, name: str, policy, identity: dict, demos: Pa
     videos = name == "trained" and cfg.videos > 0  # of its first episodes, recorded as they are played
     return mw.run(policy, tasks=cfg.tasks, episodes=n, max_steps=cfg.max_steps, image_size=cfg.image_size,
                   cameras=cams, demos=demos, out_dir=out / "eval" / name, meta=identity, num_envs=num_envs,
-                  progress=progress, video=videos, video_dir=out / "videos", video_episodes=cfg.videos)  # fmt: skip
+                  progress=progress, video=videos, video_dir=out / "videos", video_episodes=cfg.videos,
+                  policy_per_env=not cfg.model)  # fmt: skip
 
 
 def play_baselines(cfg: QuickstartConfig, model: str, demos: Path, out: Path, policy_config: dict, log: Path) -> None:

@@ -51,6 +51,10 @@ def add_metaworld_parser(simulators) -> None:
     add_ensemble_flags(p)
     add_decode_flags(p)
     add_parallel_flags(p)
+    p.add_argument("--policy-per-env", action="store_true",
+                   help="with --num-envs N: a copy of the checkpoint decodes in each simulator process, one "
+                        "observation per call, instead of one batched call here (on a CPU: N cores side by side; "
+                        "the quickstart's evaluation twice as fast on 2 cores, the same episodes)")
     p.add_argument("--image-size", type=int, default=None,
                    help="rendered image side (default: the checkpoint's training frames, else those of --demos, else 224)")
     p.add_argument("--cameras", default=None, help="comma-separated cameras (default: the policy's)")
@@ -267,7 +271,7 @@ def run_metaworld(args) -> int:
     summary = mw.run(policy, tasks, args.episodes, seeds, args.out,
                      max_steps=args.max_steps, image_size=image_size, cameras=cameras, video=args.video,
                      demos=args.demos, meta=identity, full_state=args.state == "full", shard=shard,
-                     num_envs=num_envs)
+                     num_envs=num_envs, policy_per_env=args.policy_per_env)
     print(markdown_table(summary))
     print(f"results written to {args.out}")
     return 0

@@ -24,6 +24,7 @@ metaworld and mujoco are imported inside functions, so importing this module is 
 
 from __future__ import annotations
 
+import atexit
 import json
 import os
 import sys
@@ -129,11 +130,70 @@ def camera_names(cameras: str | Sequence[str] | None) -> tuple[str, ...]:
     return tuple(c.strip().removeprefix("observation.images.") for c in cameras if c.strip())
 
 
+class _Renderer:
+    """What ``mujoco.Renderer`` draws (an offscreen RGB image of a named camera), with its GL and
+    MuJoCo render contexts made once per process, task and image size instead of once per
+    episode: making them takes ~0.6 s (textures, meshes and fonts uploaded) against ~14 ms a
+    frame. Every episode of a task is built from the same model file, so the uploaded assets
+    are the same; the scene is the episode's own. Freed at exit (an EGL context left to the
+    garbage collector errors at interpreter exit)."""
+
+    _contexts: dict = {}  # (task, size) -> (GLContext, MjrContext)
+
+    def __init__(self, model, task: str, size: int):
+        import mujoco
+
+        key = (task, size)
+        if key not in self._contexts:
+            model.vis.quality.offsamples = 0  # no MSAA; read when the render context is made
+            model.vis.global_.offwidth = model.vis.global_.offheight = size  # a buffer of the image's size
+            gl = mujoco.GLContext(size, size)
+            gl.make_current()
+            context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
+            mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, context)
+            if not self._contexts:
+                atexit.register(_Renderer.free_all)
+            self._contexts[key] = (gl, context)
+        self.gl, self.context = self._contexts[key]
+        self.model, self.size = model, size
+        self.scene = mujoco.MjvScene(model, maxgeom=10000)
+        self.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        self.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        self.option = mujoco.MjvOption()
+        self.rect = mujoco.MjrRect(0, 0, size, size)
+        self.camera = mujoco.MjvCamera()
+        self.camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
+
+    def render(self, data, camera: str) -> np.ndarray:
+        """[size, size, 3] uint8 of the named camera."""
+        import mujoco
+
+        self.camera.fixedcamid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        mujoco.mjv_updateScene(self.model, data, self.option, None, self.camera, mujoco.mjtCatBit.mjCAT_ALL.value,
+                               self.scene)  # fmt: skip
+        self.gl.make_current()
+        mujoco.mjr_render(self.rect, self.scene, self.context)
+        out = np.empty((self.size, self.size, 3), dtype=np.uint8)
+        mujoco.mjr_readPixels(out, None, self.rect, self.context)
+        return out[::-1]
+
+    @classmethod
+    def free_all(cls) -> None:
+        for gl, context in cls._contexts.values():
+            try:
+                gl.make_current()
+                context.free()
+                gl.free()
+            except Exception:  # at exit, after an interrupt mid-frame: nothing left to save
+                pass
+        cls._contexts.clear()
+
+
 class MetaWorldEnv:
     """One episode of one task, built fresh from its seed (see the module docstring).
 
-    Renders with its own ``mujoco.Renderer`` (MSAA, shadows and reflections off: several
-    times faster than gym's ``render()``). Cameras whose up axis points below the horizon
+    Renders through ``_Renderer`` (MSAA, shadows and reflections off: several times faster
+    than gym's ``render()``; the GL contexts are kept per process and task). Cameras whose up axis points below the horizon
     (``corner``, ``corner2``..``4`` in Meta-World's model) are turned 180 degrees so that
     every image comes upright.
     """
@@ -154,14 +214,7 @@ class MetaWorldEnv:
         missing = [c for c in self.cameras if c not in known]
         if missing:
             raise UserError(f"unknown Meta-World camera(s) {', '.join(missing)}; valid: {', '.join(known)}")
-        self.renderer = None
-        if self.cameras:
-            model.vis.quality.offsamples = 0  # read when the GL context is made, so before the Renderer
-            model.vis.global_.offwidth = max(model.vis.global_.offwidth, image_size)
-            model.vis.global_.offheight = max(model.vis.global_.offheight, image_size)
-            self.renderer = mujoco.Renderer(model, image_size, image_size)
-            self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
-            self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        self.renderer = _Renderer(model, task, image_size) if self.cameras else None
         self._raw = None
         self._rotate: dict[str, bool] = {}
         self.state_dim = FULL_STATE_DIM if full_state else STATE_DIM  # obs["state"]: all 39 (goal included) or proprioception
@@ -177,8 +230,9 @@ class MetaWorldEnv:
         self.min_target_distance = None
         return self._obs()
 
-    def step(self, action) -> tuple[dict, bool]:
-        """Execute one action; return (observation, success)."""
+    def step(self, action, render: bool = True) -> tuple[dict, bool]:
+        """Execute one action; return (observation, success). ``render`` False: the observation
+        has no images (rendering is most of a step's time; it changes nothing in the simulation)."""
         action = np.clip(np.asarray(action, dtype=np.float64).reshape(-1), -1.0, 1.0)
         if action.shape != (ACTION_DIM,):
             raise ValueError(f"Meta-World actions have {ACTION_DIM} numbers, got shape {action.shape}")
@@ -186,19 +240,18 @@ class MetaWorldEnv:
         if "obj_to_target" in info:
             d = float(info["obj_to_target"])
             self.min_target_distance = d if self.min_target_distance is None else min(d, self.min_target_distance)
-        return self._obs(), bool(info["success"])
+        return self._obs(render), bool(info["success"])
 
     def render(self) -> dict[str, np.ndarray]:
         images = {}
         for cam in self.cameras:
-            self.renderer.update_scene(self.env.data, camera=cam)
-            image = self.renderer.render()  # [S, S, 3] uint8
+            image = self.renderer.render(self.env.data, cam)  # [S, S, 3] uint8
             images[cam] = np.ascontiguousarray(image[::-1, ::-1] if self._rotate[cam] else image)
         return images
 
-    def _obs(self) -> dict:
+    def _obs(self, render: bool = True) -> dict:
         return {
-            IMAGES: self.render(),
+            IMAGES: self.render() if render else {},
             INSTRUCTION: self.instruction,
             STATE: self._raw[: self.state_dim].astype(np.float32),
             RAW_OBS: self._raw.copy(),  # float64, as the experts were written for
@@ -206,9 +259,7 @@ class MetaWorldEnv:
 
     def close(self) -> None:
         # an EGL context left to the garbage collector errors at interpreter exit
-        if self.renderer is not None:
-            self.renderer.close()
-            self.renderer = None
+        self.renderer = None  # its contexts stay for the next episode of the task (``_Renderer``)
         self.env.close()
 
     def __enter__(self):
@@ -321,7 +372,8 @@ def rollout(policy, env: MetaWorldEnv, max_steps: int, record: bool = False, on_
         action = np.asarray(policy.act(obs), dtype=np.float64).reshape(-1)
         if record:
             frames.append((obs, np.clip(action, -1.0, 1.0)))
-        obs, success = env.step(action)
+        # images only where they are looked at: a chunk policy's next act may not call the model
+        obs, success = env.step(action, render=record or getattr(policy, "needs_chunk", True))
         if on_step is not None:
             on_step()
         if success:
@@ -375,7 +427,7 @@ def run(policy, tasks: str | Sequence[str], episodes: int, seeds: Sequence[int] 
         image_size: int = DEFAULT_IMAGE_SIZE, cameras: Sequence[str] | None = None, video: bool = False,
         demos: str | Path | dict | None = None, meta: dict | None = None, progress: bool = True,
         full_state: bool = False, video_dir: str | Path | None = None, shard: tuple[int, int] = (0, 1),
-        num_envs: int = 1, video_episodes: int | None = None) -> dict:
+        num_envs: int = 1, video_episodes: int | None = None, policy_per_env: bool = False) -> dict:
     """Evaluate ``policy`` on ``episodes`` seeded episodes of each task; return the summary.
 
     ``policy`` has ``reset()`` and ``act(obs)``, or is a callable ``task -> policy`` (for
@@ -390,7 +442,8 @@ def run(policy, tasks: str | Sequence[str], episodes: int, seeds: Sequence[int] 
     Videos go to ``video_dir`` (default ``out_dir/videos``); ``video_episodes`` N: of the first N
     episodes of each task only (default: every episode). ``shard=(i, n)`` plays every n-th
     (task, episode) from i, as LIBERO's; ``num_envs`` > 1 plays that many episodes at once in
-    simulator processes, with the same results (``vla0.sim.runner``).
+    simulator processes, with the same results (``vla0.sim.runner``); ``policy_per_env``: a model
+    policy decodes in each of them rather than in batches here.
     """
     tasks = check_tasks(tasks)
     seeds = list(seeds) if seeds is not None else eval_seeds(episodes)
@@ -425,4 +478,4 @@ def run(policy, tasks: str | Sequence[str], episodes: int, seeds: Sequence[int] 
     what = "vla0 eval metaworld" + (f" (shard {i}/{n})" if n > 1 else "")
     return run_episodes(MetaWorldSim(image_size, render_cameras, full_state), policy, items, out_dir, identity,
                         what=what, write=write, video=video, video_dir=video_dir, progress=progress,
-                        num_envs=num_envs, video_episodes=video_episodes)  # fmt: skip
+                        num_envs=num_envs, video_episodes=video_episodes, policy_per_env=policy_per_env)  # fmt: skip

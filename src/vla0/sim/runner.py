@@ -15,7 +15,9 @@ that MuJoCo's EGL contexts and torch's threads are never forked). A model policy
 into one batched decode call over the envs that need a new chunk, and each env keeps its own
 ensembler, action queue and previous chunk (``vla0.policy_base.EpisodeStream``), so every
 episode gets the actions, and the decode counters, it gets with N = 1. Scripted policies are
-sent to the workers and run there. Episodes that share an environment in sequence (LIBERO's
+sent to the workers and run there; so is a copy of a model policy with ``policy_per_env``
+(one observation per decode call, in N processes side by side: faster on a CPU with a core
+per env, where one batched call leaves the other cores idle while it runs). Episodes that share an environment in sequence (LIBERO's
 env seeded once per task: later episodes follow from earlier ones) stay together in one
 worker, in order; independent ones are spread over the workers.
 
@@ -37,6 +39,7 @@ import multiprocessing
 import os
 import pickle
 import struct
+import sys
 import time
 import traceback
 from collections import deque
@@ -213,12 +216,15 @@ def shard_line(shard: tuple[int, int], source: str) -> str:
 def run_episodes(sim: Simulator, policy, items: Sequence[WorkItem], out_dir: str | Path, identity: dict, *,
                  what: str, write: Callable[[list[EpisodeResult]], Any] | None = None, video: bool = False,
                  video_dir: str | Path | None = None, progress: bool = True, num_envs: int = 1,
-                 video_episodes: int | None = None):
+                 video_episodes: int | None = None, policy_per_env: bool = False):
     """Play every item not yet in ``out_dir``'s log; return ``write(results)`` (default: the results).
 
     Videos go to ``video_dir`` (default ``out_dir/videos``), named by ``sim.video_name``; with
     ``video_episodes`` only episodes whose index is below it get one (the first N of each task).
-    ``num_envs`` > 1 plays that many episodes at once (see the module docstring)."""
+    ``num_envs`` > 1 plays that many episodes at once (see the module docstring); a model policy
+    decodes for all of them in batches here, or with ``policy_per_env`` a copy of it runs in each
+    simulator process (one observation per call, as with ``num_envs`` 1: on a CPU with a core per
+    env the model calls then run side by side)."""
     if num_envs < 1:
         raise UserError(f"--num-envs must be >= 1, got {num_envs}")
     from tqdm import tqdm
@@ -255,7 +261,7 @@ def run_episodes(sim: Simulator, policy, items: Sequence[WorkItem], out_dir: str
         played = wins = 0
         try:
             if num_envs > 1 and len(todo) > 1:
-                _play_vectorised(sim, policy, todo, num_envs, record, bar, videos)
+                _play_vectorised(sim, policy, todo, num_envs, record, bar, videos, policy_per_env)
             else:
                 _play_serially(sim, policy, per_task, todo, record, bar, videos)
         finally:
@@ -332,10 +338,14 @@ class _RemotePolicy:
         return self.conn.recv()
 
 
-def _worker(conn, sim: Simulator, policy, videos: VideoRequest | None) -> None:
+def _worker(conn, sim: Simulator, policy, videos: VideoRequest | None, threads: int | None = None) -> None:
     """A simulator process: plays the items it is sent, one at a time, until it is sent None.
-    ``policy`` None: the model's actions come from the main process; else a scripted policy
-    (or ``task -> policy`` factory) that runs here."""
+    ``policy`` None: the model's actions come from the main process; else a policy (or ``task ->
+    policy`` factory) that runs here, a model's with ``threads`` torch threads."""
+    if threads is not None:
+        import torch
+
+        torch.set_num_threads(threads)
     per_task = policy is not None and (isinstance(policy, type) or not hasattr(policy, "act"))
     task_policy = _RemotePolicy(conn) if policy is None else None
     env = env_key = task = None
@@ -383,10 +393,14 @@ def work_units(todo: Sequence[WorkItem], independent: bool) -> deque:
     return units
 
 
-def _play_vectorised(sim: Simulator, policy, todo: Sequence[WorkItem], num_envs: int, record, bar, videos):
+def _play_vectorised(sim: Simulator, policy, todo: Sequence[WorkItem], num_envs: int, record, bar, videos,
+                     policy_per_env: bool = False):
     from vla0.policy_base import EpisodeStream
 
-    model = is_model_policy(policy)
+    model = is_model_policy(policy) and not policy_per_env  # batched here; else it runs in the workers
+    threads = None  # a model copied into the workers decodes with this process's torch threads
+    if is_model_policy(policy) and policy_per_env and "torch" in sys.modules:
+        threads = sys.modules["torch"].get_num_threads()
     if not model:
         try:
             pickle.dumps(policy)
@@ -400,7 +414,8 @@ def _play_vectorised(sim: Simulator, policy, todo: Sequence[WorkItem], num_envs:
     try:
         for _ in range(min(num_envs, len(units))):
             here, there = ctx.Pipe()
-            process = ctx.Process(target=_worker, args=(there, sim, None if model else policy, videos), daemon=True)
+            process = ctx.Process(target=_worker, args=(there, sim, None if model else policy, videos, threads),
+                                  daemon=True)  # fmt: skip
             process.start()
             there.close()
             stream = EpisodeStream(policy.ensembler.config) if model else None
