@@ -81,7 +81,7 @@ def trained_folder(tiny_model_dir, tmp_path_factory):
     target = torch.tensor([40.0, -30.0, 20.0, 0.0, -10.0, 80.0])
     opt = torch.optim.AdamW(policy.get_optim_params(), lr=3e-3, weight_decay=0.0)
     policy.train()
-    for step in range(150):
+    for step in range(100):  # loss ~0.02; the target comes back exactly (50 steps: 90 units off)
         batch = so101_batch(2, seed=step)
         batch["action"] = target.expand(2, 4, 6).clone()
         loss, _ = policy.forward(batch)
