@@ -457,3 +457,24 @@ def test_a_rollout_renders_only_the_observations_a_model_call_reads():
     assert lazy[:2] == always[:2] and np.array_equal(lazy[2], always[2])  # the same episode, to the last number
     assert lazy[4] == always[4] == [["corner"]] * 5  # every model call saw its image
     assert (always[3], lazy[3]) == (11, 6)  # reset + every step, against reset + the steps before a call
+
+
+@pytest.mark.slow
+def test_render_contexts_end_quietly_when_another_exit_handler_ended_egl_first():
+    """robosuite (LIBERO) registers its own EGL terminate at exit; in a process that ran both
+    simulators it runs before ours: the kept contexts must not print errors at exit."""
+    import subprocess
+    import sys
+
+    code = "\n".join([
+        "import atexit",
+        "from vla0.sim.metaworld import MetaWorldEnv",
+        "with MetaWorldEnv('reach-v3', 0, image_size=32, cameras=('corner',)) as env:",
+        "    env.reset()",
+        "from mujoco import egl",
+        "from OpenGL import EGL",
+        "atexit.register(EGL.eglTerminate, egl.EGL_DISPLAY)  # as robosuite's EGL context does, later",
+    ])  # fmt: skip
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "MUJOCO_GL": "egl"})  # fmt: skip
+    assert run.returncode == 0 and "Exception ignored" not in run.stderr and "EGLError" not in run.stderr, run.stderr

@@ -184,8 +184,11 @@ class _Renderer:
                 gl.make_current()
                 context.free()
                 gl.free()
-            except Exception:  # at exit, after an interrupt mid-frame: nothing left to save
-                pass
+            except Exception:  # the EGL display is gone already (robosuite's exit handler, in a process
+                # that also ran LIBERO, terminates it first) and its contexts with it: nothing to free,
+                # and nothing for the context's __del__ to report at exit
+                if hasattr(gl, "_context"):
+                    gl._context = None
         cls._contexts.clear()
 
 
