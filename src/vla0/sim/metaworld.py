@@ -196,9 +196,9 @@ class MetaWorldEnv:
     """One episode of one task, built fresh from its seed (see the module docstring).
 
     Renders through ``_Renderer`` (MSAA, shadows and reflections off: several times faster
-    than gym's ``render()``; the GL contexts are kept per process and task). Cameras whose up axis points below the horizon
-    (``corner``, ``corner2``..``4`` in Meta-World's model) are turned 180 degrees so that
-    every image comes upright.
+    than gym's ``render()``; its GL contexts are kept per process and task). Cameras whose up
+    axis points below the horizon (``corner``, ``corner2``..``4`` in Meta-World's model) are
+    turned 180 degrees so that every image comes upright.
     """
 
     def __init__(self, task: str, seed: int, *, image_size: int = DEFAULT_IMAGE_SIZE,
@@ -261,7 +261,6 @@ class MetaWorldEnv:
         }
 
     def close(self) -> None:
-        # an EGL context left to the garbage collector errors at interpreter exit
         self.renderer = None  # its contexts stay for the next episode of the task (``_Renderer``)
         self.env.close()
 

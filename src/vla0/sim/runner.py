@@ -17,9 +17,10 @@ ensembler, action queue and previous chunk (``vla0.policy_base.EpisodeStream``),
 episode gets the actions, and the decode counters, it gets with N = 1. Scripted policies are
 sent to the workers and run there; so is a copy of a model policy with ``policy_per_env``
 (one observation per decode call, in N processes side by side: faster on a CPU with a core
-per env, where one batched call leaves the other cores idle while it runs). Episodes that share an environment in sequence (LIBERO's
-env seeded once per task: later episodes follow from earlier ones) stay together in one
-worker, in order; independent ones are spread over the workers.
+per env, where one batched call leaves the other cores idle while it runs). Episodes that
+share an environment in sequence (LIBERO's env seeded once per task: later episodes follow
+from earlier ones) stay together in one worker, in order; independent ones are spread over
+the workers.
 
 ``resolve_shard`` reads ``--shard`` from the launcher's environment (torchrun's RANK and
 WORLD_SIZE, or a SLURM array's SLURM_ARRAY_TASK_ID and SLURM_ARRAY_TASK_COUNT) when it is not given.
