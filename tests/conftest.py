@@ -70,10 +70,18 @@ def smolvlm_model_dir(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
-def processor(qwen_model_dir):
-    from transformers import AutoProcessor
+def qwen_vlm(qwen_model_dir):
+    """The real-vocabulary model and processor -> (vlm, processor), loaded once per process
+    (~2.5 s, nearly all of it the 151,643-token tokenizer). ``VLA0Model(*qwen_vlm, config)`` pins
+    the processor's image size in place: such tests all use 56 px; copy the processor to pin another."""
+    from vla0.model import load_vlm
 
-    return AutoProcessor.from_pretrained(qwen_model_dir)
+    return load_vlm(str(qwen_model_dir))
+
+
+@pytest.fixture(scope="session")
+def processor(qwen_vlm):
+    return qwen_vlm[1]
 
 
 @pytest.fixture(scope="session")

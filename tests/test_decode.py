@@ -48,10 +48,16 @@ def observations(seed: int, n: int) -> list[dict]:
     return obs
 
 
-@pytest.fixture(scope="module", params=["small_vocab", "real_vocab"])
-def untrained(request, tiny_model_dir, qwen_model_dir):
-    folder = tiny_model_dir if request.param == "small_vocab" else qwen_model_dir
-    model = VLA0Model.from_pretrained(str(folder), make_policy_config(folder, horizon=2, dims=3, bins=BINS))
+# The decode loop never looks at which ids the digits have: the small vocabulary in the fast suite,
+# the real Qwen vocabulary (151,936 output rows, its own digit ids) in the whole suite.
+@pytest.fixture(scope="module", params=["small_vocab", pytest.param("real_vocab", marks=pytest.mark.slow)])
+def untrained(request, tiny_model_dir):
+    if request.param == "small_vocab":
+        folder = tiny_model_dir
+        model = VLA0Model.from_pretrained(str(folder), make_policy_config(folder, horizon=2, dims=3, bins=BINS))
+    else:  # the session's real-vocabulary model, at the 56 px every user of it pins
+        folder = request.getfixturevalue("qwen_model_dir")
+        model = VLA0Model(*request.getfixturevalue("qwen_vlm"), make_policy_config(folder, horizon=2, dims=3, bins=BINS))
     model.vlm.eval()
     return model
 

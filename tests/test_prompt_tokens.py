@@ -84,14 +84,6 @@ def reference_supervised(model, sample):
     return full_ids, rest[: rest.index(im_end) + 1], action_text
 
 
-@pytest.fixture(scope="module")
-def qwen_vlm(qwen_model_dir):
-    """The real-vocabulary model and processor, loaded once for the label-mask cases (each ~2 s)."""
-    from vla0.model import load_vlm
-
-    return load_vlm(str(qwen_model_dir))
-
-
 @pytest.mark.parametrize(
     "cameras, tile, vision_tokens",
     [(("image",), True, 4), (("image", "wrist_image"), False, 8), (("image", "wrist_image"), True, 8)],

@@ -180,7 +180,7 @@ def test_lerobot_flat_observations_locally_and_over_the_wire(server, local):
 
 
 def test_sixteen_concurrent_clients_are_batched_and_each_gets_the_local_actions(server, local):
-    n, steps = 16, 3
+    n, steps = 16, 2  # two acts per stream: the second ensembles with its own stream's first chunk
     streams = [observations(steps, seed=100 + i) for i in range(n)]
     expected = []
     for stream in streams:
