@@ -110,12 +110,12 @@ def test_libero_four_envs_give_the_episodes_of_one(tiny_model, tmp_path):
     each with its own env (seeded once per task, they stay in one worker, in order: work_units).
     A LIBERO reset takes seconds, hence only two episodes."""
     tiny_model.save_pretrained(tmp_path / "ckpt")  # 7-D actions, cameras image + wrist_image
-    for n in (1, 4):
+    for n, extra in ((1, []), (4, []), (2, ["--policy-per-env"])):  # the last: a model copy in each process
         assert main(["eval", "libero", "--policy", str(tmp_path / "ckpt"), "--suites", "libero_spatial", "--tasks",
                      "0", "--episodes", "2", "--max-steps", "3", "--fast-render", "--seed-every-episode",
-                     "--device", "cpu", "--out", str(tmp_path / f"n{n}"), "--num-envs", str(n)]) == 0  # fmt: skip
+                     "--device", "cpu", "--out", str(tmp_path / f"n{n}"), "--num-envs", str(n), *extra]) == 0  # fmt: skip
     one = records(tmp_path / "n1")
-    assert one == records(tmp_path / "n4") and len(one) == 2
+    assert one == records(tmp_path / "n4") == records(tmp_path / "n2") and len(one) == 2
     assert all(r["extra"]["calls"] == 3 and r["extra"]["generated_tokens"] > 0 for r in one.values())
 
 
@@ -207,6 +207,26 @@ def test_the_eval_commands_read_the_shard_from_the_environment(tmp_path, monkeyp
     monkeypatch.delenv("RANK")
     assert main(["eval", "libero", "--policy", "zero", "--num-envs", "0", "--out", str(tmp_path / "x")]) == 2
     assert capsys.readouterr().err.strip() == "vla0 eval: error: --num-envs must be >= 1, got 0"
+
+
+PER_ENV_MISTAKES = [
+    (["--policy", "zero", "--num-envs", "2"], "--policy-per-env copies a checkpoint into each simulator process; "
+                                              "--policy zero is not a checkpoint"),
+    (["--policy", "ws://127.0.0.1:9", "--num-envs", "2"], "--policy ws://127.0.0.1:9 is not a checkpoint"),
+    (["--policy", "zero"], "--policy-per-env copies the checkpoint into each simulator process: give it with "
+                           "--num-envs 2 or more (got --num-envs 1)"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("sim", [["metaworld", "--tasks", "reach-v3", "--episodes", "1"], ["libero"]],
+                         ids=["metaworld", "libero"])  # fmt: skip
+@pytest.mark.parametrize("flags, line", PER_ENV_MISTAKES, ids=["baseline", "served", "one env"])
+def test_policy_per_env_without_a_checkpoint_or_envs_is_one_line(sim, flags, line, tmp_path, capsys):
+    """Refused before anything runs, rather than a flag that silently does nothing."""
+    assert main(["eval", *sim, *flags, "--policy-per-env", "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("vla0 eval: error: ") and err.endswith(line) and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "x").exists()
 
 
 @pytest.mark.parametrize("sim", ["metaworld", "libero"])

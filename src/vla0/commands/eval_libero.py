@@ -3,6 +3,7 @@
 vla0 eval libero --policy runs/x/checkpoints/last --suites libero_spatial,libero_object,libero_goal,libero_10
 vla0 eval libero --policy CKPT --shard 3/16 --out runs/libero/shard03     # one job of an array
 vla0 eval libero --policy CKPT --num-envs 8     # 8 simulator processes, one batched decode call per step
+vla0 eval libero --policy CKPT --num-envs 2 --policy-per-env   # a small model on a CPU: a copy decodes in each
 vla0 eval merge runs/libero/shard* --out runs/libero/all
 
 Ensembling follows the checkpoint (``--ensemble``, ``--execute-steps``, ``--max-chunks``
@@ -109,6 +110,7 @@ def run_libero(args: argparse.Namespace) -> int:
         meta=meta,
         seed_every_episode=args.seed_every_episode,
         num_envs=num_envs,
+        policy_per_env=args.policy_per_env,
     )
     print((Path(args.out) / "results.md").read_text().split("\n\n## Per task")[0])
     print(f"{summary['episodes']} episodes in {args.out} (results.json, results.md)")

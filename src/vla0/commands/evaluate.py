@@ -51,10 +51,6 @@ def add_metaworld_parser(simulators) -> None:
     add_ensemble_flags(p)
     add_decode_flags(p)
     add_parallel_flags(p)
-    p.add_argument("--policy-per-env", action="store_true",
-                   help="with --num-envs N: a copy of the checkpoint decodes in each simulator process, one "
-                        "observation per call, instead of one batched call here (on a CPU: N cores side by side; "
-                        "the quickstart's evaluation twice as fast on 2 cores, the same episodes)")
     p.add_argument("--image-size", type=int, default=None,
                    help="rendered image side (default: the checkpoint's training frames, else those of --demos, else 224)")
     p.add_argument("--cameras", default=None, help="comma-separated cameras (default: the policy's)")
@@ -87,6 +83,10 @@ def add_parallel_flags(p) -> None:
                    help="i/n: play every n-th (task, episode) from i. Default: RANK/WORLD_SIZE when set (torchrun), "
                         "else SLURM_ARRAY_TASK_ID/SLURM_ARRAY_TASK_COUNT (a SLURM job array, less "
                         "SLURM_ARRAY_TASK_MIN), else 0/1; the shard used and where it came from are printed")
+    p.add_argument("--policy-per-env", action="store_true",
+                   help="with --num-envs N: a copy of the checkpoint decodes in each simulator process, one "
+                        "observation per call, instead of one batched call here (for a small model on a CPU: "
+                        "N cores side by side; the quickstart's evaluation twice as fast on 2 cores; the same episodes)")
 
 
 def parallel_settings(args) -> tuple[tuple[int, int], int]:
@@ -95,6 +95,13 @@ def parallel_settings(args) -> tuple[tuple[int, int], int]:
 
     if args.num_envs < 1:
         raise UserError(f"--num-envs must be >= 1, got {args.num_envs}")
+    if getattr(args, "policy_per_env", False):
+        if args.num_envs < 2:
+            raise UserError("--policy-per-env copies the checkpoint into each simulator process: give it with "
+                            f"--num-envs 2 or more (got --num-envs {args.num_envs})")
+        if args.policy in BASELINES or is_served(args.policy):
+            raise UserError(f"--policy-per-env copies a checkpoint into each simulator process; --policy "
+                            f"{args.policy} is not a checkpoint")
     shard, source = resolve_shard(args.shard)
     print(shard_line(shard, source), flush=True)
     return shard, args.num_envs

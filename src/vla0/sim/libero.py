@@ -362,6 +362,7 @@ def run(
     seed_every_episode: bool = False,
     progress: bool = True,
     num_envs: int = 1,
+    policy_per_env: bool = False,
 ) -> dict:
     """Run (or continue) the protocol into ``out_dir``; return ``summarize`` of its log.
     ``max_steps`` replaces the per-suite step limit (not the protocol: for tests, timing).
@@ -370,7 +371,8 @@ def run(
     of once per task's env. ``env_factory(task)`` builds the environment (default ``make_env``;
     tests pass a fake). ``num_envs`` > 1 plays that many episodes at once in simulator processes
     (``vla0.sim.runner``; the same episode results): with the env seeded once per task, whole
-    tasks go to the workers, with ``seed_every_episode`` single episodes."""
+    tasks go to the workers, with ``seed_every_episode`` single episodes. ``policy_per_env``: a
+    model policy is copied into each simulator process and decodes there (``vla0.sim.runner``)."""
     check_policy(policy)
     if max_steps is not None and not 1 <= max_steps <= ENV_HORIZON - SETTLE_STEPS:
         raise UserError(f"max_steps must be in 1..{ENV_HORIZON - SETTLE_STEPS}, got {max_steps}")
@@ -382,7 +384,8 @@ def run(
     what = f"vla0 eval libero (shard {shard[0]}/{shard[1]})"
     sim = LiberoSim(fast_render, seed_every_episode, env_factory)
     return run_episodes(sim, policy, items, out, settings, what=what, video=video, progress=progress,
-                        write=lambda results: write_libero_results(out, results, settings), num_envs=num_envs)  # fmt: skip
+                        write=lambda results: write_libero_results(out, results, settings), num_envs=num_envs,
+                        policy_per_env=policy_per_env)  # fmt: skip
 
 
 # ---------------------------------------------------------------- results
