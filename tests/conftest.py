@@ -2,9 +2,9 @@
 
 ``tiny_model_dir`` / ``tiny_model``: a tiny random Qwen2.5-VL with a small byte-level vocabulary
 (512 rows, Qwen2's pre-tokenisation: digits and spaces single): fast, for every behaviour
-that does not depend on real token ids. ``qwen_model_dir`` / ``processor`` / ``tokenizer``:
-the same model with the real Qwen2 vocabulary (151,936 rows), for token ids and the chat
-template. ``smolvlm_model_dir``: a tiny random SmolVLM2 (another model family, small
+that does not depend on real token ids. ``qwen_model_dir`` / ``qwen_vlm`` / ``processor`` /
+``tokenizer``: the same model with the real Qwen2 vocabulary (151,936 rows), for token ids and
+the chat template, loaded once per process. ``smolvlm_model_dir``: a tiny random SmolVLM2 (another model family, small
 vocabulary). Tests that run simulators or several processes are marked ``slow``
 (``make test-fast`` leaves them out; ``make test`` runs everything).
 """
