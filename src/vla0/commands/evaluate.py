@@ -75,7 +75,7 @@ def add_ensemble_flags(p) -> None:
 
 
 def add_parallel_flags(p) -> None:
-    """--num-envs and --shard, the same for every simulator (``vla0.sim.runner``)."""
+    """--num-envs, --shard and --policy-per-env, the same for every simulator (``vla0.sim.runner``)."""
     p.add_argument("--num-envs", type=int, default=1,
                    help="simulator processes stepped at once; a checkpoint decodes their observations in one "
                         "batched call per step; the same per-episode results as 1 (default %(default)s)")
@@ -90,7 +90,8 @@ def add_parallel_flags(p) -> None:
 
 
 def parallel_settings(args) -> tuple[tuple[int, int], int]:
-    """(shard, num_envs) from the flags and the launcher's environment; prints the shard's source."""
+    """(shard, num_envs) from the flags and the launcher's environment; prints the shard's source.
+    Refuses --policy-per-env where there is nothing to copy (a baseline, a served policy) or one env."""
     from vla0.sim.runner import resolve_shard, shard_line
 
     if args.num_envs < 1:
