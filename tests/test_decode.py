@@ -52,12 +52,11 @@ def observations(seed: int, n: int) -> list[dict]:
 # the real Qwen vocabulary (151,936 output rows, its own digit ids) in the whole suite.
 @pytest.fixture(scope="module", params=["small_vocab", pytest.param("real_vocab", marks=pytest.mark.slow)])
 def untrained(request, tiny_model_dir):
-    if request.param == "small_vocab":
-        folder = tiny_model_dir
-        model = VLA0Model.from_pretrained(str(folder), make_policy_config(folder, horizon=2, dims=3, bins=BINS))
-    else:  # the session's real-vocabulary model, at the 56 px every user of it pins
-        folder = request.getfixturevalue("qwen_model_dir")
-        model = VLA0Model(*request.getfixturevalue("qwen_vlm"), make_policy_config(folder, horizon=2, dims=3, bins=BINS))
+    real = request.param == "real_vocab"
+    folder = request.getfixturevalue("qwen_model_dir") if real else tiny_model_dir
+    cfg = make_policy_config(folder, horizon=2, dims=3, bins=BINS)
+    # the real vocabulary: the session's model, at the 56 px every user of it pins
+    model = VLA0Model(*request.getfixturevalue("qwen_vlm"), cfg) if real else VLA0Model.from_pretrained(str(folder), cfg)
     model.vlm.eval()
     return model
 
