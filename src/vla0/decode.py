@@ -16,14 +16,15 @@ end-of-turn); it knows nothing of images, the codec's values, policies or ensemb
 
 from __future__ import annotations
 
+import functools
 import sys
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import torch
-import torch.nn.functional as F
 
 from vla0.config import CONSTRAINTS
+from vla0.decode_device import DeviceBatch
 from vla0.errors import UserError
 
 DECODES = ("greedy", "speculative")  # speculative: drafts from the previous chunk, the same tokens as greedy
@@ -73,7 +74,11 @@ class TextState(NamedTuple):
 
 
 class Constraint:
-    """``tokens``: any action token anywhere (digits, space, end of turn), for a chunk of ``numbers``."""
+    """``tokens``: any action token anywhere (digits, space, end of turn), for a chunk of ``numbers``.
+
+    A constraint is a table: a row of allowed output tokens (over ``ids``) per state, and
+    ``state_id`` says which row a ``TextState`` is in, so the decode loop uploads the table once
+    and then one small int per fed token."""
 
     free = True  # every action token always allowed: no mask needed
 
@@ -81,8 +86,15 @@ class Constraint:
         self.vocab, self.numbers = vocab, numbers
         self.ids = vocab.ids
 
+    @functools.cached_property
+    def table(self) -> torch.Tensor:  # [states, len(ids)] bool
+        return torch.ones(1, len(self.ids), dtype=torch.bool)
+
+    def state_id(self, state: TextState) -> int:
+        return 0
+
     def allowed(self, state: TextState) -> list[bool]:  # over ``ids``
-        return [True] * len(self.ids)
+        return self.table[self.state_id(state)].tolist()
 
 
 class NumberGrammar(Constraint):
@@ -95,23 +107,28 @@ class NumberGrammar(Constraint):
     def __init__(self, vocab: ActionTokens, numbers: int, bins: int):
         super().__init__(vocab, numbers)
         self.bins = bins
-        self._digit = {t: vocab.digits.index(t) for t in vocab.digits}
 
-    def allowed(self, state: TextState) -> list[bool]:
-        if state.done:  # nothing follows; any mask will do
-            return [True] * len(self.ids)
-        value = int(state.digits) if state.digits else None
-        last = state.numbers + 1 >= self.numbers
-        out = []
-        for t in self.ids:
-            if t in self._digit:  # a first digit, or one more that keeps the number canonical and <= B
-                d = self._digit[t]
-                out.append(d <= self.bins if value is None else value != 0 and value * 10 + d <= self.bins)
-            elif t == self.vocab.space:
-                out.append(value is not None and not last)
-            else:
-                out.append(value is not None and last)
-        return out
+    @functools.cached_property
+    def table(self) -> torch.Tensor:
+        """Row 0: done (nothing follows; any mask will do); then, for the number so far (none yet,
+        then 0..B), two rows: it is not the last number, it is."""
+        value = torch.arange(-1, self.bins + 1).unsqueeze(-1)  # [U, 1]; -1: no digit yet
+        digit = torch.tensor([self.vocab.digits.index(t) if t in self.vocab.digits else -1 for t in self.ids])  # [V]
+        space = torch.tensor([t == self.vocab.space for t in self.ids])
+        end = torch.tensor([t == self.vocab.end for t in self.ids])
+        # a first digit, or one more that keeps the number canonical (no leading zero) and <= B
+        more = (value > 0) & (value * 10 + digit <= self.bins)
+        digits = (digit >= 0) & torch.where(value < 0, digit <= self.bins, more)  # [U, V]
+        started = value >= 0
+        rows = torch.stack([digits | (space & started), digits | (end & started)], dim=1)  # [U, 2, V]
+        return torch.cat([torch.ones(1, len(self.ids), dtype=torch.bool), rows.flatten(0, 1)])
+
+    def state_id(self, state: TextState) -> int:
+        if state.done:
+            return 0
+        # a number above B (only a draft the grammar rejects gets there) allows what B allows
+        value = min(int(state.digits), self.bins) if state.digits else -1
+        return 1 + 2 * (value + 1) + (state.numbers + 1 >= self.numbers)
 
 
 def make_constraint(name: str, vocab: ActionTokens, numbers: int, bins: int) -> Constraint:
@@ -203,28 +220,6 @@ class _Row:
         return self.out[:-1] if closed else self.out
 
 
-class _Head:
-    """Logits of the action tokens only: the body's last hidden states times those rows of the
-    output layer (the full vocabulary is 151,936 rows for Qwen; argmax only ever looks at these)."""
-
-    def __init__(self, vlm, ids: list[int]):
-        self.core = vlm.get_base_model() if hasattr(vlm, "get_base_model") else vlm
-        self.ids = torch.tensor(ids, dtype=torch.long)
-        out = self.core.get_output_embeddings()
-        self.body = getattr(self.core, "model", None) if isinstance(out, torch.nn.Linear) else None
-        if self.body is not None:
-            rows = self.ids.to(out.weight.device)
-            self.weight = out.weight[rows]
-            self.bias = out.bias[rows] if out.bias is not None else None
-
-    def __call__(self, inputs: dict, k: int) -> torch.Tensor:  # [A, k, V] float32
-        if self.body is None:
-            logits = self.core(**inputs, return_dict=True).logits[:, -k:]
-            return logits[..., self.ids.to(logits.device)].float()
-        hidden = self.body(**inputs, return_dict=True).last_hidden_state[:, -k:]
-        return F.linear(hidden, self.weight, self.bias).float()
-
-
 @torch.no_grad()
 def decode(vlm, batch: dict, vocab: ActionTokens, constraint: Constraint, *, max_new: int,
            stop_numbers: int | None = None, drafts: list[list[str]] | None = None,
@@ -236,35 +231,33 @@ def decode(vlm, batch: dict, vocab: ActionTokens, constraint: Constraint, *, max
     are closed (one-step decoding). The model's ``generation_config.repetition_penalty`` applies
     as ``generate`` applies it (Qwen's Instruct models ship 1.05). Returns per row the new token
     ids (without the end of turn or the space that closed number ``stop_numbers``) and its
-    ``DecodeStats``."""
+    ``DecodeStats``. Each forward synchronises host and device once (``vla0.decode_device``)."""
     ids = constraint.ids
     stop = stop_numbers if stop_numbers is not None else sys.maxsize
     penalty = _repetition_penalty(vlm)
-    prompts = batch["input_ids"].tolist()
-    masks_in = batch.get("attention_mask")
-    real = masks_in.tolist() if masks_in is not None else [[1] * len(p) for p in prompts]
-    rows = [_Row(list(d or [])) for d in (drafts or [None] * len(prompts))]
-    for row, prompt, keep in zip(rows, prompts, real):  # the tokens the penalty counts: the prompt, not its padding
-        row.seen = {t for t, k in zip(prompt, keep) if k} & set(ids) if penalty != 1.0 else set()
-    run = _Run(vlm, batch, ids, use_cache)
-    active, prefill = rows, True
-    while active:
-        fed = None  # the prefill feeds the prompt; then each row its pending token and its draft
-        if not prefill:
-            fed = [[r.pending, *draft_tokens(r.state, r.draft, vocab, constraint.numbers, stop)][: r.budget(max_new)]
-                   for r in active]  # fmt: skip
-        drafted = [f[1:] if f else [] for f in fed or [None] * len(active)]
-        masks = None if constraint.free else [_masks(constraint, r.state, d, vocab) for r, d in zip(active, drafted)]
-        seen = [_seen(r.seen, d, ids) for r, d in zip(active, drafted)] if penalty != 1.0 else None
-        choice = run.forward(fed, masks, seen, penalty)
+    rows = [_Row(list(d or [])) for d in (drafts or [None] * batch["input_ids"].shape[0])]
+    table = None if constraint.free else constraint.table
+    run = DeviceBatch(vlm, batch, ids, use_cache, table, penalty)
+    choice, prompt_seen = run.prefill(constraint.state_id(TextState()))
+    for row, seen in zip(rows, prompt_seen or []):  # the tokens the penalty counts: the prompt, not its padding
+        row.seen = {ids[i] for i in seen}
+    active, drafted = rows, [[] for _ in rows]
+    while True:
         valid = [r.accept([ids[c] for c in cs], d, vocab, max_new, stop)
                  for r, cs, d in zip(active, choice, drafted)]  # fmt: skip
-        finished = [r.finished for r in active]
-        if prefill:
-            run.drop(finished)
-        else:
-            run.rollback(valid, finished)
-        active, prefill = [r for r in active if not r.finished], False
+        run.settle(valid, [r.finished for r in active])
+        active = [r for r in active if not r.finished]
+        if not active:
+            break
+        # each row its pending token and its draft, as far as its token budget goes
+        fed = [[r.pending, *draft_tokens(r.state, r.draft, vocab, constraint.numbers, stop)][: r.budget(max_new)]
+               for r in active]  # fmt: skip
+        drafted = [f[1:] for f in fed]
+        states = (
+            None if constraint.free else [_state_ids(constraint, r.state, d, vocab) for r, d in zip(active, drafted)]
+        )
+        seen = [_seen_bits(r.seen, d, ids) for r, d in zip(active, drafted)] if penalty != 1.0 else None
+        choice = run.forward(fed, states, seen)
     return [r.text(vocab, stop) for r in rows], [r.stats for r in rows]
 
 
@@ -280,134 +273,30 @@ def _repetition_penalty(vlm) -> float:
     for name in _UNSUPPORTED:
         value = getattr(config, name, None)
         if value not in (None, 0, [], {}):
-            raise UserError(f"the model's generation_config.json sets {name}={value!r}, which changes greedy decoding "
-                            "and vla0 does not apply; remove it from the checkpoint's generation_config.json")
+            raise UserError(
+                f"the model's generation_config.json sets {name}={value!r}, which changes greedy decoding "
+                "and vla0 does not apply; remove it from the checkpoint's generation_config.json"
+            )
     return float(getattr(config, "repetition_penalty", None) or 1.0)
 
 
-def _seen(seen: set[int], draft: list[int], ids: list[int]) -> list[list[bool]]:
+def _seen_bits(seen: set[int], draft: list[int], ids: list[int]) -> list[int]:
     """Which output tokens the repetition penalty hits after the pending token and after each
-    draft prefix: those already in the sequence at that position."""
-    seen, out = set(seen), [[t in seen for t in ids]]
+    draft prefix (those already in the sequence at that position), as bit fields: bit i for ``ids[i]``."""
+    bit = {t: 1 << i for i, t in enumerate(ids)}
+    field = sum(bit[t] for t in seen)
+    out = [field]
     for t in draft:
-        seen.add(t)
-        out.append([t in seen for t in ids])
+        field |= bit[t]
+        out.append(field)
     return out
 
 
-def _masks(constraint: Constraint, state: TextState, draft: list[int], vocab: ActionTokens) -> list[list[bool]]:
-    """The constraint's mask after the pending token and after each draft prefix: the states
+def _state_ids(constraint: Constraint, state: TextState, draft: list[int], vocab: ActionTokens) -> list[int]:
+    """The constraint's state after the pending token and after each draft prefix: the states
     greedy would be in at each fed position if it accepted the draft up to there."""
-    out = [constraint.allowed(state)]
+    out = [constraint.state_id(state)]
     for t in draft:
         state = state.after(t, vocab)
-        out.append(constraint.allowed(state))
+        out.append(constraint.state_id(state))
     return out
-
-
-class _Run:
-    """The batch being decoded: the cache and, per slot, ids, mask and positions. Slots a row
-    rejected stay as holes (mask 0) when another row of the batch kept its slots; slots no row
-    kept are cropped. Rows that finish leave the cache; without a cache (a reference mode that
-    recomputes everything) they stay, fed masked padding, since their images cannot be split off."""
-
-    def __init__(self, vlm, batch: dict, ids: list[int], use_cache: bool):
-        from transformers import DynamicCache
-
-        self.head = _Head(vlm, ids)
-        self.core = self.head.core
-        input_ids = batch["input_ids"]
-        self.ids = input_ids  # [B, S]
-        self.attn = batch.get("attention_mask")
-        if self.attn is None:
-            self.attn = torch.ones_like(input_ids)
-        self.token_extras = {k: v for k, v in batch.items()
-                             if k not in ("input_ids", "attention_mask") and v.shape == input_ids.shape}  # fmt: skip
-        self.vision = {k: v for k, v in batch.items()
-                       if k not in ("input_ids", "attention_mask") and k not in self.token_extras}  # fmt: skip
-        kwargs = {"attention_mask": self.attn, **self.token_extras, **self.vision, "use_cache": use_cache}
-        self.pos = self.core._prepare_position_ids_for_generation(input_ids, kwargs)  # [B, S] or [P, B, S]
-        self.next_pos = self.pos[..., -1] + 1  # [B] or [P, B]: the position of each row's next token
-        self.masked = not bool((self.attn == 1).all())  # as generate: no mask when nothing is padded
-        self.cache = DynamicCache(config=self.core.config.get_text_config(decoder=True)) if use_cache else None
-        self.live = list(range(input_ids.shape[0]))  # the batch row of each active row
-        self.fed = 0
-
-    def _inputs(self, k: int | None) -> dict:
-        """The model inputs for the last ``k`` slots (None: the prefill), as generate builds them."""
-        mask = self.attn if self.masked else None
-        if self.cache is not None and k is not None:
-            extras = {n: v[:, -k:] for n, v in self.token_extras.items()}
-            return self.core.prepare_inputs_for_generation(
-                self.ids[:, -k:], past_key_values=self.cache, attention_mask=mask, position_ids=self.pos[..., -k:],
-                use_cache=True, is_first_iteration=False, **extras)  # fmt: skip
-        return self.core.prepare_inputs_for_generation(
-            self.ids, past_key_values=self.cache, attention_mask=mask, position_ids=self.pos,
-            use_cache=self.cache is not None, is_first_iteration=True, **self.token_extras, **self.vision)  # fmt: skip
-
-    def forward(self, fed: list[list[int]] | None, masks: list[list[list[bool]]] | None,
-                seen: list[list[list[bool]]] | None = None, penalty: float = 1.0) -> list[list[int]]:  # fmt: skip
-        """Feed each active row its tokens (None: the prefill) -> per active row, the index into
-        the output vocabulary of the greedy choice after each fed token: the repetition penalty
-        on the ``seen`` tokens (as transformers' ``RepetitionPenaltyLogitsProcessor``), then ``masks``."""
-        if fed is None:
-            self.fed = 1
-            logits = self.head(self._inputs(None), 1)  # [B, 1, V]
-        else:
-            k = self.fed = max(len(f) for f in fed)
-            rows = self.ids.shape[0]
-            new = torch.zeros((rows, k), dtype=self.ids.dtype)  # padding slots: masked out
-            new_attn = torch.zeros((rows, k), dtype=self.attn.dtype)
-            for r, f in zip(self.live, fed):
-                new[r, : len(f)] = torch.tensor(f, dtype=self.ids.dtype)
-                new_attn[r, : len(f)] = 1
-            self.masked |= bool((new_attn == 0).any())
-            new_pos = self.next_pos.unsqueeze(-1) + torch.arange(k, device=self.pos.device)
-            self.ids = torch.cat([self.ids, new.to(self.ids.device)], dim=1)
-            self.attn = torch.cat([self.attn, new_attn.to(self.attn.device)], dim=1)
-            self.pos = torch.cat([self.pos, new_pos.to(self.pos.dtype)], dim=-1)
-            self.token_extras = {n: torch.cat([v, v.new_zeros((rows, k))], dim=1) for n, v in self.token_extras.items()}
-            logits = self.head(self._inputs(k), k)[self.live]  # [A, k, V]
-        if seen is not None:
-            hit = torch.zeros(logits.shape, dtype=torch.bool)
-            for i, m in enumerate(seen):
-                hit[i, : len(m)] = torch.tensor(m)
-            penalised = torch.where(logits < 0, logits * penalty, logits / penalty)
-            logits = torch.where(hit.to(logits.device), penalised, logits)
-        if masks is not None:
-            allowed = torch.ones(logits.shape, dtype=torch.bool)
-            for i, m in enumerate(masks):
-                allowed[i, : len(m)] = torch.tensor(m)
-            logits = logits.masked_fill(~allowed.to(logits.device), float("-inf"))
-        return logits.argmax(-1).tolist()
-
-    def rollback(self, valid: list[int], finished: list[bool]) -> None:
-        """Active row i keeps ``valid[i]`` of the slots just fed; rows that finished leave."""
-        keep = max((v for v, f in zip(valid, finished) if not f), default=0)
-        cut = self.fed - keep
-        if cut:
-            if self.cache is not None:
-                self.cache.crop(-cut)
-            self.ids, self.attn, self.pos = self.ids[:, :-cut], self.attn[:, :-cut], self.pos[..., :-cut]
-            self.token_extras = {n: v[:, :-cut] for n, v in self.token_extras.items()}
-        start = self.attn.shape[1] - keep
-        step = torch.zeros(self.ids.shape[0], dtype=self.next_pos.dtype)
-        for r, v in zip(self.live, valid):
-            if v < keep:
-                self.attn[r, start + v :] = 0
-                self.masked = True
-            step[r] = v
-        self.next_pos = self.next_pos + step.to(self.next_pos.device)
-        self.drop(finished)
-
-    def drop(self, finished: list[bool]) -> None:
-        """Active rows that finished leave (the cache, or with no cache just the active list)."""
-        self.live = [r for r, f in zip(self.live, finished) if not f]
-        if self.cache is None or not any(finished) or not self.live:
-            return
-        idx = torch.tensor(self.live, device=self.ids.device)
-        self.cache.batch_select_indices(idx)
-        self.ids, self.attn = self.ids[idx], self.attn[idx]
-        self.pos, self.next_pos = self.pos.index_select(-2, idx), self.next_pos.index_select(-1, idx)
-        self.token_extras = {n: v[idx] for n, v in self.token_extras.items()}
-        self.live = list(range(len(self.live)))
