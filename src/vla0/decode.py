@@ -11,7 +11,9 @@ the draft only decides how many tokens one forward settles. ``docs/decoding.md``
 argument, the number grammar and the batching rules.
 
 This module knows token ids and the shape of the action text (integers, single spaces,
-end-of-turn); it knows nothing of images, the codec's values, policies or ensembling.
+end-of-turn); it knows nothing of images, the codec's values, policies or ensembling. It keeps
+every row's state on the host; ``vla0.decode_device`` holds the batch on the device, with one
+host-device synchronisation per forward.
 """
 
 from __future__ import annotations
