@@ -1,8 +1,9 @@
 """``vla0.client`` and the wire format: the robot side of ``vla0 serve``.
 
 The codec round-trips every admitted dtype exactly and refuses the rest by name; the client
-imports and acts with torch unimportable; it reconnects after a server restart, refuses a
-restarted server that serves another checkpoint, and times out with one clear line; ``vla0
+imports and acts with torch unimportable; after a server restart mid-episode it refuses to act
+until reset() reconnects, refuses a restarted server that serves another checkpoint, and times
+out with one clear line (tests/test_client_episodes.py: lost connections in detail); ``vla0
 eval metaworld --policy ws://...`` runs through it and records the served checkpoint."""
 
 import json
@@ -17,7 +18,7 @@ import pytest
 from conftest import make_policy_config, random_sample
 
 from vla0.cli import main
-from vla0.client import PolicyClient, ServerTimeout, ServerUnavailable
+from vla0.client import EpisodeLost, PolicyClient, ServerTimeout, ServerUnavailable
 from vla0.errors import UserError
 from vla0.observations import as_observation
 from vla0.policy import Policy
@@ -161,11 +162,14 @@ def test_the_client_reconnects_after_a_restart_and_refuses_another_checkpoint(ch
     assert np.array_equal(client.act(obs[0]), local.act(obs[0]))
     first.stop()
     with ServerThread(PolicyServer(policy, extra={"policy_digest": "aaa"}), port=first.port):
-        local.reset()  # the new connection starts a new ensembling stream, as after reset()
+        with pytest.raises(EpisodeLost, match="lost mid-episode"):  # the server's ensembling queue went with it
+            client.act(obs[1])
+        client.reset()  # reconnects: a new episode
+        local.reset()
         assert [np.array_equal(client.act(o), local.act(o)) for o in obs[1:]] == [True] * 3
     with ServerThread(PolicyServer(policy, extra={"policy_digest": "bbb"}), port=first.port):
         with pytest.raises(ServerUnavailable, match="now serves another checkpoint .*digest bbb; it served aaa"):
-            client.act(obs[0])
+            client.reset()
     client.close()
 
 

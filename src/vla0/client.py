@@ -11,12 +11,18 @@ The interface is ``vla0.policy.Policy``'s, and so are the observations (vla0's d
 LeRobot's flat form). It needs numpy, msgpack and websockets only (``pip install
 vla0[client]``): no torch. Cameras the policy does not read are left out before sending.
 
-The connection is one episode stream. If it drops (the server restarted, the network
-blinked), the next call reconnects and resends, for up to ``timeout`` seconds; the new
-connection starts with empty ensembling, as after ``reset()``. A server that comes back
+The connection is one episode stream: the server keeps the episode's ensembling queue and,
+under ``--decode speculative``, the previous chunk that drafts the next. If the connection
+drops (the server restarted, the network blinked) before the episode's first ``act`` or
+``predict_chunk`` was answered, the call reconnects and resends, for up to ``timeout`` seconds:
+nothing was lost. After that, a lost connection means the server's state of the episode is
+gone, and resuming on a fresh stream would make the arm jump: every ``act``/``predict_chunk``
+raises ``EpisodeLost`` until ``reset()``, which connects again. A server that comes back
 serving another checkpoint is refused. After ``close()`` every call is refused: a closed
-client never opens a new connection behind the caller's back. No reply within ``timeout`` raises
-``ServerTimeout`` and drops the connection, so a late reply can never answer the next request.
+client never opens a new connection behind the caller's back. No reply within ``timeout``
+raises ``ServerTimeout`` and drops the connection, so a late reply can never answer the next
+request. Every failure of the connection or the server is one of this module's exceptions
+(``ClientError`` and its subclasses), one line each; never one of websockets' own.
 """
 
 from __future__ import annotations
@@ -27,7 +33,7 @@ import time
 from contextlib import ExitStack
 
 import numpy as np
-from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus, InvalidURI
+from websockets.exceptions import ConnectionClosed, InvalidStatus, InvalidURI, WebSocketException
 from websockets.sync.client import ClientConnection, connect
 from websockets.uri import parse_uri
 
@@ -37,18 +43,45 @@ from vla0.observations import as_observation
 from vla0.wire import SCHEMA_VERSION, WireError, pack, unpack
 
 MAX_REPLY = 16 << 20  # bytes: a reply is an action chunk or the metadata
+TRY_AGAIN_LATER = 1013  # the close code of a server at its --max-connections limit
+MESSAGE_TOO_BIG = 1009
+STATEFUL = ("act", "predict_chunk")  # requests that change the episode's state on the server
 
 
-class ServerError(UserError):
+class ClientError(UserError):
+    """A failure of the connection to a served policy or of the server (one line)."""
+
+
+class ServerError(ClientError):
     """The server answered a request with an error (the message is the server's)."""
 
 
-class ServerUnavailable(UserError):
-    """No connection to the server could be made (within the timeout)."""
+class ServerUnavailable(ClientError):
+    """No connection to the server could be made (within the timeout), or it was lost."""
 
 
-class ServerTimeout(UserError, TimeoutError):
+class ServerTimeout(ClientError, TimeoutError):
     """The server did not answer within the timeout."""
+
+
+class EpisodeLost(ServerUnavailable):
+    """The connection was lost mid-episode: the server's state of the episode is gone; call ``reset()``."""
+
+
+class ClientClosed(ClientError):
+    """A call on a client after ``close()``."""
+
+
+class RequestTooLarge(ClientError):
+    """A request over the server's message size limit (nothing was sent)."""
+
+
+class _Retry(Exception):
+    """A connection attempt that may succeed if tried again; ``full``: the server is at its connection limit."""
+
+    def __init__(self, why: str, full: bool = False):
+        super().__init__(why)
+        self.full = full
 
 
 def check_address(url: str) -> None:
@@ -91,6 +124,8 @@ class PolicyClient:
         self._lock = threading.Lock()
         self._closed = False
         self._next_id = 0
+        self._episode_live = False  # an act/predict_chunk of this episode was answered: the server holds state
+        self._lost: str | None = None  # why the connection of a live episode was lost (until reset())
         self.metadata: dict = {}
         with self._lock:
             self._connect(connect_timeout)
@@ -109,6 +144,8 @@ class PolicyClient:
         return list(self.metadata["cameras"])
 
     def reset(self) -> None:
+        """A new episode: the server clears this connection's ensembling and draft. After a lost
+        connection it connects again (the only call that does, once an episode is under way)."""
         self._request({"kind": "reset"})
 
     def act(self, obs: dict) -> np.ndarray:  # [D]
@@ -144,35 +181,52 @@ class PolicyClient:
 
     def _connect(self, patience: float) -> None:
         """Connect, retrying for ``patience`` seconds; read the metadata the server sends first."""
-        headers = {"Authorization": f"Bearer {self.token}"} if self.token is not None else None
         deadline = time.monotonic() + patience
-        delay, last = 0.05, None
+        delay, last, full = 0.05, None, None
         while True:
             try:
-                ws = self._open.enter_context(connect(self.url, additional_headers=headers, compression=None,
-                                                      open_timeout=self.connect_timeout, proxy=None, max_size=MAX_REPLY))  # fmt: skip
-                break
-            except InvalidStatus as e:
-                code = e.response.status_code
-                if code == 401:
-                    what = "no token was given" if self.token is None else "the token is wrong"
-                    raise ServerUnavailable(f"{self.url} refused the connection: {what} (HTTP 401)") from None
-                raise ServerUnavailable(f"{self.url} refused the websocket handshake: HTTP {code}") from None
-            except (InvalidURI, ValueError) as e:  # ValueError: a port out of range, a host IDNA cannot encode
-                raise UserError(f"{self.url} is not a websocket address: {e}") from None
-            except (OSError, InvalidHandshake, TimeoutError) as e:
-                last = e
+                self._open_once()
+                return
+            except _Retry as e:
+                last = str(e)
+                full = last if e.full else full
             if time.monotonic() + delay > deadline:
-                raise ServerUnavailable(f"cannot reach a vla0 server at {self.url} within {patience:g} s: "
-                                        f"{type(last).__name__}: {last}") from None  # fmt: skip
+                if full is not None:
+                    raise ServerUnavailable(f"{self.url} refused the connection: {full} (tried for {patience:g} s)")
+                raise ServerUnavailable(f"cannot reach a vla0 server at {self.url} within {patience:g} s: {last}")
             time.sleep(delay)
             delay = min(delay * 2, 1.0)
+
+    def _open_once(self) -> None:
+        """One connection attempt: the handshake, then the metadata. ``_Retry`` when it may be transient
+        (refused, reset, a server closing while it accepts), ``ServerUnavailable`` when it is not."""
+        headers = {"Authorization": f"Bearer {self.token}"} if self.token is not None else None
+        try:
+            ws = self._open.enter_context(connect(self.url, additional_headers=headers, compression=None,
+                                                  open_timeout=self.connect_timeout, proxy=None, max_size=MAX_REPLY))  # fmt: skip
+        except InvalidStatus as e:
+            code = e.response.status_code
+            if code == 401:
+                what = "no token was given" if self.token is None else "the token is wrong"
+                raise ServerUnavailable(f"{self.url} refused the connection: {what} (HTTP 401)") from None
+            raise ServerUnavailable(f"{self.url} refused the websocket handshake: HTTP {code}") from None
+        except (InvalidURI, ValueError) as e:  # ValueError: a port out of range, a host IDNA cannot encode
+            raise UserError(f"{self.url} is not a websocket address: {e}") from None
+        except (OSError, TimeoutError, WebSocketException) as e:
+            # websockets raises ConnectionClosedError here when the server closes a connection it has
+            # just accepted (a server being stopped or killed): as transient as a refused connection
+            raise _Retry(_why(e)) from None
         self._ws = ws
         try:
             hello = unpack(ws.recv(timeout=self.timeout))
-        except (TimeoutError, ConnectionClosed, WireError) as e:
+        except ConnectionClosed as e:
             self._drop()
-            raise ServerUnavailable(f"{self.url} sent no vla0 metadata on connect: {type(e).__name__}: {e}") from None
+            if e.rcvd is not None and e.rcvd.code == TRY_AGAIN_LATER:  # at its --max-connections limit
+                raise _Retry(e.rcvd.reason or "the server is at its connection limit", full=True) from None
+            raise _Retry(f"the connection closed before the metadata: {_why(e)}") from None
+        except (TimeoutError, OSError, WebSocketException, WireError) as e:
+            self._drop()
+            raise ServerUnavailable(f"{self.url} sent no vla0 metadata on connect: {_why(e)}") from None
         meta = hello.get("metadata")
         if hello.get("kind") != "metadata" or not isinstance(meta, dict):
             self._drop()
@@ -188,17 +242,39 @@ class PolicyClient:
                                     f"{meta.get('policy_digest')}; it served {old}): make a new PolicyClient")  # fmt: skip
         self.metadata = meta
 
-    def _drop(self) -> None:
+    def _drop(self, why: str | None = None) -> None:
+        """Close the connection; ``why`` it was lost, which a live episode keeps until ``reset()``."""
+        if why is not None and self._episode_live and self._lost is None:
+            self._lost = why
         self._ws = None
-        self._open.close()
+        try:
+            self._open.close()
+        except (OSError, WebSocketException):
+            pass  # closing a connection that is already broken
+
+    def _episode_lost(self, kind: str) -> EpisodeLost:
+        return EpisodeLost(f"{kind!r} refused: the connection to {self.url} was lost mid-episode ({self._lost}), and "
+                           "with it the server's state of this episode (its ensembling queue and the previous chunk "
+                           "that drafts the next); call reset() to start a new episode (it reconnects)")  # fmt: skip
+
+    def _check_size(self, data: bytes, kind: str) -> None:
+        limit = self.metadata.get("limits", {}).get("max_message_bytes")
+        if limit is not None and len(data) > limit:
+            raise RequestTooLarge(f"this {kind!r} request is {len(data)} bytes, over the limit of {limit} bytes of "
+                                  f"{self.url} (max_message_bytes): send smaller or fewer images (uint8 frames are "
+                                  "8x smaller than float64)")  # fmt: skip
 
     def _request(self, message: dict) -> dict:
+        kind = message["kind"]
         with self._lock:
             if self._closed:
-                raise UserError(f"this PolicyClient of {self.url} was closed: make a new PolicyClient")
+                raise ClientClosed(f"this PolicyClient of {self.url} was closed: make a new PolicyClient")
+            if kind in STATEFUL and self._lost is not None:
+                raise self._episode_lost(kind)
             self._next_id += 1
             message = {**message, "id": self._next_id}
             data = pack(message)  # a bad value fails here, before anything is sent
+            self._check_size(data, kind)
             for attempt in (0, 1):
                 if self._ws is None:
                     self._connect(self.timeout)
@@ -207,21 +283,50 @@ class PolicyClient:
                     raw = self._ws.recv(timeout=self.timeout)
                     break
                 except TimeoutError:
-                    self._drop()
+                    self._drop(f"no reply within {self.timeout:g} s")
                     raise ServerTimeout(
-                        f"no reply from {self.url} within {self.timeout:g} s to {message['kind']!r} "
+                        f"no reply from {self.url} within {self.timeout:g} s to {kind!r} "
                         "(the server is overloaded or stuck; the connection was dropped)"
                     ) from None
-                except (ConnectionClosed, OSError) as e:
-                    self._drop()  # the server restarted or the network dropped: reconnect once, resend
-                    if attempt:
-                        raise ServerUnavailable(f"lost the connection to {self.url}: {type(e).__name__}: {e}") from None
-            reply = unpack(raw)
-        if reply["kind"] == "error":
-            raise ServerError(f"{self.url}: {reply.get('error')}")
-        if reply.get("id") != message["id"]:
-            raise ServerError(f"{self.url} answered request {reply.get('id')} to request {message['id']}")
+                except (OSError, WebSocketException) as e:
+                    why = _why(e)
+                    self._drop(why)
+                    if kind in STATEFUL and self._lost is not None:
+                        raise self._episode_lost(kind) from None
+                    if attempt:  # before the episode's first answer nothing is lost: reconnect once, resend
+                        raise ServerUnavailable(f"lost the connection to {self.url}: {why}") from None
+            reply = self._reply(raw, message)
+            if kind == "reset":
+                self._episode_live, self._lost = False, None
+            elif kind in STATEFUL:
+                self._episode_live = True
         self.calls += reply.get("calls", 0)
         self.repaired_calls += reply.get("repaired_calls", 0)
         self.failed_calls += reply.get("failed_calls", 0)
         return reply
+
+    def _reply(self, raw, message: dict) -> dict:
+        """The server's answer to ``message``; an error reply is a ServerError. A reply that cannot be
+        read or answers another request drops the connection: the stream is out of step."""
+        try:
+            reply = unpack(raw)
+        except WireError as e:
+            self._drop(f"an unreadable reply: {e}")
+            raise ServerError(f"{self.url} sent a reply this client cannot read: {e}") from None
+        if reply["kind"] == "error":
+            raise ServerError(f"{self.url}: {reply.get('error')}")
+        if reply.get("id") != message["id"] or reply["kind"] != message["kind"]:
+            self._drop("a reply out of step")
+            raise ServerError(f"{self.url} answered {reply['kind']!r} request {reply.get('id')} to "
+                              f"{message['kind']!r} request {message['id']}")  # fmt: skip
+        return reply
+
+
+def _why(e: BaseException) -> str:
+    """One line saying how a connection failed (a close frame's code and reason when there was one)."""
+    if isinstance(e, ConnectionClosed) and e.rcvd is not None:
+        if e.rcvd.code == MESSAGE_TOO_BIG:
+            return f"the server closed it: a message over its size limit (code 1009: {e.rcvd.reason})"
+        return f"the server closed it with code {e.rcvd.code}" + (f" ({e.rcvd.reason})" if e.rcvd.reason else "")
+    text = " ".join(str(e).split())
+    return f"{type(e).__name__}: {text}" if text else type(e).__name__

@@ -16,8 +16,13 @@ alone, so one bad observation never fails its neighbours.
 What a request may hold is bounded by the checkpoint: its cameras (no others), 3-channel
 images up to ``MAX_IMAGE_SIDE`` pixels a side, a state of the trained size, an instruction
 string. Anything else is answered ``{"kind": "error", "error": "..."}`` naming the problem;
-the connection stays open (a message over the size limit closes it, code 1009). The server
-knows no simulator and no robot. Wire format: ``vla0.wire`` and ``docs/serving.md``.
+the connection stays open (a message over the size limit closes it, code 1009). What the
+server holds is bounded too: at most ``max_connections`` connections (one more is closed
+with code 1013 and a reason saying so), at most ``max_pending`` requests waiting for the
+model (a connection past it waits before its request is queued, and reads nothing more
+meanwhile), and per connection one buffered message besides the one being answered
+(``MAX_QUEUE``), each at most ``max_message_bytes``. The server knows no simulator and no
+robot. Wire format: ``vla0.wire`` and ``docs/serving.md``.
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ from http import HTTPStatus
 import numpy as np
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
+from websockets.frames import CloseCode
 
 from vla0.client import check_token
 from vla0.errors import UserError
@@ -51,6 +57,8 @@ MAX_STATE = 1024  # values in obs["state"]
 MAX_INSTRUCTION = 4096  # characters
 HEALTH_PATH = "/healthz"
 KINDS = ("reset", "act", "predict_chunk", "metadata")
+MAX_CONNECTIONS = 64  # --max-connections by default
+MAX_QUEUE = 1  # messages a connection buffers beyond the one being answered: a client sends one request at a time
 
 
 def listen_host(host: str) -> str:
@@ -141,8 +149,8 @@ def check_observation(obs, metadata: dict) -> dict:
 class Batcher:
     """Requests -> model calls: one worker thread, every request waiting when it is free in one call."""
 
-    def __init__(self, policy, max_batch: int):
-        self.policy, self.max_batch = policy, max_batch
+    def __init__(self, policy, max_batch: int, max_pending: int):
+        self.policy, self.max_batch, self.max_pending = policy, max_batch, max_pending
         self.queue: asyncio.Queue | None = None
         self.executor = ThreadPoolExecutor(1, thread_name_prefix="vla0-model")
         self.batch_sizes: Counter[int] = Counter()  # model calls by their batch size
@@ -152,11 +160,11 @@ class Batcher:
         """One observation and its stream's previous chunk (text, timesteps since) -> (chunk ``[H, D]``
         or ``[steps, D]``, {"repaired": bool, "failed": bool, "text": the chunk's text})."""
         future = asyncio.get_running_loop().create_future()
-        await self.queue.put((obs, steps, previous, future))
+        await self.queue.put((obs, steps, previous, future))  # waits while max_pending requests are queued
         return await future
 
     async def run(self) -> None:
-        self.queue = asyncio.Queue()
+        self.queue = asyncio.Queue(maxsize=self.max_pending)
         loop = asyncio.get_running_loop()
         while True:
             batch = [await self.queue.get()]
@@ -206,23 +214,37 @@ class Batcher:
 class PolicyServer:
     """A policy (anything with ``predict_chunks`` and ``metadata``) behind a websocket."""
 
-    def __init__(self, policy, *, token: str | None = None, max_batch: int = 8, extra: dict | None = None):
-        if max_batch < 1:
-            raise UserError(f"--max-batch must be >= 1, got {max_batch}")
+    def __init__(self, policy, *, token: str | None = None, max_batch: int = 8, extra: dict | None = None,
+                 max_connections: int | None = None, max_pending: int | None = None,
+                 max_message_bytes: int | None = None):  # fmt: skip
+        """The limits, when None: ``MAX_CONNECTIONS``; two batches (``2 * max_batch``) pending; every
+        camera at ``MAX_IMAGE_SIDE`` as float64 plus 1 MiB a message."""
+        max_connections = MAX_CONNECTIONS if max_connections is None else max_connections
+        max_pending = 2 * max_batch if max_pending is None else max_pending
+        for flag, value in (("--max-batch", max_batch), ("--max-connections", max_connections),
+                            ("--max-pending", max_pending)):  # fmt: skip
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise UserError(f"{flag} must be >= 1, got {value!r}")
         if token is not None:
             check_token(token, "the token")  # one no client could send would lock every client out
-        self.policy, self.token = policy, token
-        self.batcher = Batcher(policy, max_batch)
+        self.policy, self.token, self.max_connections = policy, token, max_connections
+        self.batcher = Batcher(policy, max_batch, max_pending)
         self.ensemble = policy.ensembler.config
         # without ensembling, an act needs only the timesteps it executes (the local Policy.act's rule)
         self.act_steps = policy.act_steps() if hasattr(policy, "act_steps") else None
         cameras = len(policy.metadata["cameras"])
         self.limits = Limits(max_array_elements=MAX_IMAGE_SIDE * MAX_IMAGE_SIDE * 3)
-        self.max_message = cameras * self.limits.max_array_elements * 8 + (1 << 20)  # float64 frames + slack
+        if max_message_bytes is None:
+            max_message_bytes = cameras * self.limits.max_array_elements * 8 + (1 << 20)  # float64 frames + slack
+        elif isinstance(max_message_bytes, bool) or not isinstance(max_message_bytes, int) or max_message_bytes < 1:
+            raise UserError(f"the message size limit must be a positive number of bytes, got {max_message_bytes!r}")
+        self.max_message = max_message_bytes
         self.metadata = {**policy.metadata, **(extra or {}), "max_batch": max_batch,
                          "limits": {"max_image_side": MAX_IMAGE_SIDE, "max_state": MAX_STATE,
-                                    "max_instruction": MAX_INSTRUCTION, "max_message_bytes": self.max_message}}  # fmt: skip
+                                    "max_instruction": MAX_INSTRUCTION, "max_message_bytes": self.max_message,
+                                    "max_connections": max_connections, "max_pending": max_pending}}  # fmt: skip
         self.connections = 0
+        self.refused = 0  # connections closed at the --max-connections limit
         self.requests = 0
         self.errors = 0
         self.started = time.time()
@@ -243,13 +265,20 @@ class PolicyServer:
         return None
 
     def health(self) -> dict:
-        return {"status": "ok", "connections": self.connections,
+        return {"status": "ok", "connections": self.connections, "refused_connections": self.refused,
                 "requests": self.requests, "errors": self.errors,
                 "batches": {str(k): v for k, v in sorted(self.batcher.batch_sizes.items())},
                 "uptime_s": round(time.time() - self.started, 1)}  # fmt: skip
 
     # -- one connection = one episode stream
     async def handle(self, ws: ServerConnection) -> None:
+        if self.connections >= self.max_connections:  # checked and counted with no await between: no race
+            self.refused += 1
+            log.warning("refused a connection from %s: %d connections already (--max-connections)", _peer(ws),
+                        self.connections)  # fmt: skip
+            reason = f"vla0 serve is at its --max-connections limit ({self.max_connections}): try again later"
+            await ws.close(CloseCode.TRY_AGAIN_LATER, reason)
+            return
         stream = EpisodeStream(self.ensemble)
         self.connections += 1
         log.info("connection from %s", _peer(ws))
@@ -317,12 +346,14 @@ class PolicyServer:
         worker = asyncio.create_task(self.batcher.run())
         try:
             async with serve(self.handle, host, port, process_request=self.process_request, compression=None,
-                             max_size=self.max_message) as server:  # fmt: skip
+                             max_size=self.max_message, max_queue=MAX_QUEUE) as server:  # fmt: skip
                 address = server.sockets[0].getsockname()[:2]
                 if bound is not None:
                     bound.append(address)
                 log.info("serving %s on %s (max batch %d, %s)", self.metadata.get("model"), ws_url(*address),
                          self.batcher.max_batch, "token required" if self.token else "no token")  # fmt: skip
+                log.info("at most %d connections, %d requests waiting for the model, %d bytes a message",
+                         self.max_connections, self.batcher.max_pending, self.max_message)  # fmt: skip
                 if ready is not None:
                     ready.set()
                 await asyncio.Future()  # until cancelled

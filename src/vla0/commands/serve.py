@@ -7,7 +7,10 @@ Robots and simulators connect with ``vla0.client.PolicyClient`` (or ``vla0 eval 
 ws://HOST:PORT``). Each connection is one episode with its own ensembling (the checkpoint's,
 unless --ensemble / --execute-steps / --max-chunks override it) and, under --decode
 speculative, its own previous chunk as the draft of the next (the actions are greedy's);
-requests arriving together share one model call (up to --max-batch). GET /healthz answers 200.
+requests arriving together share one model call (up to --max-batch). What the server holds
+is bounded: --max-connections connections (one more is refused with a reason, the others are
+served on), --max-pending requests waiting for the model, --max-message-mb a message. GET
+/healthz answers 200.
 """
 
 from __future__ import annotations
@@ -27,7 +30,9 @@ def add_parser(subparsers) -> None:
                               epilog="\n\n".join(__doc__.split("\n\n")[1:]).replace("``", ""))  # fmt: skip
     p.add_argument("--policy", required=True, help="checkpoint folder")
     p.add_argument(
-        "--host", default="127.0.0.1", help="address to listen on (default %(default)s; any other needs a token; IPv6 as ::1 or [::1])"
+        "--host",
+        default="127.0.0.1",
+        help="address to listen on (default %(default)s; any other needs a token; IPv6 as ::1 or [::1])",
     )
     p.add_argument("--port", type=int, default=8000, help="TCP port (default %(default)s; 0 = any free port)")
     auth = p.add_mutually_exclusive_group()
@@ -38,6 +43,15 @@ def add_parser(subparsers) -> None:
     p.add_argument(
         "--max-batch", type=int, default=8, help="requests served by one model call at most (default %(default)s)"
     )
+    p.add_argument("--max-connections", type=int, default=None,
+                   help="connections served at once; one more is refused (code 1013, try again later) and the "
+                        "others are served on (default 64, vla0.server.MAX_CONNECTIONS)")  # fmt: skip
+    p.add_argument("--max-pending", type=int, default=None,
+                   help="requests waiting for the model at most; past it a connection waits before its request "
+                        "is queued (default: twice --max-batch)")  # fmt: skip
+    p.add_argument("--max-message-mb", type=float, default=None,
+                   help="the largest message read, in MiB; a larger one closes its connection (code 1009) "
+                        "(default: every camera at 1024x1024 as float64, plus 1 MiB)")  # fmt: skip
     add_ensemble_flags(p)
     add_decode_flags(p)
     p.add_argument("--device", default=None, help="torch device (default cuda if available)")
@@ -131,8 +145,15 @@ def run(args) -> int:
     args.host = listen_host(args.host)  # --host [::1] as in a URL
     token = read_token(args)
     check_bind(args.host, token)  # before minutes of loading weights
-    if args.max_batch < 1:
-        raise UserError(f"--max-batch must be >= 1, got {args.max_batch}")
+    for flag in ("max_batch", "max_connections", "max_pending"):  # before minutes of loading weights
+        value = getattr(args, flag)
+        if value is not None and value < 1:
+            raise UserError(f"--{flag.replace('_', '-')} must be >= 1, got {value}")
+    max_message = None
+    if args.max_message_mb is not None:
+        if not args.max_message_mb > 0 or args.max_message_mb == float("inf"):
+            raise UserError(f"--max-message-mb must be a positive number of MiB, got {args.max_message_mb:g}")
+        max_message = max(1, int(args.max_message_mb * (1 << 20)))
     if not 0 <= args.port <= 65535:
         raise UserError(f"--port must be 0..65535, got {args.port}")
     policy_dir = checkpoint_folder(args.policy, "--policy")
@@ -142,7 +163,9 @@ def run(args) -> int:
     logging.getLogger("websockets").setLevel(logging.WARNING)  # vla0.serve logs connections itself
     policy, identity = load_checkpoint(policy_dir, args, device=args.device)
     extra = {"checkpoint": identity["policy"], "policy_digest": identity.get("policy_digest")}
-    server = PolicyServer(policy, token=token, max_batch=args.max_batch, extra=extra)
+    server = PolicyServer(policy, token=token, max_batch=args.max_batch, extra=extra,
+                          max_connections=args.max_connections, max_pending=args.max_pending,
+                          max_message_bytes=max_message)  # fmt: skip
     try:
         asyncio.run(server.serve(args.host, args.port))
     except OSError as e:  # the port was taken meanwhile, the address is not this machine's
