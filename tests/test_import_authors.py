@@ -97,8 +97,10 @@ def test_import_maps_the_release_onto_the_policy_config(imported):
     assert (c.images.size, c.images.crop_scale, c.images.tile, c.images.camera_shape) == (56, 0.875, True, [256, 256])
     assert c.prompt.add_vision_id is True and c.masking.max_fraction == 0.4
     assert (c.ensemble.mode, c.ensemble.execute_steps, c.ensemble.max_chunks) == ("v1", 1, 8)
-    weights = imported.out / "model.safetensors"
-    assert os.path.samefile(weights, imported.release / "model_last" / "model.safetensors")  # a hard link, no copy
+    weights, original = imported.out / "model.safetensors", imported.release / "model_last" / "model.safetensors"
+    assert not os.path.samefile(weights, original) and weights.read_bytes() == original.read_bytes()  # a copy
+    parts = list((imported.release / "model_last").iterdir())
+    assert imported.result.linked == 0 and imported.result.copied == len(parts)
     assert (imported.out / "authors_config.yaml").read_bytes() == (imported.release / "config.yaml").read_bytes()
     assert not (imported.out / "model_last.pth").exists()
     assert not list(imported.out.parent.glob(".ckpt.partial-*"))
@@ -160,6 +162,48 @@ def test_reimport_is_a_no_op_and_a_different_checkpoint_is_never_overwritten(imp
     result = authors.import_release(str(other), empty, copy=True)  # an empty --out is fine; --copy copies
     assert result.copied > 0 and result.linked == 0
     assert not os.path.samefile(empty / "model.safetensors", other / "model_last" / "model.safetensors")
+
+
+def release_files(release: Path) -> dict:
+    return {p.relative_to(release).as_posix(): p.read_bytes() for p in sorted(release.rglob("*")) if p.is_file()}
+
+
+def test_a_save_into_the_import_cannot_change_the_release(tiny_model_dir, tmp_path):
+    """Copies, not hard links: transformers' save_pretrained rewrites config.json and the processor's files
+    in place, and through a hard link that rewrote the release (or the hub cache) too."""
+    from vla0.config import PolicyConfig
+    from vla0.model import VLA0Model
+
+    release = make_release(tmp_path / "release", tiny_model_dir)
+    before = release_files(release)
+    authors.import_release(str(release), tmp_path / "out")
+    model = VLA0Model.from_pretrained(str(tmp_path / "out"), PolicyConfig.load(tmp_path / "out"))
+    with torch.no_grad():
+        for p in model.vlm.parameters():
+            p.add_(1.0)
+    model.vlm.config.label = "fine-tuned"  # config.json changes too
+    model.save_pretrained(tmp_path / "out")  # in place, into the imported folder
+    assert (tmp_path / "out" / "model.safetensors").read_bytes() != before["model_last/model.safetensors"]
+    assert release_files(release) == before
+
+
+def test_link_hard_links_read_only_and_says_what_it_risks(tiny_model_dir, tmp_path, capsys):
+    """--link: no extra disk; the shared files lose their write permission (the release's names too) and
+    a note says that a save into OUT would rewrite the release. --copy and --link together are refused."""
+    import stat
+
+    release = make_release(tmp_path / "release", tiny_model_dir)
+    assert main(["import-authors", str(release), "--out", str(tmp_path / "out"), "--link"]) == 0
+    captured = capsys.readouterr()
+    files = sorted(p.name for p in (release / "model_last").iterdir())
+    assert f"{len(files)} file(s) hard-linked, 0 copied" in captured.out
+    assert "an in-place save into either folder would rewrite both" in captured.err and "read-only" in captured.err
+    for name in files:
+        assert os.path.samefile(tmp_path / "out" / name, release / "model_last" / name)
+        assert stat.S_IMODE(os.stat(release / "model_last" / name).st_mode) & 0o222 == 0
+    assert os.access(release / "config.yaml", os.W_OK)  # only the linked files change mode
+    with pytest.raises(UserError, match="--copy and --link contradict"):
+        authors.import_release(str(release), tmp_path / "other", copy=True, link=True)
 
 
 def test_a_failed_import_leaves_nothing(tiny_model_dir, tmp_path, capsys):
@@ -385,7 +429,8 @@ def test_the_release_config_on_the_real_qwen_vocabulary_gives_the_trained_prompt
 
 def test_hub_id_from_the_hub_cache(tiny_model_dir, tmp_path, monkeypatch):
     """A release the hub cache already holds (blobs + snapshot symlinks, the parts in a subfolder) imports
-    offline through huggingface_hub itself; the hard links point at the blobs, not at the symlinks."""
+    offline through huggingface_hub itself; the copies are of the blobs' bytes, and --link's hard links point
+    at the blobs, not at the symlinks."""
     from huggingface_hub import constants
 
     release = make_release(tmp_path / "files", tiny_model_dir)
@@ -404,5 +449,9 @@ def test_hub_id_from_the_hub_cache(tiny_model_dir, tmp_path, monkeypatch):
     monkeypatch.setattr(constants, "HF_HUB_OFFLINE", True)
     result = authors.import_release(authors.HUB_RELEASE, tmp_path / "out")
     assert result.release.folder == repo / "snapshots" / commit / "runs" / "vla0"
-    assert os.path.samefile(tmp_path / "out" / "model.safetensors", repo / "blobs" / "model_last_model.safetensors")
-    assert not (tmp_path / "out" / "model.safetensors").is_symlink()
+    blob = repo / "blobs" / "model_last_model.safetensors"
+    copied = tmp_path / "out" / "model.safetensors"
+    assert not copied.is_symlink() and not os.path.samefile(copied, blob) and copied.read_bytes() == blob.read_bytes()
+    authors.import_release(authors.HUB_RELEASE, tmp_path / "linked", link=True)
+    assert os.path.samefile(tmp_path / "linked" / "model.safetensors", blob)
+    assert not (tmp_path / "linked" / "model.safetensors").is_symlink()

@@ -48,6 +48,7 @@ import numpy as np
 from vla0.config import ActionConfig, MaskingConfig, PolicyConfig, PromptConfig
 from vla0.ensemble import EnsembleConfig
 from vla0.errors import UserError
+from vla0.filecopy import LINK_RISK, LINKED, REFLINKED, place
 from vla0.images import ImageConfig
 from vla0.lock import partial_path, remove_stale_partials
 
@@ -480,24 +481,10 @@ class ImportResult:
     config: PolicyConfig
     release: Release
     linked: int = 0
-    copied: int = 0
+    copied: int = 0  # reflinks included: copies that share disk until written
+    reflinked: int = 0
     already: bool = False  # OUT already was this import
     notes: list[str] = field(default_factory=list)
-
-
-def _place(src: Path, dst: Path, copy: bool) -> bool:
-    """Hard-link ``src`` (a symlink is followed: a hub cache holds symlinks to blobs) to ``dst``, or copy it;
-    True when linked. A hard link costs no disk and survives the source being deleted; a symlink would not."""
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    target = src.resolve()
-    if not copy:
-        try:
-            os.link(target, dst)
-            return True
-        except OSError:  # another filesystem, or links not allowed
-            pass
-    shutil.copyfile(target, dst)
-    return False
 
 
 def _same_import(out: Path, digest: str, config: PolicyConfig) -> bool:
@@ -524,8 +511,15 @@ def _check_processor(folder: Path, config: PolicyConfig, shown: Path) -> None:
         raise UserError(str(e).replace(str(folder), str(shown))) from None
 
 
-def import_release(src: str, out: str | Path, copy: bool = False, cache_dir: str | Path | None = None) -> ImportResult:
-    """Convert the release at ``src`` (folder or hub id) into the vla0 checkpoint ``out``, atomically."""
+def import_release(src: str, out: str | Path, copy: bool = False, cache_dir: str | Path | None = None,
+                   link: bool = False) -> ImportResult:  # fmt: skip
+    """Convert the release at ``src`` (folder or hub id) into the vla0 checkpoint ``out``, atomically.
+
+    The weights are copied (reflinked where the file system can: ``vla0.filecopy``), so a later save
+    into ``out`` cannot change the release or the hub cache. ``link`` hard-links them instead and makes
+    them read-only, the release's names too. ``copy`` is the default now, kept for old callers."""
+    if copy and link:
+        raise UserError("--copy and --link contradict each other: give one (copying is the default)")
     release = find_release(resolve_source(src, cache_dir))
     out = Path(out).expanduser()
     if out.resolve().is_relative_to(release.model.resolve()):  # its files would join the weights they link to
@@ -552,10 +546,10 @@ def import_release(src: str, out: str | Path, copy: bool = False, cache_dir: str
     tmp = partial_path(out)
     try:
         for path in sorted(p for p in release.model.rglob("*") if p.is_file()):
-            if _place(path, tmp / path.relative_to(release.model), copy):
-                result.linked += 1
-            else:
-                result.copied += 1
+            how = place(path, tmp / path.relative_to(release.model), link=link)
+            result.linked += how == LINKED
+            result.copied += how != LINKED
+            result.reflinked += how == REFLINKED
         config.save(tmp)
         shutil.copyfile(release.config, tmp / "authors_config.yaml")  # the original, for the record
         (tmp / PROVENANCE_FILE).write_text(json.dumps({"source": src, "release": str(release.folder), "digest": digest,
@@ -573,6 +567,8 @@ def import_release(src: str, out: str | Path, copy: bool = False, cache_dir: str
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    if result.linked:
+        result.notes.append(f"{result.linked} file(s) of {out} are {LINKED} to {release.model}: {LINK_RISK}")
     penalty = _repetition_penalty(release.model)
     if penalty is not None:
         result.notes.append(f"{MODEL_DIR}/generation_config.json sets repetition_penalty {penalty}: the authors' "
@@ -603,7 +599,8 @@ def describe(result: ImportResult) -> str:
         if result.already
         else f"imported {result.release.folder} -> {result.out}"
     )
-    files = "" if result.already else f"; {result.linked} file(s) hard-linked, {result.copied} copied"
+    reflinked = f" ({result.reflinked} as reflinks)" if result.reflinked else ""
+    files = "" if result.already else f"; {result.linked} file(s) hard-linked, {result.copied} copied{reflinked}"
     return (f"{head}: H {c.action.horizon}, D {c.action.action_dim}, B {c.action.bins}, cameras {cams} at "
             f"{c.images.size}px, crop {c.images.crop_scale}, 'Picture N:' labels {label}, ensembling "
             f"{c.ensemble.mode} every {c.ensemble.execute_steps} step(s) over {c.ensemble.max_chunks} chunks{files}")  # fmt: skip

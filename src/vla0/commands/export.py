@@ -11,6 +11,7 @@ the policy acts through that `vla0 serve` server. The work is done by the LeRobo
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 from vla0.errors import UserError
@@ -26,6 +27,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--server-url", default=None,
                    help="act through this `vla0 serve` server (ws://HOST:PORT); the folder then holds no weights")
     p.add_argument("--server-token", default=None, help="the server's token (stored in DIR/config.json)")
+    p.add_argument("--link", action="store_true",
+                   help="hard-link the checkpoint's files instead of copying them (no extra disk) and make them "
+                        "read-only, the checkpoint's too: a later save into DIR would rewrite the checkpoint")  # fmt: skip
     p.add_argument("--device", default=None, help="LeRobot's policy.device to store (default: what is available here)")
     p.set_defaults(func=run)
 
@@ -73,11 +77,15 @@ def run(args) -> int:
                         "`pip install --no-deps -e packages/lerobot_policy_vla0` (scripts/setup-venv.sh does)") from e
     try:
         written = export_checkpoint(args.checkpoint, args.out, server_url=args.server_url,
-                                    server_token=args.server_token, device=args.device)  # fmt: skip
+                                    server_token=args.server_token, device=args.device, link=args.link)  # fmt: skip
     except OSError as e:  # a full disk, a folder that cannot be written: no half-made folder stays
         import shutil
 
         shutil.rmtree(out.with_name(out.name + ".partial"), ignore_errors=True)  # the plugin's work folder
         raise UserError(f"cannot write {out}: {e.strerror or e}") from None
+    if args.link and not args.server_url:
+        from vla0.filecopy import LINK_RISK
+
+        print(f"note: {written}/vla0 holds hard links to {checkpoint}: {LINK_RISK}", file=sys.stderr)
     print(f"LeRobot policy folder written to {written} (lerobot-eval / lerobot-rollout --policy.path={written})")
     return 0

@@ -16,18 +16,20 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        description=__doc__.split("\n\n")[1].replace("\n", " "))  # fmt: skip
     p.add_argument("src", metavar="SRC", help="the release folder, or its hub id (ankgoyal/vla0-libero)")
     p.add_argument("--out", required=True, help="the vla0 checkpoint folder to write (new, or empty)")
-    p.add_argument(
-        "--copy",
-        action="store_true",
-        help="copy the weights instead of hard-linking them (hard links need the same filesystem)",
-    )
+    how = p.add_mutually_exclusive_group()
+    how.add_argument("--copy", action="store_true",
+                     help="copy the weights (the default: reflinks where the file system can, else bytes); kept for "
+                          "old scripts")  # fmt: skip
+    how.add_argument("--link", action="store_true",
+                     help="hard-link the weights (no extra disk, same file system only) and make them read-only, the "
+                          "release's (or hub cache's) files too: a later save into OUT would rewrite the release")  # fmt: skip
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from vla0.authors import describe, import_release
 
-    result = import_release(args.src, args.out, copy=args.copy)
+    result = import_release(args.src, args.out, copy=args.copy, link=args.link)
     for note in result.notes:
         print(f"note: {note}", file=sys.stderr)
     print(describe(result))

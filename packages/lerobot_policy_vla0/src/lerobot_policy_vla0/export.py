@@ -2,8 +2,9 @@
 
 The folder is LeRobot's layout with the checkpoint inside (see ``modeling_vla0``):
 ``config.json`` (``VLA0Config``: features, recipe, ensembling), the processor pipelines, and
-``vla0/`` holding the checkpoint's files, hard-linked where the file system allows, else
-copied (``training_state/`` is left out). With ``server_url`` the folder holds no weights:
+``vla0/`` holding copies of the checkpoint's files (reflinks where the file system can, see
+``vla0.filecopy``; ``training_state/`` is left out), so that LeRobot's ``save_pretrained`` into
+the folder cannot rewrite the checkpoint; ``link=True`` hard-links them and makes them read-only. With ``server_url`` the folder holds no weights:
 the policy then acts through that ``vla0 serve`` server. Written into a partial folder and
 renamed when complete (``.OUT.partial-PID``, one per process), so a failed or concurrent export
 never leaves a half-made ``OUT`` or writes into another's.
@@ -11,7 +12,6 @@ never leaves a half-made ``OUT`` or writes into another's.
 
 from __future__ import annotations
 
-import os
 import shutil
 from pathlib import Path
 
@@ -20,19 +20,14 @@ from lerobot_policy_vla0.modeling_vla0 import CHECKPOINT_DIR
 from lerobot_policy_vla0.processor_vla0 import make_vla0_pre_post_processors
 from vla0.config import PolicyConfig
 from vla0.errors import UserError
+from vla0.filecopy import place
 from vla0.lock import partial_path, remove_stale_partials
 
 
-def _link_or_copy(src: Path, dst: Path) -> None:
-    try:
-        os.link(src, dst)
-    except OSError:  # another file system, or links not allowed
-        shutil.copy2(src, dst)
-
-
 def export_checkpoint(checkpoint: str | Path, out: str | Path, *, server_url: str | None = None,
-                      server_token: str | None = None, device: str | None = None) -> Path:  # fmt: skip
-    """Write the LeRobot policy folder ``out`` for ``checkpoint``; return ``out``."""
+                      server_token: str | None = None, device: str | None = None, link: bool = False) -> Path:  # fmt: skip
+    """Write the LeRobot policy folder ``out`` for ``checkpoint``; return ``out``. ``link``: hard links
+    (no extra disk), read-only in both folders, instead of copies."""
     src, out = Path(checkpoint).expanduser(), Path(out).expanduser()
     if not src.is_dir():
         raise UserError(f"checkpoint folder {src} does not exist")
@@ -62,7 +57,7 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, *, server_url: st
             (work / CHECKPOINT_DIR).mkdir()
             for f in sorted(src.iterdir()):
                 if f.is_file():  # weights, processor, vla0_config.json; not training_state/
-                    _link_or_copy(f.resolve(), work / CHECKPOINT_DIR / f.name)
+                    place(f, work / CHECKPOINT_DIR / f.name, link=link)
         try:
             if out.exists():
                 out.rmdir()  # empty (checked above)
