@@ -50,3 +50,20 @@ def test_link_hard_links_read_only_and_says_what_it_risks(checkpoint, tmp_path, 
         assert os.path.samefile(out / CHECKPOINT_DIR / name, checkpoint / name)
         assert stat.S_IMODE(os.stat(checkpoint / name).st_mode) & 0o222 == 0
     assert VLA0Policy.from_pretrained(out).model is not None  # the read-only files load
+
+
+def test_a_copy_of_a_read_only_file_is_writable(tmp_path):
+    """A release linked once with --link is read-only; a later default import copies it into a file
+    that a save can rewrite (as non-root too), and the original keeps its bytes and its mode."""
+    from vla0.filecopy import COPIED, LINKED, REFLINKED, place
+
+    src = tmp_path / "blob"
+    src.write_bytes(b"weights" * 1000)
+    os.chmod(src, 0o444)
+    assert place(src, tmp_path / "out" / "copy") in (COPIED, REFLINKED)
+    copy = tmp_path / "out" / "copy"
+    assert copy.read_bytes() == src.read_bytes() and stat.S_IMODE(os.stat(copy).st_mode) & stat.S_IWUSR
+    copy.write_bytes(b"fine-tuned")
+    assert src.read_bytes() == b"weights" * 1000 and stat.S_IMODE(os.stat(src).st_mode) == 0o444
+    assert place(src, tmp_path / "out" / "link", link=True) == LINKED
+    assert os.path.samefile(tmp_path / "out" / "link", src)

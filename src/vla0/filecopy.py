@@ -12,6 +12,7 @@ fails instead of writing through. Root ignores permissions: with links, never sa
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import os
 import shutil
@@ -35,8 +36,9 @@ def place(src: Path, dst: Path, link: bool = False) -> str:
         except OSError:  # another file system, or links not allowed: a copy instead
             pass
         else:
-            mode = os.stat(target).st_mode
-            os.chmod(target, stat.S_IMODE(mode) & ~(stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH))
+            mode = stat.S_IMODE(os.stat(target).st_mode)
+            with contextlib.suppress(OSError):  # another user's file (a shared hub cache): left as it is
+                os.chmod(target, mode & ~(stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH))
             return LINKED
     return copy_file(target, dst)
 
