@@ -517,7 +517,7 @@ def import_release(src: str, out: str | Path, copy: bool = False, cache_dir: str
 
     The weights are copied (reflinked where the file system can: ``vla0.filecopy``), so a later save
     into ``out`` cannot change the release or the hub cache. ``link`` hard-links them instead and makes
-    them read-only, the release's names too. ``copy`` is the default now, kept for old callers."""
+    them read-only, the release's names too. ``copy=True`` asks for the default (old callers pass it)."""
     if copy and link:
         raise UserError("--copy and --link contradict each other: give one (copying is the default)")
     release = find_release(resolve_source(src, cache_dir))

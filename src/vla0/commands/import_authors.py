@@ -18,8 +18,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="the vla0 checkpoint folder to write (new, or empty)")
     how = p.add_mutually_exclusive_group()
     how.add_argument("--copy", action="store_true",
-                     help="copy the weights (the default: reflinks where the file system can, else bytes); kept for "
-                          "old scripts")  # fmt: skip
+                     help="copy the weights (the default: reflinks where the file system can, else bytes); accepted for "
+                          "scripts that pass it")  # fmt: skip
     how.add_argument("--link", action="store_true",
                      help="hard-link the weights (no extra disk, same file system only) and make them read-only, the "
                           "release's (or hub cache's) files too: a later save into OUT would rewrite the release")  # fmt: skip
