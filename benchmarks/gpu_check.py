@@ -9,8 +9,10 @@
   2. FSDP on one process (torchrun, `--train.fsdp true`) on one repeated batch (no augmentation,
      no masking): the loss falls. CUDA only: vla0 refuses FSDP on the CPU, where the command line
      is only parsed.
-  3. Peak memory of one training step (loss + backward) with and without gradient checkpointing
-     (``torch.cuda.max_memory_allocated``). On the CPU both steps run and nothing is measured.
+  3. Peak memory of one training step (loss + backward, bf16 weights) with and without gradient
+     checkpointing (``torch.cuda.max_memory_allocated``), and what `vla0 train` adds to it (float32
+     weights and gradients under bf16 autocast, AdamW's two moments). On the CPU both steps run
+     and nothing is measured.
   4. Chunk latency of greedy, speculative (drafted from the previous chunk) and one-step decoding
      through ``vla0.policy.Policy``: median ms, forwards and generated tokens per chunk.
   5. Host-device syncs per chunk of each decoding, counted with ``torch.cuda.set_sync_debug_mode``.
@@ -40,7 +42,7 @@ import tempfile
 import time
 import traceback
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch: busy-waiting OpenMP threads starve neighbours
@@ -76,7 +78,6 @@ class Setup:
     fsdp_steps: int
     chunks: int  # timed chunks per decoding
     work: Path = Path(".")
-    figures: dict = field(default_factory=dict)
 
 
 def setup_for(args) -> Setup:
@@ -127,7 +128,9 @@ def in_process_model(s: Setup):
     if s.device == "cuda":
         vlm, processor = real_shapes(s.layers, "cuda")
         return VLA0Model(vlm, processor, policy_config(s, "qwen2.5-vl-3b-shapes"))
-    folder = base_model(s, s.work / "tiny-in-process", 0)
+    folder = s.work / "base-train"  # the tiny model check 1 trained from, if it got that far
+    if not (folder / "config.json").is_file():
+        folder = base_model(s, folder, 0)
     return VLA0Model.from_pretrained(str(folder), policy_config(s, str(folder)))
 
 
@@ -263,7 +266,10 @@ def check_memory(s: Setup, model) -> dict:
     same = math.isclose(losses[0], losses[1], rel_tol=1e-2)  # checkpointing recomputes, it changes no number
     out.update(ok=same and all(map(math.isfinite, losses)), losses=[round(v, 4) for v in losses])
     out["why"] = "" if out["ok"] else f"the loss with and without checkpointing differs: {losses}"
-    if s.device != "cuda":
+    if s.device == "cuda":  # what `vla0 train` adds: float32 weights with bf16 autocast, AdamW's two moments
+        params = sum(p.numel() for p in vlm.parameters())
+        out["vla0_train_adds_gib"] = round(params * (4 + 4 + 8 - 2 - 2) / GIB, 1)
+    else:
         out["skipped_figures"] = "peak memory needs CUDA (torch.cuda.max_memory_allocated); both steps ran"
     return out
 
