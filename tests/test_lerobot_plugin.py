@@ -2,15 +2,17 @@
 through vla0's loss, acts through vla0's decoding and ensembling, saves and loads back,
 `vla0 export lerobot` writes its folder, and it can act through `vla0 serve`.
 
+docs/lerobot.md's Python example runs as written, and its commands render headless.
 The slow tests run LeRobot's own commands as subprocesses: lerobot-train on a Meta-World
 dataset made by vla0's demo recorder, lerobot-eval in LeRobot's Meta-World env (episodes
-cut short by tests/lerobot_plugins/short_episodes.py: LeRobot fixes them at 500 steps),
-and lerobot-rollout driving a simulated SO-101-shaped arm that is a real LeRobot robot
+cut to 4 steps by the plugin's `python -m lerobot_policy_vla0.metaworld_steps --env.episode_length=4`:
+LeRobot fixes them at 500), and lerobot-rollout driving a simulated SO-101-shaped arm that is a real LeRobot robot
 plugin (tests/lerobot_plugins/lerobot_robot_sim_so101).
 """
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -26,6 +28,7 @@ from lerobot_policy_vla0.modeling_vla0 import CHECKPOINT_DIR, VLA0Policy
 from lerobot_policy_vla0.processor_vla0 import make_vla0_pre_post_processors
 
 ROOT = Path(__file__).resolve().parents[1]
+DOC = ROOT / "docs" / "lerobot.md"
 PLUGINS = Path(__file__).parent / "lerobot_plugins"
 BIN = Path(sys.executable).parent
 JOINT_LOW = [-100.0] * 5 + [0.0]
@@ -196,7 +199,9 @@ def test_instruction_override(trained_folder):
     batch = so101_batch(1, seed=3)
     images = {"front": batch["observation.images.front"][0], "wrist": batch["observation.images.wrist"][0]}
     chunk = policy.predict_action_chunk(batch)[0].numpy()
-    np.testing.assert_allclose(chunk, local.predict_chunk({"images": images, "instruction": "open the drawer"}), atol=1e-4)
+    np.testing.assert_allclose(
+        chunk, local.predict_chunk({"images": images, "instruction": "open the drawer"}), atol=1e-4
+    )
 
 
 def test_missing_camera_names_the_rename_map(trained_folder):
@@ -254,13 +259,61 @@ def test_acts_through_vla0_serve(trained_folder, tmp_path):
         assert remote.model is None and sum(p.numel() for p in remote.parameters()) == 0
         for step in range(3):
             batch = so101_batch(1, seed=step)
-            np.testing.assert_allclose(remote.select_action(batch).numpy(), local.select_action(batch).numpy(), atol=1e-5)
+            np.testing.assert_allclose(
+                remote.select_action(batch).numpy(), local.select_action(batch).numpy(), atol=1e-5
+            )
         remote.reset()
         local.reset()
         batch = so101_batch(1, seed=7)
         np.testing.assert_allclose(remote.select_action(batch).numpy(), local.select_action(batch).numpy(), atol=1e-5)
         np.testing.assert_allclose(remote.predict_action_chunk(batch).numpy(),
                                    local.predict_action_chunk(batch).numpy(), atol=1e-5)  # fmt: skip
+
+
+# -- docs/lerobot.md --------------------------------------------------------------------------------
+def doc_blocks(language: str) -> list[str]:
+    return re.findall(rf"```{language}\n(.*?)```", DOC.read_text(), flags=re.S)
+
+
+def test_the_docs_python_example_runs_and_needs_its_import(trained_folder, tmp_path):
+    """As written, in a fresh interpreter (nothing imported the plugin yet), on a policy folder."""
+    (example,) = [b for b in doc_blocks("python") if 'get_policy_class("vla0")' in b]
+    (tmp_path / "policies").mkdir()
+    (tmp_path / "policies" / "x").symlink_to(trained_folder[0])
+    env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
+    done = subprocess.run([sys.executable, "-c", example], cwd=tmp_path, capture_output=True, text=True, env=env)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.strip().splitlines()[-1] == "(1, 6)"
+    # without the import the doc names, LeRobot does not know the policy type
+    without = "\n".join(line for line in example.splitlines() if not line.startswith("import lerobot_policy_vla0"))
+    done = subprocess.run([sys.executable, "-c", without], cwd=tmp_path, capture_output=True, text=True, env=env)
+    assert done.returncode != 0 and "Unknown policy name 'vla0'" in done.stderr
+
+
+def test_the_docs_meta_world_commands_render_headless():
+    """Every lerobot-eval command of the page sets MUJOCO_GL (else mujoco.FatalError: gladLoadGL error)."""
+    commands = [b for b in doc_blocks("bash") if "--env.type=metaworld" in b]
+    for block in commands:
+        assert block.startswith("MUJOCO_GL=egl "), block
+    assert len(commands) >= 2 and any(
+        "-m lerobot_policy_vla0.metaworld_steps --env.episode_length=" in b for b in commands
+    )
+
+
+def test_metaworld_steps_brings_episode_length_to_lerobots_env(monkeypatch):
+    from lerobot_policy_vla0 import metaworld_steps
+
+    assert metaworld_steps.episode_length(["--env.type=metaworld", "--env.episode_length=4"]) == 4
+    assert metaworld_steps.episode_length(["--env.episode_length", "12", "--eval.n_episodes=2"]) == 12
+    assert metaworld_steps.episode_length(["--env.type=metaworld"]) is None
+    for bad in ("0", "ten", "-3"):
+        with pytest.raises(SystemExit, match="--env.episode_length must be a whole number of steps >= 1"):
+            metaworld_steps.episode_length([f"--env.episode_length={bad}"])
+    monkeypatch.setenv(metaworld_steps.STEPS_VARIABLE, "4")
+    env = metaworld_steps.MetaworldEnv(task="button-press-topdown-v3", obs_type="pixels_agent_pos")
+    assert env._max_episode_steps == 4 and env.task_description  # LeRobot's env, its episodes cut
+    monkeypatch.delenv(metaworld_steps.STEPS_VARIABLE)
+    assert metaworld_steps.MetaworldEnv(task="button-press-topdown-v3")._max_episode_steps == 500
 
 
 # -- LeRobot's commands, as subprocesses ----------------------------------------------------------
@@ -297,13 +350,14 @@ def test_lerobot_train_then_eval_in_metaworld(metaworld_demos, tiny_model_dir, t
 
     # LeRobot's Meta-World env names its one camera observation.image: map it to the policy's
     evaluation = tmp_path / "eval"
-    run([sys.executable, PLUGINS / "short_episodes.py", "lerobot.scripts.lerobot_eval", f"--policy.path={folder}",
+    done = run([sys.executable, "-m", "lerobot_policy_vla0.metaworld_steps", "--env.episode_length=4", f"--policy.path={folder}",
          "--env.type=metaworld", "--env.task=button-press-topdown-v3", "--eval.n_episodes=2", "--eval.batch_size=2",
          "--eval.use_async_envs=false", "--policy.device=cpu", "--policy.execute_steps=2", f"--output_dir={evaluation}",
-         '--rename_map={"observation.image": "observation.images.corner4"}'], env={"VLA0_TEST_EPISODE_STEPS": "4"})  # fmt: skip
+         '--rename_map={"observation.image": "observation.images.corner4"}'])  # fmt: skip
     info = json.loads((evaluation / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 2
     assert len(info["per_task"][0]["metrics"]["successes"]) == 2
+    assert "Running rollout with at most 4 steps" in done.stderr  # --env.episode_length reached the env
 
 
 @pytest.mark.slow

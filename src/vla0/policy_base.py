@@ -6,6 +6,11 @@
 
 ``obs`` is the dict described in ``vla0.keys``. Runners only ever call ``reset`` and
 ``act``, so a policy can equally be a local model, a scripted expert or a remote server.
+
+The episode stream is written once, here: ``ChunkPolicy.act`` (ensembling, queued actions, the
+previous chunk that drafts the next). A local ``Policy`` is one stream; ``EpisodeStream`` is one
+stream of a shared model whose chunks come batched (``vla0 serve``, vectorised evaluation, the
+LeRobot plugin), and ``refill`` makes that batched call for the streams that need a chunk.
 """
 
 from __future__ import annotations
@@ -66,15 +71,41 @@ class ChunkPolicy:
 
 class EpisodeStream(ChunkPolicy):
     """One episode stream of a shared model: its ensembler, queued actions and previous chunk.
-    Its chunks come from a batched call made elsewhere (``vla0 serve``, vectorised evaluation):
-    set ``chunk`` (and ``took(text)``) just before an ``act`` that ``needs_chunk``."""
+    Its chunks come from a batched call made elsewhere (``refill``, ``vla0 serve``): ``give(chunk,
+    text)`` (or set ``chunk`` and call ``took(text)``) just before an ``act`` that ``needs_chunk``."""
 
     def __init__(self, ensemble: EnsembleConfig | None = None):
         super().__init__(ensemble)
         self.chunk: np.ndarray | None = None
 
+    def give(self, chunk: np.ndarray, text: str | None) -> None:
+        """The chunk the next ``act`` ensembles, and the text it was decoded from (drafts the next one)."""
+        self.chunk = chunk
+        self.took(text)
+
     def predict_chunk(self, obs: dict, steps: int | None = None) -> np.ndarray:
-        return self.chunk
+        # each chunk is used once: a stream that was given none must not replay its last one
+        chunk, self.chunk = self.chunk, None
+        if chunk is None:
+            raise RuntimeError("this EpisodeStream needs a chunk: give() it one before act() when needs_chunk")
+        return chunk
+
+
+def refill(policy, streams: list[EpisodeStream], observations: list[dict]) -> list[int]:
+    """Give every stream that ``needs_chunk`` its next chunk, all from one ``policy.predict_chunks`` call
+    on the streams' observations; then ``streams[i].act(observations[i])`` is each stream's action.
+
+    The call asks for ``policy.act_steps()`` timesteps (one-step decoding without ensembling, as
+    ``Policy.act``) and drafts each row from its own stream's previous chunk. Returns the indices
+    of the refilled streams: the rows of the policy's ``last_texts`` / ``last_results`` / ``last_stats``."""
+    need = [i for i, stream in enumerate(streams) if stream.needs_chunk]
+    if need:
+        steps = policy.act_steps()
+        chunks = policy.predict_chunks([observations[i] for i in need], steps=steps,
+                                       previous=[streams[i].previous() for i in need])  # fmt: skip
+        for i, chunk, text in zip(need, chunks, policy.last_texts):
+            streams[i].give(chunk, text)
+    return need
 
 
 class ZeroPolicy(ChunkPolicy):

@@ -2,8 +2,14 @@
 
   forward(batch) -> (loss, info)       vla0's cross-entropy on the action text (lerobot-train)
   predict_action_chunk(batch) -> [B, H, D]   one constrained greedy decode per sample
-  select_action(batch) -> [B, D]       the chunks ensembled per sample by vla0's ActionEnsembler
+  select_action(batch) -> [B, D]       one vla0 episode stream per sample (``vla0.policy_base``)
   reset()                              a new episode: clears the ensembling of every sample
+
+Acting is vla0's own episode stream, the one ``Policy.act``, ``vla0 serve`` and ``vla0 eval
+--num-envs`` run: the samples whose queue ran dry share one batched decode that asks only for the
+timesteps they will execute (``Policy.act_steps``). A trained folder loads through
+``Policy.from_pretrained`` on the config's device, so ``lerobot-eval`` acts in the dtype ``vla0
+eval`` does (bf16 on CUDA); ``lerobot-train`` (which passes the dataset) fine-tunes float32 weights.
 
 A policy folder is LeRobot's layout with the vla0 checkpoint inside it:
 
@@ -14,12 +20,14 @@ A policy folder is LeRobot's layout with the vla0 checkpoint inside it:
 
 With ``server_url`` set the policy holds no model: each sample of the batch is one
 connection to a ``vla0 serve`` server (``vla0.client.PolicyClient``), which ensembles
-server-side, per connection.
+server-side, per connection. The connections are asked at once (one thread each), so the
+server batches them into one model call as it does any concurrent clients.
 """
 
 from __future__ import annotations
 
 import logging
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -29,11 +37,10 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_policy_vla0.configuration_vla0 import VLA0Config
 from lerobot_policy_vla0.observations_vla0 import target_actions, to_observations, to_wire
-from vla0.config import PolicyConfig
-from vla0.ensemble import ActionEnsembler
 from vla0.keys import INSTRUCTION
 from vla0.model import VLA0Model
 from vla0.policy import Policy
+from vla0.policy_base import EpisodeStream, refill
 
 CHECKPOINT_DIR = "vla0"  # the vla0 checkpoint inside a LeRobot policy folder
 logger = logging.getLogger(__name__)
@@ -61,14 +68,6 @@ def action_range(stats: dict | None, allow_constant_dims: bool) -> tuple[np.ndar
     return low, high
 
 
-class _Stream:
-    """One sample's episode: vla0's ensembler and the actions queued from its newest chunk."""
-
-    def __init__(self, policy: VLA0Policy):
-        self.ensembler = ActionEnsembler(policy.config.ensemble())
-        self.queue: list[np.ndarray] = []
-
-
 class VLA0Policy(PreTrainedPolicy):
     config_class = VLA0Config
     name = "vla0"
@@ -79,30 +78,35 @@ class VLA0Policy(PreTrainedPolicy):
         config.validate_features()
         self.model: VLA0Model | None = None
         self.vlm = None
+        self._local: Policy | None = None
         if not config.server_url:  # else: no model here, one PolicyClient per sample (see _clients_for)
             if checkpoint is not None:  # a trained policy: its own config and weights
-                policy_config = PolicyConfig.load(checkpoint)
-                config.adopt(policy_config)
-                source = str(checkpoint)
+                # acting (lerobot-eval, lerobot-rollout): vla0's own device and dtype choice, so both evaluators
+                # score the same numbers; lerobot-train passes its dataset and fine-tunes float32 weights (its
+                # mixed precision casts the compute), as it trains a fresh policy
+                dtype = torch.float32 if dataset_meta is not None else None
+                self._local = Policy.from_pretrained(checkpoint, config.ensemble(), device=config.device, dtype=dtype)
+                self.model = self._local.model
+                config.adopt(self.model.config)
+                self.model.config.ensemble = config.ensemble()
             else:  # a fresh policy for lerobot-train: the base VLM and the dataset's statistics
                 low, high = action_range(dataset_stats, config.allow_constant_dims)
                 s_low = s_high = None
                 if config.use_state:
                     s_low, s_high = _stat(dataset_stats, OBS_STATE, "min"), _stat(dataset_stats, OBS_STATE, "max")
                 policy_config = config.to_policy_config(low, high, s_low, s_high)
-                source = config.base_model
-            policy_config.ensemble = config.ensemble()
-            self.model = VLA0Model.from_pretrained(source, policy_config)
+                self.model = VLA0Model.from_pretrained(config.base_model, policy_config)
             self.vlm = self.model.vlm  # a submodule: LeRobot's optimiser, .to(device) and state_dict see it
         self._camera_keys = config.camera_keys  # LeRobot's keys of the images the prompt shows, in order
-        self._streams: list = []  # per sample of the batch: a _Stream, or a PolicyClient in server mode
+        self._streams: list = []  # per sample of the batch: an EpisodeStream, or a PolicyClient in server mode
+        self._threads: tuple[int, ThreadPoolExecutor] | None = None  # server mode: (workers, pool), one per connection
 
     @property
     def local(self) -> Policy:
         """The vla0 ``Policy`` around this model (decode counters, repaired outputs)."""
         if self.model is None:
             raise RuntimeError("this policy acts through a server (policy.server_url); it has no local model")
-        if getattr(self, "_local", None) is None:
+        if self._local is None:
             self._local = Policy(self.model, self.config.ensemble())
         return self._local
 
@@ -180,11 +184,23 @@ class VLA0Policy(PreTrainedPolicy):
             self._streams.append(PolicyClient(self.config.server_url, token=self.config.server_token))
         return self._streams[:n]
 
+    def _ask_server(self, observations: list[dict], ask) -> list:
+        """``ask(client, wire_obs)`` on every sample's connection at once: requests that wait on the server
+        together are decoded in one batch there (asked in turn, each would be a batch of one)."""
+        clients, wires = self._clients_for(len(observations)), [to_wire(o) for o in observations]
+        if len(clients) == 1:
+            return [ask(clients[0], wires[0])]
+        if self._threads is None or self._threads[0] < len(clients):
+            if self._threads is not None:
+                self._threads[1].shutdown()
+            self._threads = (len(clients), ThreadPoolExecutor(len(clients), thread_name_prefix="vla0-client"))
+        return list(self._threads[1].map(ask, clients, wires))
+
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict, **kwargs) -> torch.Tensor:
         observations = self._observations(batch)
         if self.model is None:
-            chunks = [c.predict_chunk(to_wire(o)) for c, o in zip(self._clients_for(len(observations)), observations)]
+            chunks = self._ask_server(observations, lambda client, obs: client.predict_chunk(obs))
         else:
             chunks = self.local.predict_chunks(observations)
         return torch.as_tensor(np.stack(chunks), dtype=torch.float32)
@@ -192,17 +208,11 @@ class VLA0Policy(PreTrainedPolicy):
     @torch.no_grad()
     def select_action(self, batch: dict, **kwargs) -> torch.Tensor:
         observations = self._observations(batch)
-        n = len(observations)
         if self.model is None:
-            actions = [c.act(to_wire(o)) for c, o in zip(self._clients_for(n), observations)]
+            actions = self._ask_server(observations, lambda client, obs: client.act(obs))
             return torch.as_tensor(np.stack(actions), dtype=torch.float32)
-        if len(self._streams) != n:  # a new episode, or another number of environments
-            self._streams = [_Stream(self) for _ in range(n)]
-        need = [i for i, s in enumerate(self._streams) if not s.queue]
-        if need:  # one batched generate call for every sample whose queue ran dry
-            chunks = self.local.predict_chunks([observations[i] for i in need])
-            for i, chunk in zip(need, chunks):
-                self._streams[i].queue = list(self._streams[i].ensembler.add(chunk))
-        actions = [s.queue.pop(0) for s in self._streams]
+        if len(self._streams) != len(observations):  # a new episode, or another number of environments
+            self._streams = [EpisodeStream(self.local.ensembler.config) for _ in observations]
+        refill(self.local, self._streams, observations)  # one batched decode for the samples whose queue ran dry
+        actions = [stream.act(obs) for stream, obs in zip(self._streams, observations)]
         return torch.as_tensor(np.stack(actions), dtype=torch.float32)
-
