@@ -316,6 +316,25 @@ def test_metaworld_steps_brings_episode_length_to_lerobots_env(monkeypatch):
     assert metaworld_steps.MetaworldEnv(task="button-press-topdown-v3")._max_episode_steps == 500
 
 
+@pytest.mark.slow
+def test_metaworld_steps_reaches_the_async_env_processes():
+    """--eval.use_async_envs=true: LeRobot builds the envs in fresh processes (forkserver)."""
+    code = (
+        "import gymnasium as gym\n"
+        "import lerobot.envs.metaworld as metaworld\n"
+        "from lerobot_policy_vla0 import metaworld_steps\n"
+        "metaworld_steps.cut_episodes(7)\n"
+        "envs = metaworld.create_metaworld_envs('button-press-topdown-v3', 2, {'obs_type': 'pixels_agent_pos'},\n"
+        "                                       gym.vector.AsyncVectorEnv)\n"
+        "(env,) = envs['button-press-topdown-v3'].values()\n"
+        "env.reset(seed=0)\n"
+        "print('steps', env.call('_max_episode_steps'))\n"
+        "env.close()\n"
+    )
+    done = run([sys.executable, "-c", code])
+    assert "steps (7, 7)" in done.stdout, done.stdout[-2000:]
+
+
 # -- LeRobot's commands, as subprocesses ----------------------------------------------------------
 @pytest.fixture(scope="module")
 def metaworld_demos(tmp_path_factory):

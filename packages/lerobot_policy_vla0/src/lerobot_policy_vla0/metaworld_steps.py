@@ -49,12 +49,17 @@ def episode_length(argv: list[str]) -> int | None:
     return None
 
 
+def cut_episodes(steps: int) -> None:
+    """From now on, LeRobot's Meta-World envs (in this process and the env processes it starts) end at ``steps``."""
+    os.environ[STEPS_VARIABLE] = str(steps)
+    metaworld.MetaworldEnv = MetaworldEnv  # create_metaworld_envs builds every env through this name
+
+
 def main(argv: list[str] | None = None) -> int | None:
     argv = list(sys.argv[1:] if argv is None else argv)
     steps = episode_length(argv)
     if steps is not None:
-        os.environ[STEPS_VARIABLE] = str(steps)
-        metaworld.MetaworldEnv = MetaworldEnv  # create_metaworld_envs builds every env through this name
+        cut_episodes(steps)
     from lerobot.scripts import lerobot_eval
 
     sys.argv = [sys.argv[0], *argv]  # lerobot-eval's parser reads sys.argv

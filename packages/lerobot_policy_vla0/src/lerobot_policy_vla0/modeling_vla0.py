@@ -9,7 +9,7 @@ Acting is vla0's own episode stream, the one ``Policy.act``, ``vla0 serve`` and 
 --num-envs`` run: the samples whose queue ran dry share one batched decode that asks only for the
 timesteps they will execute (``Policy.act_steps``). A trained folder loads through
 ``Policy.from_pretrained`` on the config's device, so ``lerobot-eval`` acts in the dtype ``vla0
-eval`` does (bf16 on CUDA); ``lerobot-train`` (which passes the dataset) fine-tunes float32 weights.
+eval`` does; ``lerobot-train`` (which passes the dataset) fine-tunes float32 weights.
 
 A policy folder is LeRobot's layout with the vla0 checkpoint inside it:
 
