@@ -103,7 +103,8 @@ def test_one_short_episode_per_suite_real_sim(tmp_path):
     assert set(payload) == {"meta", "summary", "episodes"}
     assert payload["meta"]["settings"] == {"policy": "ZeroPolicy", "ensemble": "none", "execute_steps": 1,
                                            "max_chunks": 8, "seed": 7, "seed_every_episode": False,
-                                           "settle_steps": 10, "fast_render": True, "max_steps": 3}  # fmt: skip
+                                           "settle_steps": 10, "fast_render": True, "max_steps": 3,
+                                           "shard_layout": "tasks"}  # fmt: skip
     assert payload["meta"]["paper"] == L.PAPER_ROW
     assert payload["meta"]["table"] == {
         "Spatial": 0.0,
@@ -224,28 +225,67 @@ def test_resume_after_kill_runs_each_episode_once(tmp_path):
         L.run(second, "libero_spatial", tasks="0", episodes=5, out_dir=tmp_path, max_steps=4, env_factory=FakeEnv)
 
 
-def test_shards_partition_and_merge_equal_one_run(tmp_path):
+def trace(env) -> list:
+    """An env's calls as plain lists (set_init_state carries an array)."""
+    return [(c[0], *(np.asarray(a).tolist() for a in c[1:])) for c in env.calls]
+
+
+def test_shards_play_whole_tasks_and_merge_equal_one_run(tmp_path):
+    """A task's env is seeded once, so an episode follows the ones before it in that env: a shard
+    plays whole tasks, every episode in order, and each task's env gets exactly the calls it gets
+    in one run (the same history); the layout is recorded and merge joins the shards."""
     tasks = L.resolve_tasks("libero_spatial,libero_10", "0,2")
     items = L.work_items(tasks, 3)
     shards = [L.work_items(tasks, 3, (i, 3)) for i in range(3)]
     assert len(items) == 12
     assert sorted(map(str, [item for shard in shards for item in shard])) == sorted(map(str, items))
-    assert all(len(s) == 4 for s in shards)
+    for shard in shards:
+        by_task = {}
+        for task, episode in shard:
+            by_task.setdefault(task, []).append(episode)
+        assert by_task and all(episodes == [0, 1, 2] for episodes in by_task.values())
+    assert [len(s) for s in shards] == [6, 3, 3]  # tasks 0 and 3, 1, 2
+    independent = [L.work_items(tasks, 3, (i, 3), whole_tasks=False) for i in range(3)]
+    assert all(len(s) == 4 for s in independent)  # --seed-every-episode: (task, episode) round robin
 
-    kw = {"suites": "libero_spatial,libero_10", "tasks": "0,2", "episodes": 3, "max_steps": 3, "env_factory": FakeEnv}
-    whole = L.run(CountingPolicy(), out_dir=tmp_path / "whole", **kw)
+    envs: dict = {}
+
+    def factory(run):
+        def make(task):
+            env = envs.setdefault(run, {})[(task.suite, task.index)] = FakeEnv(task)
+            return env
+
+        return make
+
+    kw = {"suites": "libero_spatial,libero_10", "tasks": "0,2", "episodes": 3, "max_steps": 3}
+    whole = L.run(CountingPolicy(), out_dir=tmp_path / "whole", env_factory=factory("whole"), **kw)
     for i in range(3):
-        L.run(CountingPolicy(), out_dir=tmp_path / f"s{i}", shard=(i, 3), **kw)
+        L.run(CountingPolicy(), out_dir=tmp_path / f"s{i}", shard=(i, 3), env_factory=factory(i), **kw)
+    in_shards = {key: env for i in range(3) for key, env in envs[i].items()}
+    assert in_shards.keys() == envs["whole"].keys()
+    for key, env in envs["whole"].items():
+        assert trace(in_shards[key]) == trace(env), key
+    assert json.loads((tmp_path / "s1/run.json").read_text())["shard_layout"] == "tasks"
     merged = L.merge([tmp_path / f"s{i}" for i in range(3)], tmp_path / "merged")
     assert merged == whole and 0 < whole["suites"]["libero_spatial"]["successes"] < 6  # the fake mixes outcomes
     assert (tmp_path / "merged/results.md").read_text() == (tmp_path / "whole/results.md").read_text()
     assert len(lines(tmp_path / "merged")) == 12
 
+    kw["env_factory"] = FakeEnv
     L.run(CountingPolicy(), out_dir=tmp_path / "other", fast_render=False, **{**kw, "max_steps": 2})
     with pytest.raises(UserError, match="other settings than .*max_steps was 3, now 2"):
         L.merge([tmp_path / "s0", tmp_path / "other"], tmp_path / "bad")
-    with pytest.raises(UserError, match="not a LIBERO output folder"):
+    L.run(CountingPolicy(), out_dir=tmp_path / "every", shard=(1, 3), seed_every_episode=True, **kw)
+    with pytest.raises(UserError, match=r"seed_every_episode was False, now True \(and shard_layout\)"):
+        L.merge([tmp_path / "s0", tmp_path / "every"], tmp_path / "bad")  # another layout
+    settings = json.loads((tmp_path / "s2/run.json").read_text())
+    del settings["shard_layout"]  # as an older vla0 wrote it: its shards held single episodes of a task
+    (tmp_path / "s2/run.json").write_text(json.dumps(settings))
+    with pytest.raises(UserError, match="s2 was made by an older vla0, whose --shard dealt single episodes"):
+        L.merge([tmp_path / "s2"], tmp_path / "bad")
+    with pytest.raises(UserError, match="not an output folder of vla0 eval"):
         L.merge([tmp_path / "nowhere"], tmp_path / "bad")
+    assert not (tmp_path / "bad").exists()
 
 
 # ---------------------------------------------------------------- init states
@@ -347,14 +387,14 @@ def test_cli_parses_and_rejects_bad_checkpoints(tmp_path):
 def test_cli_zero_policy_shards_and_merge(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(L, "make_env", FakeEnv)
     for i in range(2):
-        argv = ["eval", "libero", "--policy", "zero", "--suites", "libero_object", "--tasks", "0", "--episodes", "2"]
+        argv = ["eval", "libero", "--policy", "zero", "--suites", "libero_object", "--tasks", "0,1", "--episodes", "2"]
         args = _parse([*argv, "--max-steps", "3", "--shard", f"{i}/2", "--out", str(tmp_path / f"s{i}")])
         assert args.func(args) == 0
-        assert len(lines(tmp_path / f"s{i}")) == 1
+        assert [json.loads(x)["extra"]["task_index"] for x in lines(tmp_path / f"s{i}")] == [i, i]  # a whole task
     args = _parse(["eval", "merge", str(tmp_path / "s0"), str(tmp_path / "s1"), "--out", str(tmp_path / "m")])
     assert args.func(args) == 0
     assert "| VLA-0 (paper) | 97.0 |" in capsys.readouterr().out
-    assert json.loads((tmp_path / "m/results.json").read_text())["summary"]["episodes"] == 2
+    assert json.loads((tmp_path / "m/results.json").read_text())["summary"]["episodes"] == 4
 
 
 def test_cli_runs_a_vla0_checkpoint(tiny_model, tmp_path, monkeypatch, capsys):

@@ -1,10 +1,12 @@
-"""vla0 eval libero / vla0 eval merge: the LIBERO protocol (see ``vla0.sim.libero``).
+"""vla0 eval libero / vla0 eval merge: the LIBERO protocol (see ``vla0.sim.libero``), and the join of
+output folders (shards) of ``vla0 eval libero`` or ``vla0 eval metaworld`` into one new folder.
 
 vla0 eval libero --policy runs/x/checkpoints/last --suites libero_spatial,libero_object,libero_goal,libero_10
 vla0 eval libero --policy CKPT --shard 3/16 --out runs/libero/shard03     # one job of an array
 vla0 eval libero --policy CKPT --num-envs 8     # 8 simulator processes, one batched decode call per step
 vla0 eval libero --policy CKPT --num-envs 2 --policy-per-env   # a small model on a CPU: a copy decodes in each
 vla0 eval merge runs/libero/shard* --out runs/libero/all
+vla0 eval merge runs/mw-eval/shard* --out runs/mw-eval/all     # Meta-World shards: the same checks
 
 Ensembling follows the checkpoint (``--ensemble``, ``--execute-steps``, ``--max-chunks``
 override it), as in ``vla0 eval metaworld``.
@@ -54,9 +56,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--device", default=None, help="torch device for the model (default cuda if available)")
     p.set_defaults(func=run_libero)
 
-    m = sub.add_parser("merge", help="merge LIBERO output folders (shards) into one table")
-    m.add_argument("dirs", nargs="+", help="output folders of vla0 eval libero")
-    m.add_argument("--out", required=True, help="folder for the merged episodes.jsonl, results.json, results.md")
+    m = sub.add_parser("merge", help="merge LIBERO or Meta-World output folders (shards) into one table",
+                       description="Join output folders of vla0 eval libero or vla0 eval metaworld: they must hold "
+                                   "the same run.json, no episode may be in two of them, and --out must be new.")  # fmt: skip
+    m.add_argument("dirs", nargs="+", help="output folders of vla0 eval libero, or of vla0 eval metaworld")
+    m.add_argument("--out", required=True,
+                   help="a new folder for the merged run.json, episodes.jsonl, results.json, results.md "
+                        "(a folder that holds results is refused)")  # fmt: skip
     m.set_defaults(func=run_merge)
 
 
@@ -118,9 +124,12 @@ def run_libero(args: argparse.Namespace) -> int:
 
 
 def run_merge(args: argparse.Namespace) -> int:
-    from vla0.sim import libero
+    from vla0.sim import libero, metaworld
+    from vla0.sim.merge import read_settings
 
-    summary = libero.merge(args.dirs, args.out)
+    # the first folder says which simulator's table to write; each merge refuses the other's folders
+    simulator = metaworld if read_settings(args.dirs[0]).get("suite") == metaworld.SUITE else libero
+    summary = simulator.merge(args.dirs, args.out)
     print((Path(args.out) / "results.md").read_text().split("\n\n## Per task")[0])
     print(f"{summary['episodes']} episodes from {len(args.dirs)} folders merged into {args.out}")
     return 0

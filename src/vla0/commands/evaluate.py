@@ -8,8 +8,8 @@
 A rerun with the same ``--out`` skips finished episodes. ``--num-envs N`` steps N simulator
 processes and batches their observations into one decode call per step (the same results);
 ``--shard i/n`` (default: from torchrun's RANK/WORLD_SIZE or a SLURM array's
-SLURM_ARRAY_TASK_ID/SLURM_ARRAY_TASK_COUNT) plays every n-th episode. ``vla0.commands.eval_libero``
-adds ``libero`` and ``merge``.
+SLURM_ARRAY_TASK_ID/SLURM_ARRAY_TASK_COUNT) plays every n-th episode; ``vla0 eval merge`` joins the
+shards' folders. ``vla0.commands.eval_libero`` adds ``libero`` and ``merge``.
 """
 
 from __future__ import annotations
@@ -80,7 +80,9 @@ def add_parallel_flags(p) -> None:
                    help="simulator processes stepped at once; a checkpoint decodes their observations in one "
                         "batched call per step; the same per-episode results as 1 (default %(default)s)")
     p.add_argument("--shard", default=None,
-                   help="i/n: play every n-th (task, episode) from i. Default: RANK/WORLD_SIZE when set (torchrun), "
+                   help="i/n: this process's part (LIBERO: every n-th task from i, all its episodes in order; with "
+                        "--seed-every-episode, and in Meta-World, every n-th (task, episode) from i); join the "
+                        "shards' folders with vla0 eval merge. Default: RANK/WORLD_SIZE when set (torchrun), "
                         "else SLURM_ARRAY_TASK_ID/SLURM_ARRAY_TASK_COUNT (a SLURM job array, less "
                         "SLURM_ARRAY_TASK_MIN), else 0/1; the shard used and where it came from are printed")
     p.add_argument("--policy-per-env", action="store_true",

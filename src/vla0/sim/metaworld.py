@@ -6,6 +6,7 @@
   load_demos_meta(dataset)        the record of a demo dataset (``vla0.sim.metaworld_demos`` writes them)
   MetaWorldSim                    the environment side of ``vla0.sim.runner``'s episode loop
   run(policy, ...) -> summary     the runner contract of ``vla0.sim.results``
+  merge(dirs, out) -> summary     shards' folders joined into a new one (``vla0.sim.merge``)
 
 Seeding. In Meta-World 3.1.1 ``env.reset(seed=...)`` ignores its seed, so an episode is
 identified by the seed its env was *built* with: every episode gets a fresh
@@ -38,6 +39,7 @@ from vla0.ensemble import EnsembleConfig
 from vla0.errors import UserError
 from vla0.keys import IMAGES, INSTRUCTION, STATE
 from vla0.policy_base import ChunkPolicy
+from vla0.sim.merge import merge_folders
 from vla0.sim.results import write_results
 from vla0.sim.runner import WorkItem, decode_rates, policy_identity, run_episodes
 
@@ -474,10 +476,26 @@ def run(policy, tasks: str | Sequence[str], episodes: int, seeds: Sequence[int] 
     items = [WorkItem(SUITE, task, episode, seed, max_steps, (task, seed))
              for task in tasks for episode, seed in enumerate(seeds)][i::n]  # fmt: skip
 
-    def write(results):
-        return write_results(out_dir, results, meta={**identity, "decode": decode_rates(results)})
-
     what = "vla0 eval metaworld" + (f" (shard {i}/{n})" if n > 1 else "")
+    write = lambda results: write_metaworld_results(out_dir, results, identity)
     return run_episodes(MetaWorldSim(image_size, render_cameras, full_state), policy, items, out_dir, identity,
                         what=what, write=write, video=video, video_dir=video_dir, progress=progress,
                         num_envs=num_envs, video_episodes=video_episodes, policy_per_env=policy_per_env)  # fmt: skip
+
+
+def write_metaworld_results(out_dir: str | Path, results: list, identity: dict) -> dict:
+    """results.json (the folder's identity and decode rates as ``meta``, the summary, every episode)
+    and results.md; return the summary."""
+    return write_results(out_dir, results, meta={**identity, "decode": decode_rates(results)})
+
+
+def merge(dirs: Sequence[str | Path], out_dir: str | Path) -> dict:
+    """Join the logs of Meta-World output folders (shards of ``shard=(i, n)``, or runs of other tasks)
+    into the new folder ``out_dir``, with the checks of ``vla0.sim.merge`` (equal settings, each
+    episode once, nothing overwritten); return the summary."""
+
+    def check(folder: Path, settings: dict) -> None:
+        if settings.get("suite") != SUITE:
+            raise UserError(f"{folder} is not a Meta-World output folder (its run.json has no suite {SUITE!r})")
+
+    return merge_folders(dirs, out_dir, write_metaworld_results, check=check)

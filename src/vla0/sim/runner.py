@@ -26,7 +26,8 @@ the workers.
 WORLD_SIZE, or a SLURM array's SLURM_ARRAY_TASK_ID and SLURM_ARRAY_TASK_COUNT) when it is not given.
 
 An output folder belongs to what produced it: ``identity`` (the policy's name or
-checkpoint digest and every setting that changes results) is written to ``run.json`` on
+checkpoint digest, its model's device type and dtype, and every setting that changes
+results) is written to ``run.json`` on
 the first run, and a later run whose identity differs is refused with the first field
 that differs, so that episodes of two policies are never counted together. One writer
 at a time: the folder is locked (``vla0.lock.FolderLock``) for the whole run.
@@ -55,7 +56,7 @@ import numpy as np
 from vla0.errors import UserError
 from vla0.lock import FolderLock
 from vla0.records import differing_fields, read_record, write_record
-from vla0.sim.results import EpisodeLog, EpisodeResult
+from vla0.sim.results import EPISODES_FILE, EpisodeLog, EpisodeResult
 
 IDENTITY_FILE = "run.json"
 # kept by vla0.policy.Policy: chunks and their repairs, then the decode statistics (vla0.decode.DecodeStats)
@@ -119,14 +120,28 @@ def checkpoint_identity(folder: str | Path) -> dict:
 
 
 def policy_identity(policy) -> dict:
-    """The name of a policy passed as an object (or a factory), and its ensembling."""
+    """The name of a policy passed as an object (or a factory), its ensembling, and for a model
+    policy where its weights live and in what precision (``model_placement``)."""
     one = policy if hasattr(policy, "act") else None
     name = getattr(policy, "__qualname__", None) or type(policy).__qualname__
     identity = {"policy": name}
     config = getattr(getattr(one, "ensembler", None), "config", None)
     if config is not None:
         identity.update(ensemble_identity(config))
+    identity.update(model_placement(one))
     return identity
+
+
+def model_placement(policy) -> dict:
+    """``{"device": "cuda", "dtype": "bfloat16"}`` of a policy's model (``policy.model.vlm``'s first
+    parameter); {} for a policy without one (scripted, served: the server's is not known here).
+    bf16 on a GPU and fp32 on a CPU decode different actions, so their episodes never share a folder.
+    The device's type only: under torchrun every rank has its own cuda:N, and the shards must merge."""
+    vlm = getattr(getattr(policy, "model", None), "vlm", None)
+    parameter = next(vlm.parameters(), None) if hasattr(vlm, "parameters") else None
+    if parameter is None:
+        return {}
+    return {"device": parameter.device.type, "dtype": str(parameter.dtype).removeprefix("torch.")}
 
 
 def ensemble_identity(config) -> dict:
@@ -218,7 +233,8 @@ def run_episodes(sim: Simulator, policy, items: Sequence[WorkItem], out_dir: str
                  what: str, write: Callable[[list[EpisodeResult]], Any] | None = None, video: bool = False,
                  video_dir: str | Path | None = None, progress: bool = True, num_envs: int = 1,
                  video_episodes: int | None = None, policy_per_env: bool = False):
-    """Play every item not yet in ``out_dir``'s log; return ``write(results)`` (default: the results).
+    """Play every item not yet in ``out_dir``'s log; return ``write(results)`` (default: the results),
+    ``results`` being those of ``items`` (``asked_results``), not every episode the folder holds.
 
     Videos go to ``video_dir`` (default ``out_dir/videos``), named by ``sim.video_name``; with
     ``video_episodes`` only episodes whose index is below it get one (the first N of each task).
@@ -267,12 +283,25 @@ def run_episodes(sim: Simulator, policy, items: Sequence[WorkItem], out_dir: str
                 _play_serially(sim, policy, per_task, todo, record, bar, videos)
         finally:
             bar.close()
-        results = log.read()
+        results = asked_results(out, items, log.read())
         returned = write(results) if write is not None else results
     rates = decode_rates(results)
     if rates is not None:
         print(rates_line(rates), flush=True)
     return returned
+
+
+def asked_results(out: Path, items: Sequence[WorkItem], logged: Sequence[EpisodeResult]) -> list[EpisodeResult]:
+    """The results of exactly the episodes asked for, in their order: a rerun with fewer episodes
+    (or tasks) than the folder holds reports what it asked, not the folder's larger count. The log
+    keeps every episode (``vla0 eval merge`` joins logs); a line says how many were left out."""
+    by_key = {r.key: r for r in logged}
+    results = [by_key[item.key] for item in items if item.key in by_key]
+    others = len(by_key) - len(results)
+    if others:
+        print(f"{out} also holds {others} episodes this run did not ask for: results.json counts the "
+              f"{len(results)} asked ({EPISODES_FILE} keeps all)", flush=True)  # fmt: skip
+    return results
 
 
 def _play_serially(sim: Simulator, policy, per_task: bool, todo: Sequence[WorkItem], record, bar, videos):
