@@ -445,7 +445,7 @@ def run(policy, tasks: str | Sequence[str], episodes: int, seeds: Sequence[int] 
     folder's identity: a folder made by another policy or other settings is refused.
     Videos go to ``video_dir`` (default ``out_dir/videos``); ``video_episodes`` N: of the first N
     episodes of each task only (default: every episode). ``shard=(i, n)`` plays every n-th
-    (task, episode) from i, as LIBERO's; ``num_envs`` > 1 plays that many episodes at once in
+    (task, episode) from i (the episodes are independent; ``merge`` joins the shards); ``num_envs`` > 1 plays that many episodes at once in
     simulator processes, with the same results (``vla0.sim.runner``); ``policy_per_env``: a model
     policy decodes in each of them rather than in batches here.
     """
