@@ -45,7 +45,7 @@ def test_samples_have_future_actions_padding_and_stats(dataset):
     assert info.cameras == ["observation.images.front", "observation.images.wrist"]
     assert info.train_episodes == [0, 1] and info.val_episodes == [2]
     np.testing.assert_allclose(info.action_low, [0, 0, np.sin(np.arange(12)).min(), 0], atol=1e-6)
-    np.testing.assert_allclose(info.action_high, [1.1, 2, np.sin(np.arange(12)).max(), 5.5], atol=1e-6)
+    np.testing.assert_allclose(info.action_high, [1.1, 1, np.sin(np.arange(12)).max(), 5.5], atol=1e-6)  # episodes 0, 1
     frames = open_frames(info, horizon=4)
     first = to_sample(frames[0], info)
     np.testing.assert_allclose(first["actions"], [ramp(0, t) for t in range(4)], atol=1e-6)
@@ -54,6 +54,30 @@ def test_samples_have_future_actions_padding_and_stats(dataset):
     assert first["instruction"] == "task number 0" and first["state"].shape == (3,)
     assert set(first["images"]) == set(info.cameras)
     assert list(frames_of(ds, [1])) == list(range(12, 24))
+
+
+def test_statistics_come_from_the_training_episodes_only(tmp_path):
+    """The codec's min..max (and the state's) are those of the training episodes: not of the held-out
+    episodes (the last N) nor of the short ones dropped; the split itself stays the last N."""
+
+    def actions(e, t):  # episode 1 (short, dropped) and 3 (held out) reach far outside episodes 0 and 2
+        return [t / 10 + 100 * (e in (1, 3)), -50.0 * (e == 3) - t]
+
+    root = make_dataset(tmp_path / "d", lengths=[6, 2, 6, 6], dims=2, action_fn=actions)
+    cfg = DataConfig(dataset=str(root), val_episodes=1, drop_short_episodes=True)
+    ds, info = open_dataset(cfg, None, horizon=4, with_state=True)
+    assert info.train_episodes == [0, 2] and info.val_episodes == [3]
+    np.testing.assert_allclose(info.action_low, [0.0, -5.0], atol=1e-6)
+    np.testing.assert_allclose(info.action_high, [0.5, 0.0], atol=1e-6)
+    states = np.asarray(ds.hf_dataset.with_format("numpy")["observation.state"])
+    train = states[np.isin(np.asarray(ds.hf_dataset.with_format("numpy")["episode_index"]), [0, 2])]
+    np.testing.assert_allclose(info.state_low, train.min(axis=0), atol=1e-6)
+    np.testing.assert_allclose(info.state_high, train.max(axis=0), atol=1e-6)
+    assert not np.allclose(info.state_low, states.min(axis=0))  # the held-out and dropped states differ
+    # a dimension constant over the training episodes is constant, whatever the held-out ones hold
+    const = make_dataset(tmp_path / "c", lengths=[5, 5], dims=2, action_fn=lambda e, t: [t, 0.25 + e])
+    with pytest.raises(UserError, match=r"dimension\(s\) \[1\] .* are constant \(\[0.25\]\) over the training"):
+        open_dataset(DataConfig(dataset=str(const), val_episodes=1), None, horizon=2)
 
 
 def test_video_dataset_with_odd_keys(video_dataset):

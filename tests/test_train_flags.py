@@ -103,9 +103,28 @@ def test_resume_refuses_flags_that_change_the_run(run_folder, capsys, argv, fiel
         assert f in err
 
 
-def test_resume_without_a_run_config_is_a_fresh_config(tmp_path, capsys):
-    code, text, _ = _run(["--out", str(tmp_path / "new"), "--resume", "--batch-size", "3", "--print-config"], capsys)
-    assert code == 0 and json.loads(text)["train"]["batch_size"] == 3
+def test_resume_without_a_run_config_is_refused(tmp_path, capsys):
+    """A folder without run_config.json is a mistyped --out, not a new run (nor a "no dataset given")."""
+    code, text, err = _run(["--out", str(tmp_path / "new"), "--resume", "--batch-size", "3", "--print-config"], capsys)
+    assert code == 2 and text == "" and err.count("\n") == 1
+    new = tmp_path / "new"
+    assert f"--resume: {new} holds no run to continue ({new / 'run_config.json'} does not exist)" in err
+
+
+@pytest.mark.parametrize("bins", ["1", "9", "0", "-5", "100001"])
+def test_bins_that_cannot_be_meant_are_refused_naming_the_papers_range(bins, capsys, tmp_path):
+    code, _, err = _run(["--dataset", str(tmp_path / "no-data"), "--out", str(tmp_path / "run"),
+                         "--policy.action.bins", bins], capsys)  # fmt: skip
+    assert code == 2 and err.count("\n") == 1 and "Traceback" not in err, err
+    assert "action bins B must be 10..100000" in err and f"got {bins}" in err
+    assert "B = 1000" in err and "250 and 4000" in err
+
+
+@pytest.mark.parametrize("bins", [10, 100, 250, 4000, 100000])
+def test_bins_in_range_are_taken(bins, capsys):
+    code, text, err = _run(["--policy.action.bins", str(bins), "--print-config"], capsys)
+    assert code == 0, err
+    assert json.loads(text)["policy"]["action"]["bins"] == bins
 
 
 def test_run_config_round_trips():

@@ -23,6 +23,18 @@ from vla0.images import ImageConfig
 
 DEFAULT_MODEL = "Qwen/Qwen2.5-VL-3B-Instruct"
 CONSTRAINTS = ("tokens", "grammar")  # PolicyConfig.constraint: what decoding may write (vla0.decode)
+# B, the action bins: the paper uses 1000 and ablates 250 and 4000. Far outside that is a slip (B = 1 is a
+# 2-level codec, 10^6 writes 7 digits per number for no resolution a robot has): refused.
+BINS_RANGE = (10, 100_000)
+
+
+def check_bins(bins: int, name: str = "action bins B") -> None:
+    """Refuse a number of bins outside ``BINS_RANGE``, naming the paper's values (``name``: the flag, where
+    a command has its own, e.g. quickstart's ``--bins``)."""
+    low, high = BINS_RANGE
+    if not low <= bins <= high:
+        raise UserError(f"{name} must be {low}..{high} (each action dimension is written as an integer 0..B; the "
+                        f"paper uses B = 1000 and ablates 250 and 4000), got {bins}")  # fmt: skip
 
 
 @dataclass
@@ -35,8 +47,7 @@ class ActionConfig:
     def __post_init__(self):
         if self.horizon < 1:
             raise UserError(f"horizon must be >= 1, got {self.horizon}")
-        if self.bins < 1:
-            raise UserError(f"bins must be >= 1, got {self.bins}")
+        check_bins(self.bins)
         if (self.low is None) != (self.high is None):
             raise UserError("give both action low and high, or neither")
         if self.low is not None:

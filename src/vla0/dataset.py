@@ -1,13 +1,14 @@
 """LeRobot datasets as VLA-0 training samples.
 
 ``open_dataset`` checks a dataset before any training starts (keys, cameras, finite and
-non-constant actions, episode lengths), computes the per-dimension action min/max, and
-splits held-out episodes. ``FrameDataset`` turns frame ``t`` into a sample whose target is
-actions ``t .. t+H-1`` (``FutureActions``: the last action repeated past an episode's end, as
-lerobot's ``delta_timestamps`` query does), encoded by
-the same ``SampleEncoder`` the policy uses at run time. ``ShardedBatchSampler`` gives each
-rank its own slice of every global batch, deterministically from (seed, position), which
-makes resumed runs replay exactly what an uninterrupted run would have seen.
+non-constant actions, episode lengths), splits off the held-out episodes (the last N) and
+computes the per-dimension action (and state) min/max over the training episodes alone.
+``FrameDataset`` turns frame ``t`` into a sample whose target is actions ``t .. t+H-1``
+(``FutureActions``: the last action repeated past an episode's end, as lerobot's
+``delta_timestamps`` query does), encoded by the same ``SampleEncoder`` the policy uses at
+run time. ``ShardedBatchSampler`` gives each rank its own slice of every global batch,
+deterministically from (seed, position), which makes resumed runs replay exactly what an
+uninterrupted run would have seen.
 """
 
 from __future__ import annotations
@@ -254,27 +255,6 @@ def open_dataset(cfg: DataConfig, cameras: list[str] | None, horizon: int, with_
             f"{action_key!r} has NaN/inf in {rows.size} frame(s) (e.g. frame {int(rows[0])} of episode "
             f"{int(episodes[rows[0]])}, dimension(s) {np.flatnonzero(bad[rows[0]]).tolist()}); clean the data first"
         )
-    low, high = actions.min(axis=0), actions.max(axis=0)
-    flat = np.flatnonzero(high <= low)
-    if flat.size and not cfg.allow_constant_dims:
-        raise UserError(
-            f"action dimension(s) {flat.tolist()} of {action_key!r} are constant ({low[flat].tolist()}); "
-            "VLA-0 maps each dimension's min..max to 0..B, so a constant one cannot be encoded: drop it from the "
-            "data, or pass --data.allow-constant-dims true to give it the range value +- 1 (it then encodes as B/2)"
-        )
-    low[flat] -= 1.0
-    high[flat] += 1.0
-    state_low = state_high = None
-    if with_state:
-        if state_key is None:
-            raise UserError(f"the state is to go into the prompt but dataset {cfg.dataset} has no state key")
-        states = np.asarray(columns[state_key], dtype=np.float64).reshape(len(actions), -1)
-        if not np.isfinite(states).all():
-            raise UserError(f"{state_key!r} has NaN/inf values")
-        state_low, state_high = states.min(axis=0), states.max(axis=0)
-        same = state_high <= state_low
-        state_high = np.where(same, state_low + 1.0, state_high)  # a constant state dim encodes to 0
-
     ids, counts = np.unique(episodes, return_counts=True)
     lengths = {int(e): int(n) for e, n in zip(ids, counts)}
     short = [e for e, n in lengths.items() if n < horizon]
@@ -287,10 +267,37 @@ def open_dataset(cfg: DataConfig, cameras: list[str] | None, horizon: int, with_
     if cfg.val_episodes >= len(usable):
         raise UserError(f"--data.val-episodes {cfg.val_episodes} leaves no training episode ({len(usable)} usable)")
     split = len(usable) - cfg.val_episodes
+    train_episodes, val_episodes = usable[:split], usable[split:]
+
+    # The statistics (the codec's min..max) come from the training episodes alone: the held-out
+    # episodes are what validation judges the codec on, and the dropped short ones are not trained on.
+    train_rows = np.isin(episodes, train_episodes)
+    low, high = actions[train_rows].min(axis=0), actions[train_rows].max(axis=0)
+    flat = np.flatnonzero(high <= low)
+    if flat.size and not cfg.allow_constant_dims:
+        raise UserError(
+            f"action dimension(s) {flat.tolist()} of {action_key!r} are constant ({low[flat].tolist()}) over the "
+            "training episodes; VLA-0 maps each dimension's min..max to 0..B, so a constant one cannot be encoded: "
+            "drop it from the data, or pass --data.allow-constant-dims true to give it the range value +- 1 (it "
+            "then encodes as B/2)"
+        )
+    low[flat] -= 1.0
+    high[flat] += 1.0
+    state_low = state_high = None
+    if with_state:
+        if state_key is None:
+            raise UserError(f"the state is to go into the prompt but dataset {cfg.dataset} has no state key")
+        states = np.asarray(columns[state_key], dtype=np.float64).reshape(len(actions), -1)
+        if not np.isfinite(states).all():
+            raise UserError(f"{state_key!r} has NaN/inf values")
+        state_low, state_high = states[train_rows].min(axis=0), states[train_rows].max(axis=0)
+        same = state_high <= state_low
+        state_high = np.where(same, state_low + 1.0, state_high)  # a constant state dim encodes to 0
+
     info = DatasetInfo(
         repo_id=repo_id, root=root, fps=int(ds.meta.fps), cameras=cameras, action_key=action_key,
         state_key=state_key, action_low=low, action_high=high, state_low=state_low, state_high=state_high,
-        train_episodes=usable[:split], val_episodes=usable[split:], episode_lengths=lengths, features=features,
+        train_episodes=train_episodes, val_episodes=val_episodes, episode_lengths=lengths, features=features,
     )  # fmt: skip
     return ds, info
 

@@ -3,7 +3,7 @@
 Launch with ``vla0 train ...`` (one process) or ``accelerate launch -m vla0.cli train ...`` /
 ``torchrun --nproc-per-node N -m vla0.cli train ...``. The run folder holds:
 
-  run_config.json          the resolved configuration
+  run_config.json          the resolved configuration, and the process count (a resume needs the same)
   metrics.jsonl, tb/       losses, learning rate, samples/s, validation
   checkpoints/step_NNNNNN  policy checkpoints (weights + processor + vla0_config.json)
                            with training_state/ (optimizer, scheduler, RNG, data position;
@@ -210,6 +210,59 @@ def validate(model, val_ds, info, frames: np.ndarray, n: int, batch_size: int) -
     }
 
 
+RUN_CONFIG = "run_config.json"
+PROCESSES = "processes"  # run_config.json's record of the process count beside the configuration
+
+
+def check_out_folder(out: Path) -> None:
+    """``out`` can hold a run: neither it nor a folder above it is a file (one line, before anything loads)."""
+    path = Path(out).absolute()
+    blocker = next((p for p in (path, *path.parents) if p.exists()), None)
+    if blocker is not None and not blocker.is_dir():
+        where = "is a file" if blocker == path else f"is below {blocker}, which is a file"
+        raise UserError(f"--out {out} {where}, not a folder: give a folder for the run (a new one, or a run's to "
+                        "--resume it)")  # fmt: skip
+
+
+def read_run_config(out: Path) -> tuple[dict, int | None]:
+    """(the configuration saved in ``out/run_config.json``, the process count it recorded: None in runs
+    from before the count was recorded)."""
+    path = Path(out) / RUN_CONFIG
+    try:
+        saved = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise UserError(f"{path} is not valid JSON ({e}): the run folder is damaged") from None
+    if not isinstance(saved, dict):
+        raise UserError(f"{path} is not a vla0 run configuration (a JSON object is expected)")
+    return saved, saved.pop(PROCESSES, None)
+
+
+def resume_point(out: Path, resume: bool, processes: int) -> Path | None:
+    """The checkpoint a run in ``out`` continues from (None: it starts at step 0), after the checks
+    that keep a resume exact: ``resume`` needs a run there, and the run's process count.
+
+    The process count is part of the run: the global batch, the sampler's epoch positions, the step
+    count of ``--epochs`` and a ``scale_lr_by_world`` lr all depend on it, so a checkpoint is only
+    continued by as many processes as wrote it.
+    """
+    check_out_folder(out)
+    last = last_checkpoint(out)
+    has_config = (out / RUN_CONFIG).is_file()
+    if not resume:
+        if has_config and last is not None:
+            raise UserError(f"{out} already holds a run; pass --resume to continue it, or choose another --out")
+        return None
+    if not has_config and last is None:
+        raise UserError(f"--resume: {out} holds no run to continue (no {RUN_CONFIG}, no checkpoint); check --out, "
+                        "or drop --resume to start a new run there")  # fmt: skip
+    recorded = read_run_config(out)[1] if has_config else None
+    if last is not None and recorded is not None and recorded != processes:
+        raise UserError(f"--resume: the run in {out} trained on {recorded} process(es), this launch has {processes}; "
+                        f"the data order, the global batch and the --epochs step count depend on it: resume it with "
+                        f"{recorded} process(es), or start a new run")  # fmt: skip
+    return last
+
+
 def train(cfg: RunConfig, resume: bool = False) -> Path:
     """Run (or, with ``resume``, continue) training; return the final checkpoint folder.
 
@@ -234,11 +287,9 @@ def _train(cfg: RunConfig, resume: bool, accelerator, out: Path) -> Path:
 
     tc = cfg.train
     main = accelerator.is_main_process
-    resume_from = last_checkpoint(out) if resume else None
+    resume_from = resume_point(out, resume, accelerator.num_processes)
     if resume and resume_from is None and main:
-        print(f"no checkpoint in {checkpoint_dir(out)}; starting from scratch")
-    if resume_from is None and (out / "run_config.json").exists() and last_checkpoint(out) is not None:
-        raise UserError(f"{out} already holds a run; pass --resume to continue it, or choose another --out")
+        print(f"{out} has no checkpoint yet (the run stopped before its first); starting it from step 0")
 
     # Everything the user could have got wrong is checked before the model is loaded.
     pc = cfg.policy
@@ -257,7 +308,7 @@ def _train(cfg: RunConfig, resume: bool, accelerator, out: Path) -> Path:
 
     out.mkdir(parents=True, exist_ok=True)
     if main:
-        (out / "run_config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
+        (out / RUN_CONFIG).write_text(json.dumps({**dataclasses.asdict(cfg), PROCESSES: world}, indent=2))
 
     # A full fine-tune resumes from the policy weights at the checkpoint's root (stored once);
     # LoRA keeps the base model frozen and resumes its adapters from training_state.

@@ -32,7 +32,9 @@ def add_parser(subparsers) -> None:
 
 def check_out(out: Path, checkpoint: Path) -> None:
     """--out may be created: a new or empty folder, not inside the checkpoint, below folders only."""
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} is a file, not a folder: give a new folder for the LeRobot policy")
+    if out.exists() and any(out.iterdir()):
         raise UserError(f"{out} already exists and is not empty; choose a new --out")
     if checkpoint.is_dir() and out.resolve().is_relative_to(checkpoint.resolve()):
         raise UserError(f"--out {out} is inside the checkpoint {checkpoint}: choose a folder outside it")

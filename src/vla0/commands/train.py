@@ -1,8 +1,10 @@
 """vla0 train: fine-tune a VLM into a VLA-0 policy on a LeRobot dataset.
 
-``--resume`` continues a run from its own ``run_config.json``: flags given beside it may
-only change the budget and the cadence (``RESUME_MAY_CHANGE``); a flag (or a ``--preset``)
-that would change anything else is refused, naming the fields.
+``--resume`` continues a run from its own ``run_config.json`` (a folder without one is
+refused: it is a mistyped ``--out``, not a run): flags given beside it may only change the
+budget and the cadence (``RESUME_MAY_CHANGE``); a flag (or a ``--preset``) that would change
+anything else is refused, naming the fields. ``vla0.train.resume_point`` checks the rest
+(the process count) once the launch is known.
 """
 
 from __future__ import annotations
@@ -104,9 +106,9 @@ def _flatten(d: dict, prefix: str = "") -> dict:
 def _resume_config(args: argparse.Namespace, flags: dict[str, str], run_file: Path):
     """The run's own configuration, with only the budget/cadence flags applied."""
     from vla0.config import from_dict
-    from vla0.train import RUN_PRESETS, RunConfig
+    from vla0.train import RUN_PRESETS, RunConfig, read_run_config
 
-    saved = from_dict(RunConfig, json.loads(run_file.read_text()))
+    saved = from_dict(RunConfig, read_run_config(run_file.parent)[0])
     candidate = RUN_PRESETS[args.preset]() if args.preset else copy.deepcopy(saved)
     apply_flags(candidate, argparse.Namespace(), flags)
     before, after = _flatten(dataclasses.asdict(saved)), _flatten(dataclasses.asdict(candidate))
@@ -127,24 +129,28 @@ def _resume_config(args: argparse.Namespace, flags: dict[str, str], run_file: Pa
 
 
 def build_config(args: argparse.Namespace):
-    from vla0.train import RUN_PRESETS
+    from vla0.train import RUN_CONFIG, RUN_PRESETS, check_out_folder
 
     flags = _with_budget(given_flags(args))
     preset = RUN_PRESETS[args.preset or DEFAULT_PRESET]
     if getattr(args, "resume", False):
-        run_file = Path(flags.get("train.out") or preset().train.out) / "run_config.json"
-        if run_file.is_file():
-            return _resume_config(args, flags, run_file)
+        out = Path(flags.get("train.out") or preset().train.out)
+        check_out_folder(out)
+        if not (out / RUN_CONFIG).is_file():  # a mistyped --out: not a new run in a new folder
+            raise UserError(f"--resume: {out} holds no run to continue ({out / RUN_CONFIG} does not exist); "
+                            "check --out, or drop --resume to start a new run there")  # fmt: skip
+        return _resume_config(args, flags, out / RUN_CONFIG)
     return apply_flags(preset(), argparse.Namespace(), flags)
 
 
 def run(args: argparse.Namespace) -> int:
-    from vla0.train import train
+    from vla0.train import check_out_folder, train
 
     cfg = build_config(args)
     if args.print_config:
         print(json.dumps(dataclasses.asdict(cfg), indent=2))
         return 0
+    check_out_folder(Path(cfg.train.out))  # before the lock and the accelerator, let alone the weights
     final = train(cfg, resume=args.resume)
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"final checkpoint: {final}")

@@ -1,0 +1,146 @@
+"""What a run folder must be before `vla0 train` loads anything, and what a resume needs to
+continue a run exactly: `--out` naming a file is one line (train and `export lerobot`), `--resume`
+on a folder without a run is an error (a mistyped `--out`), and a checkpoint is only continued by
+as many processes as wrote it (the count is recorded in run_config.json)."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+from conftest import make_policy_config
+from lerobot_utils import make_dataset
+
+from vla0.cli import main
+from vla0.errors import UserError
+
+ENV = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "HF_HUB_OFFLINE": "1", "PYTHONUNBUFFERED": "1"}
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return make_dataset(tmp_path_factory.mktemp("data") / "runchk", episodes=2, length=8, dims=3)
+
+
+@pytest.fixture
+def no_weights(monkeypatch):
+    """Loading a model (or building the tiny base model) fails the test: every refusal here comes first."""
+    import vla0.tiny
+    from vla0.model import VLA0Model
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("weights were loaded before the refusal")
+
+    monkeypatch.setattr(VLA0Model, "from_pretrained", refuse)
+    monkeypatch.setattr(vla0.tiny, "make_tiny_model", refuse)
+
+
+def _train(argv, capsys):
+    code = main(["train", *argv])
+    return code, capsys.readouterr().err
+
+
+def _train_flags(dataset, model, out, steps=2):
+    return ["--dataset", str(dataset), "--model", str(model), "--out", str(out), "--steps", str(steps),
+            "--batch-size", "2", "--save-every", "2", "--train.log-every", "1", "--train.threads", "1",
+            "--train.tensorboard", "false"]  # fmt: skip
+
+
+def _one_line(code, err, *parts):
+    assert code == 2, err
+    assert err.startswith("vla0 train: error: ") and err.count("\n") == 1, err
+    assert "Traceback" not in err
+    for part in parts:
+        assert part in err, err
+
+
+# -- item 22: --out naming a file ------------------------------------------------------
+@pytest.mark.parametrize("resume", [False, True], ids=["new", "resume"])
+def test_out_naming_a_file_is_one_line_before_anything_loads(dataset, tiny_model_dir, tmp_path, capsys,
+                                                             no_weights, resume):  # fmt: skip
+    afile = tmp_path / "afile"
+    afile.write_text("notes")
+    code, err = _train([*_train_flags(dataset, tiny_model_dir, afile), *(["--resume"] if resume else [])], capsys)
+    _one_line(code, err, f"--out {afile} is a file, not a folder")
+    code, err = _train(_train_flags(dataset, tiny_model_dir, afile / "run"), capsys)
+    _one_line(code, err, f"--out {afile / 'run'} is below {afile}, which is a file, not a folder")
+    assert afile.read_text() == "notes"
+
+
+def test_export_lerobot_to_a_file_names_the_file(tmp_path, capsys):
+    ckpt, afile = tmp_path / "ckpt", tmp_path / "afile"
+    ckpt.mkdir()
+    make_policy_config("tiny-model", horizon=2, dims=3, bins=20).save(ckpt)
+    afile.write_text("notes")
+    assert main(["export", "lerobot", str(ckpt), "--out", str(afile)]) == 2
+    err = capsys.readouterr().err
+    assert err == f"vla0 export: error: --out {afile} is a file, not a folder: give a new folder for the LeRobot policy\n"  # fmt: skip
+    assert afile.read_text() == "notes"
+
+
+# -- item 21: --resume on a folder with no run -------------------------------------------
+@pytest.mark.parametrize("with_dataset", [False, True], ids=["alone", "with-dataset"])
+def test_resume_on_a_folder_with_no_run_is_an_error(dataset, tiny_model_dir, tmp_path, capsys, no_weights,
+                                                    with_dataset):  # fmt: skip
+    typo = tmp_path / "runs" / "libreo"
+    argv = _train_flags(dataset, tiny_model_dir, typo) if with_dataset else ["--out", str(typo)]
+    code, err = _train([*argv, "--resume"], capsys)
+    _one_line(code, err, f"--resume: {typo} holds no run to continue", "check --out", "drop --resume")
+    assert "no dataset given" not in err and not typo.exists()  # nothing was created or trained
+
+
+def test_resume_point_refuses_a_folder_without_a_run(tmp_path):
+    """The Python API (`train(cfg, resume=True)`) takes the same check, in `_train`, before the dataset."""
+    from vla0.train import resume_point
+
+    with pytest.raises(UserError, match="holds no run to continue"):
+        resume_point(tmp_path / "typo", resume=True, processes=1)
+    assert resume_point(tmp_path / "typo", resume=False, processes=1) is None  # a new run
+
+
+# -- item 8: the process count -------------------------------------------------------------
+def test_resume_under_another_process_count_is_refused_naming_both(dataset, tiny_model_dir, tmp_path, capsys,
+                                                                   no_weights):  # fmt: skip
+    out = tmp_path / "run"
+    out.mkdir()
+    code = main(["train", *_train_flags(dataset, tiny_model_dir, out), "--print-config"])
+    cfg = json.loads(capsys.readouterr().out)
+    assert code == 0
+    state = out / "checkpoints" / "step_000002" / "training_state"
+    state.mkdir(parents=True)
+    (state / "trainer_state.json").write_text(json.dumps({"step": 2}))
+    (out / "run_config.json").write_text(json.dumps({**cfg, "processes": 2}))  # written by a 2-process launch
+    # the real launch: accelerate's process count (1 here) against the run's
+    code, err = _train(["--out", str(out), "--resume", "--steps", "4"], capsys)
+    _one_line(code, err, "trained on 2 process(es), this launch has 1", "resume it with 2 process(es)")
+
+
+def test_a_run_records_its_process_count_and_resumes_on_the_same(dataset, tiny_model_dir, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["train", *_train_flags(dataset, tiny_model_dir, out, steps=2)]) == 0
+    assert json.loads((out / "run_config.json").read_text())["processes"] == 1
+    assert main(["train", "--out", str(out), "--resume", "--steps", "4"]) == 0
+    assert "resumed from" in capsys.readouterr().out
+    assert json.loads((out / "run_config.json").read_text())["processes"] == 1
+    assert (out / "checkpoints" / "last").resolve().name == "step_000004"
+
+
+@pytest.mark.slow  # two gloo processes, then one (~60-100 s on 2 shared cores)
+def test_a_two_process_run_is_not_resumed_by_one(dataset, tiny_model_dir, tmp_path):
+    import socket
+
+    out = tmp_path / "ddp"
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    two = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-addr", "127.0.0.1",
+           "--master-port", str(port), "-m", "vla0.cli", "train", *_train_flags(dataset, tiny_model_dir, out)]  # fmt: skip
+    r = subprocess.run(two, env=ENV, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    one = [sys.executable, "-m", "vla0.cli", "train", "--out", str(out), "--resume", "--steps", "4"]
+    r = subprocess.run(one, env=ENV, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr[-3000:]
+    assert "trained on 2 process(es), this launch has 1" in r.stderr
+    assert (out / "checkpoints" / "last").resolve().name == "step_000002"  # untouched
+    assert json.loads((out / "run_config.json").read_text())["processes"] == 2
