@@ -335,8 +335,8 @@ class PolicyServer:
             stream.took(info["text"])  # as the local Policy.predict_chunk: it drafts this stream's next chunk
             return {"kind": kind, "chunk": chunk, **_counts(info)}
         if stream.needs_chunk:
-            stream.chunk, info = await self.batcher.predict(obs, self.act_steps, stream.previous())
-            stream.took(info["text"])
+            chunk, info = await self.batcher.predict(obs, self.act_steps, stream.previous())
+            stream.give(chunk, info["text"])
             decode = _counts(info)
         return {"kind": kind, "action": np.asarray(stream.act(obs)), **decode}
 

@@ -55,6 +55,7 @@ import numpy as np
 
 from vla0.errors import UserError
 from vla0.lock import FolderLock
+from vla0.policy_base import EpisodeStream, refill
 from vla0.records import differing_fields, read_record, write_record
 from vla0.sim.results import EPISODES_FILE, EpisodeLog, EpisodeResult
 
@@ -425,8 +426,6 @@ def work_units(todo: Sequence[WorkItem], independent: bool) -> deque:
 
 def _play_vectorised(sim: Simulator, policy, todo: Sequence[WorkItem], num_envs: int, record, bar, videos,
                      policy_per_env: bool = False):
-    from vla0.policy_base import EpisodeStream
-
     model = is_model_policy(policy) and not policy_per_env  # batched here; else it runs in the workers
     threads = None  # a model copied into the workers decodes with this process's torch threads
     if is_model_policy(policy) and policy_per_env and "torch" in sys.modules:
@@ -438,7 +437,6 @@ def _play_vectorised(sim: Simulator, policy, todo: Sequence[WorkItem], num_envs:
             raise UserError(f"--num-envs: the policy {type(policy).__name__} cannot be sent to simulator processes; "
                             "give a picklable policy or a task -> policy factory") from None  # fmt: skip
     units = work_units(todo, bool(getattr(sim, "independent_episodes", False)))
-    steps = policy.act_steps() if model and hasattr(policy, "act_steps") else None
     ctx = multiprocessing.get_context("spawn")  # no fork: EGL contexts and torch threads do not survive it
     slots: list[_Slot] = []
     try:
@@ -460,7 +458,7 @@ def _play_vectorised(sim: Simulator, policy, todo: Sequence[WorkItem], num_envs:
                     _next(slot, units)
             ready = [s for s in slots if s.item is not None]
             if ready and all(s.obs is not None for s in ready):
-                _step(policy, ready, steps, bar)
+                _step(policy, ready, bar)
     finally:  # idle workers stop; busy ones (this run failed or was interrupted) are stopped
         for slot in slots:
             if slot.item is not None:
@@ -511,19 +509,15 @@ def _receive(slot: _Slot, record, bar) -> None:
         raise RuntimeError(f"the simulator process playing {slot.item.task} episode {slot.item.episode} failed:\n{text}")
 
 
-def _step(policy, ready: list[_Slot], steps: int | None, bar) -> None:
+def _step(policy, ready: list[_Slot], bar) -> None:
     """Every busy env waits for its action: one decode call for those that need a new chunk."""
-    need = [s for s in ready if s.stream.needs_chunk]
-    if need:
-        chunks = policy.predict_chunks([s.obs for s in need], steps=steps, previous=[s.stream.previous() for s in need])
-        results = getattr(policy, "last_results", None) or [None] * len(need)
-        for slot, chunk, text, result, stats in zip(need, chunks, policy.last_texts, results, policy.last_stats):
-            slot.stream.chunk = chunk
-            slot.stream.took(text)
-            counts = {"calls": 1, "repaired_calls": int(result.repaired), "failed_calls": int(result.failed),
-                      **asdict(stats)}  # fmt: skip
-            for k, v in counts.items():
-                slot.counts[k] += v
+    need = refill(policy, [s.stream for s in ready], [s.obs for s in ready])
+    results = getattr(policy, "last_results", None) or [None] * len(need)
+    for i, result, stats in zip(need, results, policy.last_stats):
+        counts = {"calls": 1, "repaired_calls": int(result.repaired), "failed_calls": int(result.failed),
+                  **asdict(stats)}  # fmt: skip
+        for k, v in counts.items():
+            ready[i].counts[k] += v
     for slot in ready:
         action = slot.stream.act(slot.obs)
         slot.obs = None
