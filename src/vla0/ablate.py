@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vla0.config import check_bins
 from vla0.ensemble import check_execute_steps
 from vla0.errors import UserError, check_flags
 from vla0.records import differing_fields, read_record, write_record
@@ -475,6 +476,7 @@ class MetaWorldAblation:
                                     0: ("workers", "warmup_steps")},
                     positive=("lr",))  # checked before the demos are recorded or anything trains
         check_execute_steps(self.execute_steps, self.horizon, ("--execute-steps", "--horizon"))
+        check_bins(self.bins, "--bins")
         from vla0.decode import DECODES, check_choice
 
         check_choice("decode", self.decode, DECODES)

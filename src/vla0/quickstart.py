@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vla0.config import ActionConfig, MaskingConfig, PolicyConfig
+from vla0.config import ActionConfig, MaskingConfig, PolicyConfig, check_bins
 from vla0.ensemble import EnsembleConfig, check_execute_steps
 from vla0.errors import UserError, check_flags
 from vla0.images import ImageConfig
@@ -73,6 +73,7 @@ class QuickstartConfig:
                                     0: ("untrained_episodes", "videos", "warmup_steps", "num_workers")},
                     positive=("lr",))  # checked before anything is recorded or trained
         check_execute_steps(self.execute_steps, self.horizon, ("--execute-steps", "--horizon"))
+        check_bins(self.bins, "--bins")
         from vla0.decode import DECODES, check_choice
 
         check_choice("--decode", self.decode, DECODES)

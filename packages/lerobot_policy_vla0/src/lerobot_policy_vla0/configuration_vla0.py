@@ -20,8 +20,9 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.optim import AdamWConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
-from vla0.config import ActionConfig, MaskingConfig, PolicyConfig, PromptConfig, libero_policy
+from vla0.config import ActionConfig, MaskingConfig, PolicyConfig, PromptConfig, check_bins, libero_policy
 from vla0.ensemble import EnsembleConfig
+from vla0.errors import UserError
 from vla0.images import ImageConfig
 
 _RECIPE = libero_policy()  # the defaults below come from vla0's preset, not from a copy of it
@@ -79,6 +80,10 @@ class VLA0Config(PreTrainedConfig):
             raise ValueError(f"policy.horizon must be >= 1, got {self.horizon}")
         if self.execute_steps > self.horizon:
             raise ValueError(f"policy.execute_steps {self.execute_steps} > policy.horizon {self.horizon}")
+        try:
+            check_bins(self.bins, "policy.bins")
+        except UserError as e:  # LeRobot's config parsing reports a ValueError
+            raise ValueError(str(e)) from None
         EnsembleConfig(mode=self.ensemble_mode, execute_steps=self.execute_steps, max_chunks=self.max_chunks)
         if self.server_token and not self.server_url:
             raise ValueError("policy.server_token is set but policy.server_url is not")
