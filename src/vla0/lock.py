@@ -6,10 +6,13 @@
 The lock is ``fcntl.flock`` on ``<folder>/.vla0.lock``: the kernel releases it when the
 holder dies (SIGKILL included), so a crashed run never leaves a stale lock behind. The
 file records the holder's pid, host and command line so that the refusal can say who it is.
+A filesystem that has no locks (NFSv3 without lockd, Lustre mounted ``noflock``) is named in
+one warning line and the folder is used without the lock.
 """
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import json
 import os
@@ -21,6 +24,8 @@ from pathlib import Path
 from vla0.errors import UserError
 
 LOCK_FILE = ".vla0.lock"
+# flock's answers on a filesystem without locks (rather than "held by another process")
+NO_LOCKS = {errno.ENOLCK, errno.ENOSYS, errno.EOPNOTSUPP, errno.EINVAL}
 
 
 class FolderLock:
@@ -37,7 +42,18 @@ class FolderLock:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             os.close(fd)
-            raise UserError(f"{self.folder} is in use by {_holder(path)}; wait for it to finish or choose another folder") from None
+            raise UserError(
+                f"{self.folder} is in use by {_holder(path)}; wait for it to finish or choose another folder"
+            ) from None
+        except OSError as e:
+            os.close(fd)
+            if e.errno not in NO_LOCKS:
+                raise
+            # The folder is still usable; refusing would leave such a cluster no way to train at all.
+            print(f"warning: cannot lock {self.folder}: its filesystem ({filesystem_of(self.folder)}) has no file "
+                  f"locks ({errno.errorcode[e.errno]}); going on without the one-writer check, so start no "
+                  "second run on this folder", file=sys.stderr)  # fmt: skip
+            return self
         os.ftruncate(fd, 0)
         os.write(fd, json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "what": self.what,
                                  "command": " ".join(sys.argv)}).encode())  # fmt: skip
@@ -56,6 +72,25 @@ class FolderLock:
 
     def __exit__(self, *exc) -> None:
         self.release()
+
+
+def filesystem_of(folder: Path) -> str:
+    """``"TYPE at MOUNT"`` for the mount holding ``folder`` (from /proc/self/mounts), or "unknown"."""
+    target = os.path.realpath(folder)
+    best = None
+    try:
+        with open("/proc/self/mounts") as f:
+            for line in f:
+                fields = line.split()
+                if len(fields) < 3:
+                    continue
+                mount = fields[1].replace("\\040", " ")
+                inside = target == mount or target.startswith(mount.rstrip("/") + "/")
+                if inside and (best is None or len(mount) >= len(best[0])):
+                    best = (mount, fields[2])
+    except OSError:
+        return "unknown"
+    return f"{best[1]} at {best[0]}" if best else "unknown"
 
 
 def _holder(path: Path) -> str:

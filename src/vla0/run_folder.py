@@ -4,13 +4,20 @@ find the last complete one, prune old ones, and drop metrics past a resumed step
 A checkpoint ``checkpoints/step_NNNNNN`` is a complete policy (weights, processor,
 ``vla0_config.json``) plus ``training_state/``: optimizer, scheduler, RNG states and step,
 and for LoRA the adapter weights (the root holds merged weights, which cannot be resumed).
+With several processes (nodes), every rank writes its RNG state into rank 0's folder:
+``check_shared_folder`` refuses at start a rank that does not see rank 0's run folder, and
+every collective here carries a tensor on ``accelerator.device`` (NCCL has no CPU tensors).
 It knows nothing of datasets or of the training loop.
 """
 
 from __future__ import annotations
 
+import contextlib
+import copy
+import errno
 import json
 import os
+import secrets
 import shutil
 from pathlib import Path
 
@@ -21,6 +28,7 @@ from vla0.errors import UserError
 STATE_DIR = "training_state"
 TRAINER_STATE = "trainer_state.json"
 ADAPTERS = "adapters.safetensors"  # LoRA runs: the trainable adapter weights, for resume
+SHARED_PROBE = ".vla0.shared"  # written by rank 0 at start, read back by every rank
 
 
 def checkpoint_dir(out: Path) -> Path:
@@ -83,17 +91,18 @@ def save_checkpoint(accelerator, module, model, out: Path, step: int, keep_last:
     except OSError as e:
         error = e
     accelerator.wait_for_everyone()
+    if error is None and not tmp.is_dir():  # save_state would make a local orphan of its own there
+        error = OSError(errno.ENOENT, f"process {accelerator.process_index} does not see the folder rank 0 made")
     state_dict = accelerator.get_state_dict(module)  # the prepared module: FSDP gathers the full weights
     if error is None:
         try:
-            accelerator.save_state(str(tmp / STATE_DIR))  # optimizer, scheduler, RNG states (all ranks)
+            save_training_state(accelerator, tmp / STATE_DIR)  # optimizer, scheduler, RNG states (all ranks)
             if main:
                 _write_policy(accelerator, module, model, state_dict, tmp, lora)
                 (tmp / STATE_DIR / TRAINER_STATE).write_text(json.dumps({"step": step}))
         except OSError as e:
             error = e
-    failed = accelerator.reduce(torch.tensor([0 if error is None else 1]), reduction="sum").item()
-    if failed:
+    if _count(accelerator, error is not None):
         if main:
             shutil.rmtree(tmp, ignore_errors=True)
         kept = last_checkpoint(out)
@@ -106,6 +115,46 @@ def save_checkpoint(accelerator, module, model, out: Path, step: int, keep_last:
     accelerator.wait_for_everyone()
 
 
+def _count(accelerator, flag: bool) -> int:
+    """How many processes raised ``flag``: a sum over a tensor on the accelerator's device."""
+    return int(accelerator.reduce(torch.tensor([int(flag)], device=accelerator.device), reduction="sum").item())
+
+
+def save_training_state(accelerator, folder: Path) -> None:
+    """``accelerator.save_state`` without the model's weights (the checkpoint's root holds them)."""
+    with _without_fsdp_weights(accelerator):
+        accelerator.save_state(str(folder))
+
+
+def load_training_state(accelerator, folder: Path) -> None:
+    """``accelerator.load_state`` of a ``save_training_state`` folder (the weights are loaded already)."""
+    with _without_fsdp_weights(accelerator):
+        accelerator.load_state(str(folder))
+
+
+@contextlib.contextmanager
+def _without_fsdp_weights(accelerator):
+    """Under FSDP, Accelerate's save_state writes the full weights to ``pytorch_model_fsdp.bin``
+    whatever the pre-save hooks leave in its list (and load_state reads them back): a third copy
+    of the model in every checkpoint. Its FSDP model save and load are skipped for the call."""
+    from accelerate import accelerator as accelerate_module
+    from accelerate.utils import DistributedType
+
+    if getattr(accelerator, "distributed_type", None) != DistributedType.FSDP:
+        yield
+        return
+    saved = accelerate_module.save_fsdp_model, accelerate_module.load_fsdp_model
+    accelerate_module.save_fsdp_model = accelerate_module.load_fsdp_model = _skip
+    try:
+        yield
+    finally:
+        accelerate_module.save_fsdp_model, accelerate_module.load_fsdp_model = saved
+
+
+def _skip(*args, **kwargs) -> None:
+    return None
+
+
 def _write_policy(accelerator, module, model, state_dict: dict, folder: Path, lora: bool) -> None:
     from safetensors.torch import save_file
 
@@ -113,16 +162,65 @@ def _write_policy(accelerator, module, model, state_dict: dict, folder: Path, lo
     prefix = "vlm."
     weights = {k[len(prefix) :]: v for k, v in state_dict.items() if k.startswith(prefix)}
     if lora:  # the policy holds merged weights; the adapters (what resume needs) go to training_state
-        import copy
-
         trainable = {n for n, p in accelerator.unwrap_model(module).named_parameters() if p.requires_grad}
         adapters = {k: v.detach().cpu().contiguous() for k, v in state_dict.items() if k in trainable}
         save_file(adapters, str(folder / STATE_DIR / ADAPTERS))
-        vlm = copy.deepcopy(vlm).merge_and_unload()
+        vlm = cpu_copy(vlm, weights).merge_and_unload()
         weights = None
     vlm.save_pretrained(folder, state_dict=weights)
     model.processor.save_pretrained(folder)
     model.config.save(folder)
+
+
+def cpu_copy(module: torch.nn.Module, tensors: dict) -> torch.nn.Module:
+    """A deep copy of ``module`` whose parameters and buffers are CPU copies of ``tensors`` (named as
+    in ``module.state_dict()``): merging LoRA into it never needs a second model on the GPU, where
+    the small cards LoRA is for have no room for one. A parameter missing from ``tensors`` is copied
+    from the module; non-persistent buffers (rotary frequencies), which no state dict holds, are
+    small and copied where they are."""
+    memo = {}
+    for name, p in module.named_parameters(remove_duplicate=False):
+        if id(p) not in memo:  # a tied weight is one parameter under two names: it stays one
+            host = tensors.get(name, p).detach().to("cpu", copy=True)  # a copy even on a CPU: merging writes into it
+            memo[id(p)] = torch.nn.Parameter(host, requires_grad=False)
+    for name, b in module.named_buffers(remove_duplicate=False):
+        if id(b) not in memo and name in tensors:
+            memo[id(b)] = tensors[name].detach().to("cpu", copy=True)
+    return copy.deepcopy(module, memo)
+
+
+def check_shared_folder(accelerator, out: Path) -> None:
+    """Refuse, on every rank, a run whose ranks do not all see rank 0's run folder and its last checkpoint.
+
+    Rank 0 writes a random number into ``out``; after a barrier every rank reads it back. A rank on
+    a node whose ``out`` is a local folder would write its RNG states into an orphan of its own and,
+    on resume, could find another last checkpoint than rank 0 (and the job would hang).
+    """
+    if accelerator.num_processes == 1:
+        return
+    probe = out / SHARED_PROBE
+    if accelerator.is_main_process:
+        out.mkdir(parents=True, exist_ok=True)
+        probe.write_text(str(secrets.randbits(62)))
+    accelerator.wait_for_everyone()
+    try:
+        seen = int(probe.read_text())
+    except (OSError, ValueError):
+        seen = -1
+    last = last_checkpoint(out)
+    step = int(last.name[5:]) if last is not None else -1
+    views = accelerator.gather(torch.tensor([[seen, step]], device=accelerator.device)).cpu().tolist()  # [world, 2]
+    if accelerator.is_main_process:
+        probe.unlink(missing_ok=True)  # every rank has read it: the gather above waited for them all
+    blind = [rank for rank, (s, _) in enumerate(views) if s != views[0][0]]
+    if blind:
+        raise UserError(f"process(es) {blind} do not see the run folder {out} that rank 0 writes: put --train.out "
+                        "on a filesystem that every node mounts at the same path")  # fmt: skip
+    steps = sorted({s for _, s in views})
+    if len(steps) > 1:
+        found = ", ".join(f"step {s}" if s >= 0 else "none" for s in steps)
+        raise UserError(f"the processes find different last checkpoints in {checkpoint_dir(out)} ({found}): the "
+                        "filesystem shows them different files; wait for it to settle, then resume")  # fmt: skip
 
 
 def load_adapters(loss_module, path: Path) -> None:

@@ -37,9 +37,11 @@ from vla0.run_folder import (  # noqa: F401  (last_checkpoint, checkpoint_dir: r
     ADAPTERS,
     STATE_DIR,
     TRAINER_STATE,
+    check_shared_folder,
     checkpoint_dir,
     last_checkpoint,
     load_adapters,
+    load_training_state,
     save_checkpoint,
     truncate_metrics,
 )
@@ -214,19 +216,24 @@ def train(cfg: RunConfig, resume: bool = False) -> Path:
     """Run (or, with ``resume``, continue) training; return the final checkpoint folder.
 
     The main process holds ``FolderLock(out)`` for the whole run: a second writer into the
-    same run folder is refused with the holder's pid and command line.
+    same run folder is refused with the holder's pid and command line. With several processes,
+    every rank must see rank 0's run folder (checked first); the process group is destroyed at
+    the end, whether the run finished or failed.
     """
     tc = cfg.train
     if tc.threads:
         torch.set_num_threads(tc.threads)
     out = Path(tc.out)
     accelerator = _make_accelerator(tc)
-    lock = FolderLock(out, "vla0 train").acquire() if accelerator.is_main_process else None
+    lock = None
     try:
+        lock = FolderLock(out, "vla0 train").acquire() if accelerator.is_main_process else None
+        check_shared_folder(accelerator, out)
         return _train(cfg, resume, accelerator, out)
     finally:
         if lock is not None:
             lock.release()
+        accelerator.end_training()  # destroys the process group (NCCL warns at exit otherwise)
 
 
 def _train(cfg: RunConfig, resume: bool, accelerator, out: Path) -> Path:
@@ -290,7 +297,7 @@ def _train(cfg: RunConfig, resume: bool, accelerator, out: Path) -> Path:
 
     step = 0
     if resume_from is not None:
-        accelerator.load_state(str(resume_from / STATE_DIR))
+        load_training_state(accelerator, resume_from / STATE_DIR)  # FSDP: not the weights again
         step = json.loads((resume_from / STATE_DIR / TRAINER_STATE).read_text())["step"]
         if main:
             print(f"resumed from {resume_from} at step {step}")
