@@ -144,3 +144,19 @@ def test_a_two_process_run_is_not_resumed_by_one(dataset, tiny_model_dir, tmp_pa
     assert "trained on 2 process(es), this launch has 1" in r.stderr
     assert (out / "checkpoints" / "last").resolve().name == "step_000002"  # untouched
     assert json.loads((out / "run_config.json").read_text())["processes"] == 2
+
+
+@pytest.mark.parametrize("case", ["file", "typo"])
+def test_the_python_api_refuses_before_the_lock_makes_a_folder(dataset, tiny_model_dir, tmp_path, no_weights, case):
+    """``vla0.train.train`` itself, not only the command: a file as the run folder, or ``resume=True`` on a
+    mistyped folder, is one UserError, and the lock never creates the folder."""
+    from vla0.train import DataConfig, RunConfig, TrainConfig, train
+
+    out = tmp_path / ("afile" if case == "file" else "typo")
+    if case == "file":
+        out.write_text("notes")
+    cfg = RunConfig(policy=make_policy_config(tiny_model_dir), data=DataConfig(dataset=str(dataset)),
+                    train=TrainConfig(out=str(out), steps=2, batch_size=2, tensorboard=False))  # fmt: skip
+    with pytest.raises(UserError, match="is a file, not a folder" if case == "file" else "holds no run to continue"):
+        train(cfg, resume=case == "typo")
+    assert out.read_text() == "notes" if case == "file" else not out.exists()

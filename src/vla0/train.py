@@ -280,21 +280,22 @@ def train(cfg: RunConfig, resume: bool = False) -> Path:
     accelerator = _make_accelerator(tc)
     lock = None
     try:
+        # before the lock, which makes the folder: a mistyped --out or a file there is one line, and no new folder
+        resume_from = resume_point(out, resume, accelerator.num_processes)
         lock = FolderLock(out, "vla0 train").acquire() if accelerator.is_main_process else None
         check_shared_folder(accelerator, out)
-        return _train(cfg, resume, accelerator, out)
+        return _train(cfg, resume, resume_from, accelerator, out)
     finally:
         if lock is not None:
             lock.release()
         accelerator.end_training()  # destroys the process group (NCCL warns at exit otherwise)
 
 
-def _train(cfg: RunConfig, resume: bool, accelerator, out: Path) -> Path:
+def _train(cfg: RunConfig, resume: bool, resume_from: Path | None, accelerator, out: Path) -> Path:
     from vla0.model import VLA0Model
 
     tc = cfg.train
     main = accelerator.is_main_process
-    resume_from = resume_point(out, resume, accelerator.num_processes)
     if resume and resume_from is None and main:
         print(f"{out} has no checkpoint yet (the run stopped before its first); starting it from step 0")
 
