@@ -139,6 +139,11 @@ def test_served_actions_equal_the_local_policy_and_metadata_says_what_it_serves(
     assert meta["image_size"] == 56 and meta["use_instruction"] and not meta["use_state"]
     assert meta["model"] == local.config.model and meta["policy_digest"] == "d1" and meta["max_batch"] == 16
     assert {k: meta[k] for k in local.metadata} == local.metadata
+    # where the served weights live: an evaluation through this server records them in its folder
+    from vla0.sim.runner import policy_identity
+
+    assert (meta["device"], meta["dtype"]) == ("cpu", "float32")
+    assert {k: policy_identity(client)[k] for k in ("device", "dtype")} == {"device": "cpu", "dtype": "float32"}
     obs = observations(6)
     local.reset()
     client.reset()

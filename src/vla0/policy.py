@@ -33,6 +33,14 @@ from vla0.wire import SCHEMA_VERSION
 DECODE_COUNTERS = tuple(f.name for f in dataclasses.fields(DecodeStats))  # model_calls, generated_tokens, ...
 
 
+def placement(model: VLA0Model) -> dict:
+    """``{"device": "cuda", "dtype": "bfloat16"}``: where the weights live (the device's type: every
+    torchrun rank has its own cuda:N) and in what precision. bf16 on a GPU and fp32 on a CPU decode
+    different actions, so an evaluation folder records it (``vla0.sim.runner.model_placement``)."""
+    parameter = next(model.vlm.parameters())
+    return {"device": parameter.device.type, "dtype": str(parameter.dtype).removeprefix("torch.")}
+
+
 class Policy(ChunkPolicy):
     def __init__(self, model: VLA0Model, ensemble: EnsembleConfig | None = None, decode: str = "greedy"):
         ensemble = ensemble or model.config.ensemble
@@ -98,7 +106,7 @@ class Policy(ChunkPolicy):
                 "use_instruction": True, "use_state": c.prompt.use_state,
                 "state_dim": len(c.prompt.state_low) if c.prompt.use_state and c.prompt.state_low else None,
                 "ensemble": dataclasses.asdict(self.ensembler.config),
-                "decode": self.decode, "constraint": c.constraint}  # fmt: skip
+                "decode": self.decode, "constraint": c.constraint, **placement(self.model)}  # fmt: skip
 
     def with_ensemble(self, **changes) -> Policy:
         """The same model with other ensembling settings (shares the weights)."""

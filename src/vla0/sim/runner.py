@@ -134,15 +134,14 @@ def policy_identity(policy) -> dict:
 
 
 def model_placement(policy) -> dict:
-    """``{"device": "cuda", "dtype": "bfloat16"}`` of a policy's model (``policy.model.vlm``'s first
-    parameter); {} for a policy without one (scripted, served: the server's is not known here).
-    bf16 on a GPU and fp32 on a CPU decode different actions, so their episodes never share a folder.
-    The device's type only: under torchrun every rank has its own cuda:N, and the shards must merge."""
-    vlm = getattr(getattr(policy, "model", None), "vlm", None)
-    parameter = next(vlm.parameters(), None) if hasattr(vlm, "parameters") else None
-    if parameter is None:
+    """``{"device": "cuda", "dtype": "bfloat16"}`` of a model policy, local or served (its
+    ``metadata``, as ``vla0.policy.Policy.metadata`` and ``vla0 serve`` give it); {} for a scripted
+    one. bf16 on a GPU and fp32 on a CPU decode different actions, so their episodes never share a
+    folder. The device's type only: under torchrun every rank has its own cuda:N, and the shards must merge."""
+    meta = getattr(policy, "metadata", None)
+    if not isinstance(meta, dict) or "device" not in meta:
         return {}
-    return {"device": parameter.device.type, "dtype": str(parameter.dtype).removeprefix("torch.")}
+    return {"device": meta["device"], "dtype": meta.get("dtype")}
 
 
 def ensemble_identity(config) -> dict:
