@@ -22,6 +22,7 @@ from vla0.codec import ActionCodec, DecodeResult
 from vla0.config import PolicyConfig
 from vla0.decode import DECODES, ActionTokens, DecodeStats, check_choice, make_constraint, shifted_draft
 from vla0.decode import decode as decode_batch
+from vla0.devices import as_device
 from vla0.encoder import SampleEncoder
 from vla0.errors import UserError
 
@@ -115,6 +116,8 @@ def _check_loading_info(name: str, info: dict) -> None:
 def load_vlm(name_or_path: str, dtype=None, device=None, strict: bool | None = None):
     """Any chat VLM that transformers loads, by hub id or folder -> (model, processor).
 
+    ``dtype`` (default float32) and ``device`` (default the CPU): each weight is read straight
+    into them, so a GPU rank never holds a full float32 copy in host RAM on the way.
     ``strict`` (default: for local folders) refuses weights that do not match the config:
     without it, transformers initialises what is missing at random and carries on.
     """
@@ -131,8 +134,9 @@ def load_vlm(name_or_path: str, dtype=None, device=None, strict: bool | None = N
     strict = looks_local if strict is None else strict
     try:
         processor = AutoProcessor.from_pretrained(name_or_path)
+        placed = {} if device is None else {"device_map": as_device(device)}
         vlm, info = AutoModelForImageTextToText.from_pretrained(
-            name_or_path, dtype=dtype or torch.float32, output_loading_info=True
+            name_or_path, dtype=dtype or torch.float32, output_loading_info=True, **placed
         )
     except StrictDataclassError as e:  # a config.json field of the wrong type or value
         raise UserError(f"{name_or_path}: config.json is not a valid model config: {_one_line(e)}") from e
@@ -144,8 +148,6 @@ def load_vlm(name_or_path: str, dtype=None, device=None, strict: bool | None = N
         _check_loading_info(name_or_path, info)
     if not hasattr(processor, "image_processor"):
         raise UserError(f"{name_or_path} has no image processor (transformers loaded only {type(processor).__name__})")
-    if device is not None:
-        vlm.to(device)
     return vlm, processor
 
 

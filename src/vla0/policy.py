@@ -23,6 +23,7 @@ import torch
 from vla0.codec import DecodeResult
 from vla0.config import PolicyConfig
 from vla0.decode import DECODES, DecodeStats, check_choice
+from vla0.devices import as_device, auto_dtype
 from vla0.ensemble import EnsembleConfig, check_execute_steps
 from vla0.errors import UserError
 from vla0.model import VLA0Model
@@ -54,10 +55,17 @@ class Policy(ChunkPolicy):
 
     @classmethod
     def from_pretrained(
-        cls, folder: str | Path, ensemble: EnsembleConfig | None = None, device: str | None = None, dtype=None,
-        decode: str = "greedy", constraint: str | None = None,
+        cls,
+        folder: str | Path,
+        ensemble: EnsembleConfig | None = None,
+        device: str | torch.device | None = None,
+        dtype=None,
+        decode: str = "greedy",
+        constraint: str | None = None,
     ) -> Policy:
-        """``constraint`` (tokens, grammar) replaces the checkpoint's; ``decode`` is greedy or speculative."""
+        """``device`` (a string or ``torch.device``; default the GPU if there is one) and ``dtype`` (default
+        bf16 on GPUs that have it natively, fp16 on older GPUs, float32 on the CPU: ``vla0.devices``);
+        ``constraint`` (tokens, grammar) replaces the checkpoint's; ``decode`` is greedy or speculative."""
         folder = Path(folder).expanduser()
         if not folder.is_dir():
             raise UserError(f"checkpoint folder {folder} does not exist")
@@ -65,10 +73,8 @@ class Policy(ChunkPolicy):
         check_choice("decode", decode, DECODES)
         if constraint is not None:
             config = dataclasses.replace(config, constraint=constraint)
-        if device is None:
-            device = "cuda" if torch.cuda.is_available() else "cpu"
-        if dtype is None and device.startswith("cuda"):
-            dtype = torch.bfloat16
+        device = as_device(device)
+        dtype = auto_dtype(device) if dtype is None else dtype
         model = VLA0Model.from_pretrained(str(folder), config, dtype=dtype, device=device)
         return cls(model, ensemble, decode=decode)
 

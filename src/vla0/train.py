@@ -24,6 +24,7 @@ import json
 import math
 import time
 from dataclasses import dataclass, field
+from datetime import timedelta
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +32,9 @@ import torch
 
 from vla0.config import PolicyConfig, debug_policy, libero_policy
 from vla0.dataset import DataConfig, FrameDataset, ShardedBatchSampler, frames_of, open_dataset, open_frames, to_sample
+from vla0.devices import auto_precision, precision_dtype
 from vla0.errors import UserError
+from vla0.fsdp import fsdp_plugin, keep_weights_out_of_state, prepare_for_training, weights_left_out
 from vla0.lock import FolderLock
 from vla0.run_folder import (  # noqa: F401  (last_checkpoint, checkpoint_dir: re-exported)
     ADAPTERS,
@@ -59,7 +62,7 @@ class TrainConfig:
     schedule: str = "constant"  # constant | cosine
     warmup_steps: int = 0
     max_grad_norm: float = 0.0  # 0 = no clipping (the paper)
-    mixed_precision: str = "auto"  # auto (bf16 on GPU, none on CPU) | bf16 | fp16 | no
+    mixed_precision: str = "auto"  # auto (bf16 on GPUs that have it, else fp16; none on CPU) | bf16 | fp16 | no
     gradient_checkpointing: bool = False
     lora_rank: int = 0  # > 0: train LoRA adapters (peft) instead of the full model
     fsdp: bool = False  # shard parameters/gradients/optimizer (full fine-tuning of 3B on small cards)
@@ -164,26 +167,31 @@ def _lr_lambda(cfg: TrainConfig, total: int):
     return f
 
 
+# How long a rank waits in a collective before the run is declared hung (torch's NCCL default is
+# 10 minutes). It must cover what the main process does alone while the others wait: writing a
+# checkpoint (a 3B full fine-tune: ~12 GB of weights plus ~24 GB of Adam state) or validating.
+PROCESS_GROUP_TIMEOUT = timedelta(hours=2)
+
+
 def _make_accelerator(cfg: TrainConfig):
     from accelerate import Accelerator
-    from accelerate.utils import set_seed
+    from accelerate.utils import InitProcessGroupKwargs, set_seed
 
-    mp = cfg.mixed_precision
-    if mp == "auto":
-        mp = "bf16" if torch.cuda.is_available() else "no"
+    mp = auto_precision() if cfg.mixed_precision == "auto" else cfg.mixed_precision
     kwargs = {}
     if cfg.fsdp and not torch.cuda.is_available():
-        # Accelerate keeps a CPU run at plain DDP (it drops the FSDP plugin) and torch's FSDP1
-        # refuses to run without an accelerator device: say so instead of training unsharded.
+        # Accelerate keeps a CPU run at plain DDP (it drops the FSDP plugin): say so instead of
+        # training unsharded.
         raise UserError("--train.fsdp true needs GPUs (FSDP does not run on the CPU); leave it off here")
     if cfg.fsdp:
-        from accelerate import FullyShardedDataParallelPlugin
-
-        kwargs["fsdp_plugin"] = FullyShardedDataParallelPlugin(
-            auto_wrap_policy="transformer_based_wrap", state_dict_type="FULL_STATE_DICT"
-        )
+        kwargs["fsdp_plugin"] = fsdp_plugin(mp)
     cpu = not torch.cuda.is_available()  # torchrun on CPUs: accelerate only goes distributed (gloo) with cpu=True
-    acc = Accelerator(gradient_accumulation_steps=cfg.grad_accum, mixed_precision=mp, cpu=cpu, **kwargs)
+    acc = Accelerator(gradient_accumulation_steps=cfg.grad_accum, mixed_precision=mp, cpu=cpu,
+                      kwargs_handlers=[InitProcessGroupKwargs(timeout=PROCESS_GROUP_TIMEOUT)], **kwargs)  # fmt: skip
+    if cfg.fsdp and cfg.lora_rank and acc.num_processes == 1:
+        # One process does not shard (torch falls back to NO_SHARD), and that path fails inside torch
+        # on LoRA's frozen, tied embeddings after the model has loaded: say so before.
+        raise UserError("--train.fsdp true with LoRA needs two or more processes; on one GPU leave --train.fsdp off")
     set_seed(cfg.seed)
     return acc
 
@@ -262,7 +270,10 @@ def _train(cfg: RunConfig, resume: bool, accelerator, out: Path) -> Path:
     # A full fine-tune resumes from the policy weights at the checkpoint's root (stored once);
     # LoRA keeps the base model frozen and resumes its adapters from training_state.
     full_weights = resume_from if resume_from is not None and not tc.lora_rank else None
-    model = VLA0Model.from_pretrained(str(full_weights or model_path), pc)
+    # Straight onto this rank's device, in float32 (the master weights mixed precision keeps): no
+    # full copy per rank in host RAM on the way.
+    model = VLA0Model.from_pretrained(str(full_weights or model_path), pc, dtype=torch.float32,
+                                      device=accelerator.device)  # fmt: skip
     if tc.gradient_checkpointing:
         # newer transformers call it activation_checkpointing_enable (the old name warns)
         enable = getattr(model.vlm, "activation_checkpointing_enable", None)
@@ -277,20 +288,19 @@ def _train(cfg: RunConfig, resume: bool, accelerator, out: Path) -> Path:
             load_adapters(model.loss_module, resume_from / STATE_DIR / ADAPTERS)
 
     lr = tc.lr * (world if tc.scale_lr_by_world else 1)
-    params = [p for p in model.vlm.parameters() if p.requires_grad]
-    optimizer = torch.optim.AdamW(params, lr=lr, betas=tuple(tc.betas), weight_decay=tc.weight_decay)
+    # The optimizer is built on the prepared module's parameters (FSDP shards them in prepare).
+    module, optimizer = prepare_for_training(accelerator, model.loss_module, lambda params: torch.optim.AdamW(
+        params, lr=lr, betas=tuple(tc.betas), weight_decay=tc.weight_decay))  # fmt: skip
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _lr_lambda(tc, total))
     # The scheduler stays out of accelerator.prepare: Accelerate would step it once per process at
     # every optimizer step (it assumes a prepared loader whose length shrank by the world size).
-    module, optimizer = accelerator.prepare(model.loss_module, optimizer)
     accelerator.register_for_checkpointing(scheduler)
-    # The weights are not written into training_state (the checkpoint's root holds them).
-    accelerator.register_save_state_pre_hook(lambda models, weights, folder: weights.clear())
-    accelerator.register_load_state_pre_hook(lambda models, folder: models.clear())
+    keep_weights_out_of_state(accelerator)  # the checkpoint's root holds them
 
     step = 0
     if resume_from is not None:
-        accelerator.load_state(str(resume_from / STATE_DIR))
+        with weights_left_out(accelerator):
+            accelerator.load_state(str(resume_from / STATE_DIR))
         step = json.loads((resume_from / STATE_DIR / TRAINER_STATE).read_text())["step"]
         if main:
             print(f"resumed from {resume_from} at step {step}")
@@ -357,7 +367,8 @@ def _train(cfg: RunConfig, resume: bool, accelerator, out: Path) -> Path:
                 accelerator.wait_for_everyone()
                 module.train()
             if step % tc.save_every == 0 or step == total:
-                save_checkpoint(accelerator, module, model, out, step, tc.keep_last, lora=bool(tc.lora_rank))
+                with weights_left_out(accelerator):  # FSDP too stores the weights once, at the root
+                    save_checkpoint(accelerator, module, model, out, step, tc.keep_last, lora=bool(tc.lora_rank))
                 if main:
                     tqdm.write(f"saved {checkpoint_dir(out) / f'step_{step:06d}'}")  # one line per checkpoint
     finally:
@@ -426,7 +437,10 @@ def _validate(accelerator, module, model, model_path: str, tc: TrainConfig, val_
     state = accelerator.get_state_dict(module)  # all ranks; the full weights land on the main process
     if not accelerator.is_main_process:
         return {}
-    copy = VLA0Model.from_pretrained(model_path, model.config)
+    # On this rank's device in the dtype training computes in: not a float32 copy on the CPU, which
+    # is slow enough at 3B to outlast the other ranks' wait in the next collective.
+    dtype = precision_dtype(accelerator.mixed_precision)
+    copy = VLA0Model.from_pretrained(model_path, model.config, dtype=dtype, device=accelerator.device)
     if tc.lora_rank:
         copy.vlm = _add_lora(copy.vlm, tc.lora_rank)
         copy.loss_module.vlm = copy.vlm

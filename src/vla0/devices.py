@@ -1,0 +1,67 @@
+"""Which device and floating-point type a model runs in: one rule for training's ``auto`` mixed
+precision and for ``Policy.from_pretrained``.
+
+bf16 only where the GPU computes it natively (Ampere and newer). Older GPUs (V100, T4) only emulate
+it, slowly, so they get fp16, and the CPU gets float32. This module knows devices and dtypes, not models.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+import torch
+
+from vla0.errors import UserError
+
+PRECISION_DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16, "no": torch.float32}  # Accelerate's names
+_said: set[str] = set()  # messages already printed by this process
+
+
+def as_device(device: str | torch.device | None = None) -> torch.device:
+    """``device`` as a ``torch.device`` (a string or one already); ``None``: the GPU if there is one."""
+    if device is None:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        return torch.device(device)
+    except (RuntimeError, TypeError) as e:
+        raise UserError(f"device {device!r} is not a torch device (cpu, cuda, cuda:1, mps, ...)") from e
+
+
+def auto_precision(device: str | torch.device | None = None) -> str:
+    """``"bf16"``, ``"fp16"`` or ``"no"`` (float32) for ``device``: bf16 on a GPU that has it natively,
+    fp16 on older GPUs (said once), float32 elsewhere."""
+    device = as_device(device)
+    if device.type != "cuda":
+        return "no"
+    # including_emulation=False: the default also answers True on GPUs that only emulate bf16
+    if torch.cuda.is_bf16_supported(including_emulation=False):
+        return "bf16"
+    _say_once(f"this GPU ({_gpu_name()}) has no native bf16: running in fp16 (pass a dtype or "
+              "--train.mixed-precision to choose another)")  # fmt: skip
+    return "fp16"
+
+
+def auto_dtype(device: str | torch.device | None = None) -> torch.dtype:
+    """The ``torch.dtype`` that ``auto_precision`` chooses for ``device``."""
+    return PRECISION_DTYPES[auto_precision(device)]
+
+
+def precision_dtype(precision: str) -> torch.dtype:
+    """Accelerate's mixed-precision name (bf16, fp16, no) -> the dtype the model computes in."""
+    return PRECISION_DTYPES[precision]
+
+
+def _gpu_name() -> str:
+    try:
+        return torch.cuda.get_device_name()
+    except (RuntimeError, AssertionError):
+        return "cuda"
+
+
+def _say_once(message: str) -> None:
+    """Once per process, and only on the first rank of a multi-process launch (not once per GPU)."""
+    if message not in _said:
+        _said.add(message)
+        if os.environ.get("RANK", "0") == "0":
+            print(message, file=sys.stderr)

@@ -1,0 +1,91 @@
+"""FSDP for training: the plugin vla0 shards with, the optimizer over the sharded parameters, and
+accelerate's training state without a second copy of the weights.
+
+What Accelerate's defaults get wrong for vla0:
+
+- FSDP1 with ``use_orig_params=False`` replaces the parameters by views of one flat parameter
+  per wrapped block. An optimizer built on the original parameters then steps tensors the model
+  no longer reads: the loss stays flat and an unsharded copy stays in memory. With LoRA it fails
+  at ``prepare`` ("Must flatten tensors with uniform requires_grad"). vla0 keeps the original
+  parameters (``use_orig_params=True``) and builds the optimizer after the model is prepared.
+- Accelerate's bf16 policy also casts the buffers to bf16, RoPE's ``inv_freq`` among them, while
+  inference keeps them in float32: positions would differ between training and serving.
+- ``save_state`` writes the full weights into ``training_state/`` (``pytorch_model_fsdp.bin``)
+  before any hook can stop it, though the checkpoint's root holds them already.
+
+It knows nothing of datasets or of the training loop.
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+import torch
+
+from vla0.devices import precision_dtype
+
+
+def fsdp_plugin(mixed_precision: str):
+    """Accelerate's FSDP plugin as vla0 trains with it: FSDP1, each decoder/vision block sharded on its
+    own (the model's ``_no_split_modules``), the original parameters kept, full state dicts.
+
+    ``mixed_precision`` (bf16, fp16, no): the dtype the blocks compute in. Gradients are reduced
+    and buffers kept in float32, as on one GPU.
+    """
+    from accelerate import FullyShardedDataParallelPlugin
+    from torch.distributed.fsdp import MixedPrecision
+
+    policy = None
+    if mixed_precision != "no":
+        dtype = precision_dtype(mixed_precision)
+        policy = MixedPrecision(param_dtype=dtype, reduce_dtype=torch.float32, buffer_dtype=torch.float32)
+    return FullyShardedDataParallelPlugin(
+        fsdp_version=1,
+        use_orig_params=True,
+        auto_wrap_policy="transformer_based_wrap",
+        state_dict_type="FULL_STATE_DICT",
+        mixed_precision_policy=policy,
+    )
+
+
+def prepare_for_training(accelerator, module: torch.nn.Module, make_optimizer):
+    """Prepare ``module`` (DDP, FSDP or as is), then ``make_optimizer(params)`` over the prepared
+    module's trainable parameters -> (prepared module, prepared optimizer).
+
+    In that order the optimizer steps the tensors the model computes with under any wrapper.
+    """
+    prepared = accelerator.prepare(module)
+    optimizer = make_optimizer([p for p in prepared.parameters() if p.requires_grad])
+    return prepared, accelerator.prepare(optimizer)
+
+
+def keep_weights_out_of_state(accelerator) -> None:
+    """``accelerator.save_state`` / ``load_state`` leave the model weights out (the checkpoint's root
+    holds them; a full fine-tune resumes from there). For DDP and one process, hooks drop them;
+    under FSDP wrap each call in ``weights_left_out`` as well."""
+    accelerator.register_save_state_pre_hook(lambda models, weights, folder: weights.clear())
+    accelerator.register_load_state_pre_hook(lambda models, folder: models.clear())
+
+
+@contextlib.contextmanager
+def weights_left_out(accelerator):
+    """Under FSDP, accelerate's ``save_state`` / ``load_state`` skip the model weights inside this block
+    (the optimizer, scheduler and RNG states are kept). Elsewhere it changes nothing."""
+    from accelerate import accelerator as accelerator_module
+    from accelerate.utils import DistributedType
+
+    if accelerator.distributed_type != DistributedType.FSDP:
+        yield
+        return
+    # Accelerate writes and reads an FSDP model's weights before any state hook runs, through these
+    # two names: replaced for the duration of the block only.
+    saved = accelerator_module.save_fsdp_model, accelerator_module.load_fsdp_model
+    accelerator_module.save_fsdp_model = accelerator_module.load_fsdp_model = _skip
+    try:
+        yield
+    finally:
+        accelerator_module.save_fsdp_model, accelerator_module.load_fsdp_model = saved
+
+
+def _skip(*args, **kwargs) -> None:
+    return None

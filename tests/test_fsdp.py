@@ -1,0 +1,235 @@
+"""Training as it runs on GPUs, checked on the CPU: real FSDP (torch's FSDP1 on gloo, through
+Accelerate's own ``prepare``; ``tests/fsdp_cpu.py`` keeps the plugin Accelerate drops on the CPU),
+the plugin vla0 builds (inspected with CUDA reported available), the process-group timeout, the
+validation copy's device and dtype, and weights loaded straight onto the device."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+from unittest import mock
+
+import pytest
+import torch
+from conftest import make_policy_config
+from fsdp_cpu import make_accelerator
+from lerobot_utils import make_dataset
+
+from vla0.train import TrainConfig, _add_lora, _make_accelerator
+
+HERE = Path(__file__).parent
+ENV = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "HF_HUB_OFFLINE": "1", "PYTHONUNBUFFERED": "1"}
+
+
+class Recorded:
+    """Stands in for ``accelerate.Accelerator`` (which would need a GPU here): keeps its arguments."""
+
+    num_processes = 1
+
+    def __init__(self, **kwargs):
+        self.kwargs = kwargs
+
+
+def _accelerator_arguments(cfg: TrainConfig, bf16: bool = True) -> dict:
+    """What ``_make_accelerator`` passes to Accelerate on a GPU machine (CUDA reported available;
+    ``bf16``: whether the GPU computes bf16 natively)."""
+
+    def is_bf16_supported(including_emulation=True):
+        assert including_emulation is False, "an emulated bf16 (V100, T4) must not count"
+        return bf16
+
+    with mock.patch.object(torch.cuda, "is_available", return_value=True), \
+            mock.patch.object(torch.cuda, "is_bf16_supported", is_bf16_supported), \
+            mock.patch("accelerate.Accelerator", Recorded):  # fmt: skip
+        return _make_accelerator(cfg).kwargs
+
+
+def test_the_fsdp_plugin_keeps_the_original_parameters_and_float32_buffers():
+    from accelerate.utils import InitProcessGroupKwargs
+
+    kwargs = _accelerator_arguments(TrainConfig(fsdp=True, mixed_precision="bf16"))
+    plugin = kwargs["fsdp_plugin"]
+    assert plugin.fsdp_version == 1 and plugin.use_orig_params is True  # the optimizer's tensors are the model's
+    assert plugin.auto_wrap_policy is not None and plugin.state_dict_type.name == "FULL_STATE_DICT"
+    plugin.set_mixed_precision(kwargs["mixed_precision"])  # what AcceleratorState does with the plugin
+    policy = plugin.mixed_precision_policy
+    assert policy.param_dtype == torch.bfloat16  # the blocks compute in bf16 ...
+    assert policy.buffer_dtype == torch.float32  # ... but RoPE's inv_freq stays float32, as in inference
+    assert policy.reduce_dtype == torch.float32
+    # the other ranks wait while the main process writes a checkpoint: longer than NCCL's 10 minutes
+    (timeout,) = [h.timeout for h in kwargs["kwargs_handlers"] if isinstance(h, InitProcessGroupKwargs)]
+    assert timeout.total_seconds() >= 3600
+
+
+def test_lora_under_fsdp_on_one_process_is_refused_before_the_model_loads():
+    from vla0.errors import UserError
+
+    with pytest.raises(UserError, match="needs two or more processes"):
+        _accelerator_arguments(TrainConfig(fsdp=True, lora_rank=4))
+
+
+def test_auto_precision_is_bf16_only_where_the_gpu_has_it(capsys):
+    assert _accelerator_arguments(TrainConfig(), bf16=True)["mixed_precision"] == "bf16"
+    assert _accelerator_arguments(TrainConfig(), bf16=False)["mixed_precision"] == "fp16"  # V100, T4
+    from vla0.devices import auto_precision
+
+    _accelerator_arguments(TrainConfig(), bf16=False)
+    said = [line for line in capsys.readouterr().err.splitlines() if "no native bf16" in line]
+    assert len(said) == 1  # said once per process
+    assert _accelerator_arguments(TrainConfig(mixed_precision="no"), bf16=True)["mixed_precision"] == "no"
+    assert auto_precision() == auto_precision("cpu") == "no"  # this machine, the CPU: float32
+
+
+def test_the_policy_takes_a_torch_device_and_chooses_its_dtype_by_native_bf16(tiny_model, tmp_path):
+    from vla0.model import VLA0Model
+    from vla0.policy import Policy
+
+    tiny_model.save_pretrained(tmp_path / "ckpt")
+    policy = Policy.from_pretrained(tmp_path / "ckpt", device=torch.device("cpu"))
+    assert policy.model.device == torch.device("cpu") and next(policy.model.vlm.parameters()).dtype == torch.float32
+
+    asked, real = [], VLA0Model.from_pretrained
+
+    def load_on_the_cpu(path, config, dtype=None, device=None, strict=None):  # records what a GPU would get
+        asked.append((torch.device(device), dtype))
+        return real(path, config, dtype=dtype, device="cpu", strict=strict)
+
+    for bf16, expected in ((True, torch.bfloat16), (False, torch.float16)):
+        with mock.patch.object(torch.cuda, "is_available", return_value=True), \
+                mock.patch.object(torch.cuda, "is_bf16_supported", return_value=bf16), \
+                mock.patch.object(VLA0Model, "from_pretrained", load_on_the_cpu):  # fmt: skip
+            Policy.from_pretrained(tmp_path / "ckpt", device=torch.device("cuda"))
+        assert asked.pop() == (torch.device("cuda"), expected)
+
+
+def test_load_vlm_reads_the_weights_straight_onto_the_device(tiny_model_dir):
+    from transformers import AutoModelForImageTextToText
+
+    from vla0.model import load_vlm
+
+    seen, real = [], AutoModelForImageTextToText.from_pretrained
+
+    def spy(*args, **kwargs):  # the model as transformers hands it over, before vla0 touches it
+        out = real(*args, **kwargs)
+        vlm = out[0] if isinstance(out, tuple) else out
+        seen.append({p.device.type for p in vlm.parameters()} | {p.dtype for p in vlm.parameters()})
+        return out
+
+    with mock.patch.object(AutoModelForImageTextToText, "from_pretrained", spy):
+        vlm, _ = load_vlm(str(tiny_model_dir), dtype=torch.bfloat16, device=torch.device("meta"))
+    assert seen == [{"meta", torch.bfloat16}]  # never a full copy in host memory on the way
+    assert {p.device.type for p in vlm.parameters()} == {"meta"}
+    assert {b.dtype for b in vlm.buffers()} == {torch.float32}  # RoPE's inv_freq as transformers keeps it
+
+
+class _FsdpStub:
+    """The main process of an FSDP run on a GPU: ``device`` is meta so that nothing can silently
+    run on the CPU; the gathered state dict is the model's own."""
+
+    def __init__(self):
+        from accelerate.utils import DistributedType
+
+        self.distributed_type, self.device, self.mixed_precision = DistributedType.FSDP, torch.device("meta"), "bf16"
+        self.is_main_process = True
+
+    def get_state_dict(self, module):
+        return module.state_dict()
+
+
+@pytest.mark.filterwarnings("ignore:for vlm:UserWarning")  # loading weights into meta tensors is a no-op
+def test_fsdp_validation_decodes_a_copy_on_the_device_in_the_training_dtype(tiny_model_dir, monkeypatch):
+    import vla0.train
+    from vla0.model import VLA0Model
+
+    model = VLA0Model.from_pretrained(str(tiny_model_dir), make_policy_config(tiny_model_dir))
+    copies = []
+    monkeypatch.setattr(vla0.train, "validate", lambda copy, *args: copies.append(copy) or {})
+    vla0.train._validate(_FsdpStub(), model.loss_module, model, str(tiny_model_dir), TrainConfig(), None, None,
+                         None)  # fmt: skip
+    (copy,) = copies
+    assert copy is not model and copy.device == torch.device("meta")
+    assert {p.dtype for p in copy.vlm.parameters()} == {torch.bfloat16}
+
+
+@pytest.fixture
+def cpu_fsdp(monkeypatch):
+    """A one-process gloo group and vla0's accelerator under real FSDP (Accelerate's process-wide
+    state is reset before and after: other tests in this process build plain CPU accelerators)."""
+    import torch.distributed as dist
+    from accelerate.state import AcceleratorState, GradientState
+
+    def reset():
+        AcceleratorState._reset_state(reset_partial_state=True)
+        GradientState._reset_state()
+
+    monkeypatch.setenv("MASTER_ADDR", "127.0.0.1")
+    monkeypatch.setenv("MASTER_PORT", str(_free_port()))
+    reset()
+    dist.init_process_group("gloo", rank=0, world_size=1)
+    try:
+        yield make_accelerator(TrainConfig(fsdp=True, mixed_precision="no"))
+    finally:
+        reset()
+        dist.destroy_process_group()
+
+
+def test_lora_under_fsdp_prepares_and_the_optimizer_holds_the_prepared_parameters(cpu_fsdp, tiny_model_dir):
+    from torch.distributed.fsdp import FullyShardedDataParallel as FSDP
+
+    from vla0.model import VLA0Model
+
+    model = VLA0Model.from_pretrained(str(tiny_model_dir), make_policy_config(tiny_model_dir))
+    model.vlm = model.loss_module.vlm = _add_lora(model.vlm, 2)
+    # FSDP1 with use_orig_params=False fails here: "Must flatten tensors with uniform requires_grad"
+    module = cpu_fsdp.prepare(model.loss_module)
+    assert isinstance(module, FSDP)
+    from vla0.fsdp import prepare_for_training
+
+    module, optimizer = prepare_for_training(cpu_fsdp, module, lambda params: torch.optim.AdamW(params, lr=1e-3))
+    stepped = [p for group in optimizer.param_groups for p in group["params"]]
+    trainable = [p for p in module.parameters() if p.requires_grad]
+    assert trainable and len(stepped) == len(trainable)
+    assert all(a is b for a, b in zip(stepped, trainable))  # the very tensors FSDP computes with
+    assert all("lora_" in n for n, p in module.named_parameters() if p.requires_grad)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _fsdp_train(args: list[str]) -> subprocess.CompletedProcess:
+    env = {**ENV, "MASTER_PORT": str(_free_port())}
+    r = subprocess.run([sys.executable, str(HERE / "fsdp_cpu.py"), "train", *args], env=env, capture_output=True,
+                       text=True, timeout=900)  # fmt: skip
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "fsdp_cpu: prepared FullyShardedDataParallel" in r.stdout  # the model really was wrapped
+    return r
+
+
+@pytest.mark.slow  # ~40 s: two runs in processes of their own
+def test_fsdp_trains_stores_the_weights_once_and_resumes(tiny_model_dir, tmp_path):
+    data = make_dataset(tmp_path / "data", episodes=3, length=12)
+    out = tmp_path / "run"
+    _fsdp_train(["--preset", "debug", "--dataset", str(data), "--model", str(tiny_model_dir), "--out", str(out),
+                 "--steps", "4", "--batch-size", "2", "--save-every", "2", "--train.log-every", "1",
+                 "--train.threads", "1", "--train.tensorboard", "false", "--train.fsdp", "true",
+                 "--train.mixed-precision", "no", "--data.val-episodes", "1", "--train.val-samples", "2"])  # fmt: skip
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    losses = [r["loss"] for r in rows if "loss" in r]
+    assert len(losses) == 4 and losses[-1] < losses[0] - 0.3  # the optimizer steps what the model computes with
+    assert losses == sorted(losses, reverse=True)
+    assert any("val/l1" in r for r in rows)  # the FSDP validation path ran
+    last = (out / "checkpoints" / "last").resolve()
+    state = last / "training_state"
+    assert not [f.name for f in state.iterdir() if f.name.startswith(("model", "pytorch_model"))]
+    weights = (last / "model.safetensors").stat().st_size
+    assert sum(f.stat().st_size for f in state.rglob("*") if f.is_file()) < 3 * weights  # Adam's moments only
+    r = _fsdp_train(["--out", str(out), "--resume", "--steps", "6"])
+    assert "resumed from" in r.stdout
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows if "loss" in r] == [1, 2, 3, 4, 5, 6]
