@@ -10,9 +10,10 @@ import sys
 from pathlib import Path
 from unittest import mock
 
+import numpy as np
 import pytest
 import torch
-from conftest import make_policy_config
+from conftest import make_policy_config, random_sample
 from fsdp_cpu import make_accelerator
 from lerobot_utils import make_dataset
 
@@ -153,9 +154,9 @@ def test_fsdp_validation_decodes_a_copy_on_the_device_in_the_training_dtype(tiny
 
 
 @pytest.fixture
-def cpu_fsdp(monkeypatch):
-    """A one-process gloo group and vla0's accelerator under real FSDP (Accelerate's process-wide
-    state is reset before and after: other tests in this process build plain CPU accelerators)."""
+def gloo_group(monkeypatch):
+    """A one-process gloo group for real FSDP in this process (Accelerate's process-wide state is
+    reset before and after: other tests in this process build plain CPU accelerators)."""
     import torch.distributed as dist
     from accelerate.state import AcceleratorState, GradientState
 
@@ -168,17 +169,32 @@ def cpu_fsdp(monkeypatch):
     reset()
     dist.init_process_group("gloo", rank=0, world_size=1)
     try:
-        yield make_accelerator(TrainConfig(fsdp=True, mixed_precision="no"))
+        yield
     finally:
         reset()
         dist.destroy_process_group()
 
 
-def test_lora_under_fsdp_prepares_and_the_optimizer_holds_the_prepared_parameters(cpu_fsdp, tiny_model_dir):
+def test_under_fsdp_bf16_the_rope_buffers_stay_float32(gloo_group, tiny_model_dir):
+    from vla0.model import VLA0Model
+
+    accelerator = make_accelerator(TrainConfig(fsdp=True, mixed_precision="bf16"))
+    model = VLA0Model.from_pretrained(str(tiny_model_dir), make_policy_config(tiny_model_dir))
+    module = accelerator.prepare(model.loss_module)
+    batch = model.collate([model.encode(random_sample(np.random.default_rng(0), horizon=4, dims=7))])
+    with torch.no_grad():
+        loss = module(**batch)  # FSDP casts parameters and buffers as its policy says at the first forward
+    assert torch.isfinite(loss)
+    inv_freq = {name: b.dtype for name, b in module.named_buffers() if name.endswith("inv_freq")}
+    assert inv_freq and set(inv_freq.values()) == {torch.float32}  # as inference keeps them
+
+
+def test_lora_under_fsdp_prepares_and_the_optimizer_holds_the_prepared_parameters(gloo_group, tiny_model_dir):
     from torch.distributed.fsdp import FullyShardedDataParallel as FSDP
 
     from vla0.model import VLA0Model
 
+    cpu_fsdp = make_accelerator(TrainConfig(fsdp=True, mixed_precision="no"))
     model = VLA0Model.from_pretrained(str(tiny_model_dir), make_policy_config(tiny_model_dir))
     model.vlm = model.loss_module.vlm = _add_lora(model.vlm, 2)
     # FSDP1 with use_orig_params=False fails here: "Must flatten tensors with uniform requires_grad"
