@@ -120,6 +120,14 @@ def _count(accelerator, flag: bool) -> int:
     return int(accelerator.reduce(torch.tensor([int(flag)], device=accelerator.device), reduction="sum").item())
 
 
+def keep_weights_out_of_state(accelerator) -> None:
+    """``accelerator.save_state`` / ``load_state`` leave the model weights out: the checkpoint's root
+    holds them, and a full fine-tune resumes from there. Hooks drop them for DDP and one process;
+    under FSDP ``save_training_state`` / ``load_training_state`` skip them as well."""
+    accelerator.register_save_state_pre_hook(lambda models, weights, folder: weights.clear())
+    accelerator.register_load_state_pre_hook(lambda models, folder: models.clear())
+
+
 def save_training_state(accelerator, folder: Path) -> None:
     """``accelerator.save_state`` without the model's weights (the checkpoint's root holds them)."""
     with _without_fsdp_weights(accelerator):
