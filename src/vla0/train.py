@@ -248,6 +248,11 @@ def read_run_config(out: Path) -> tuple[dict, int | None]:
     return saved, saved.pop(PROCESSES, None)
 
 
+def raise_no_run(out: Path) -> None:
+    raise UserError(f"--resume: {out} holds no run to continue (no {RUN_CONFIG}, no checkpoint); check --out, "
+                    "or drop --resume to start a new run there")  # fmt: skip
+
+
 def resume_point(out: Path, resume: bool, processes: int) -> Path | None:
     """The checkpoint a run in ``out`` continues from (None: it starts at step 0), after the checks
     that keep a resume exact: ``resume`` needs a run there, and the run's process count.
@@ -264,8 +269,7 @@ def resume_point(out: Path, resume: bool, processes: int) -> Path | None:
             raise UserError(f"{out} already holds a run; pass --resume to continue it, or choose another --out")
         return None
     if not has_config and last is None:
-        raise UserError(f"--resume: {out} holds no run to continue (no {RUN_CONFIG}, no checkpoint); check --out, "
-                        "or drop --resume to start a new run there")  # fmt: skip
+        raise_no_run(out)
     recorded = read_run_config(out)[1] if has_config else None
     if last is not None and recorded is not None and recorded != processes:
         raise UserError(f"--resume: the run in {out} trained on {recorded} process(es), this launch has {processes}; "
@@ -289,22 +293,26 @@ def train(cfg: RunConfig, resume: bool = False) -> Path:
     accelerator = _make_accelerator(tc)
     lock = None
     try:
-        # before the lock, which makes the folder: a mistyped --out or a file there is one line, and no new folder
-        resume_from = resume_point(out, resume, accelerator.num_processes)
+        # before the lock, which makes the folder: a file there or a mistyped --out to resume is one line, and
+        # no new folder; the checks of what the run holds come after it (a busy folder names its holder)
+        check_out_folder(out)
+        if resume and not (out / RUN_CONFIG).is_file() and last_checkpoint(out) is None:
+            raise_no_run(out)
         lock = FolderLock(out, "vla0 train").acquire() if accelerator.is_main_process else None
         check_shared_folder(accelerator, out)
-        return _train(cfg, resume, resume_from, accelerator, out)
+        return _train(cfg, resume, accelerator, out)
     finally:
         if lock is not None:
             lock.release()
         accelerator.end_training()  # destroys the process group (NCCL warns at exit otherwise)
 
 
-def _train(cfg: RunConfig, resume: bool, resume_from: Path | None, accelerator, out: Path) -> Path:
+def _train(cfg: RunConfig, resume: bool, accelerator, out: Path) -> Path:
     from vla0.model import VLA0Model
 
     tc = cfg.train
     main = accelerator.is_main_process
+    resume_from = resume_point(out, resume, accelerator.num_processes)
     if resume and resume_from is None and main:
         print(f"{out} has no checkpoint yet (the run stopped before its first); starting it from step 0")
 
