@@ -1,5 +1,4 @@
-"""FSDP for training: the plugin vla0 shards with, the optimizer over the sharded parameters, and
-accelerate's training state without a second copy of the weights.
+"""FSDP for training: the plugin vla0 shards with, and the optimizer over the sharded parameters.
 
 What Accelerate's defaults get wrong for vla0:
 
@@ -11,7 +10,8 @@ What Accelerate's defaults get wrong for vla0:
 - Accelerate's bf16 policy also casts the buffers to bf16, RoPE's ``inv_freq`` among them, while
   inference keeps them in float32: positions would differ between training and serving.
 - ``save_state`` writes the full weights into ``training_state/`` (``pytorch_model_fsdp.bin``)
-  before any hook can stop it, though the checkpoint's root holds them already.
+  before any hook can stop it, though the checkpoint's root holds them already: that is kept out
+  by ``vla0.run_folder.save_training_state`` / ``load_training_state``.
 
 It knows nothing of datasets or of the training loop.
 """

@@ -36,6 +36,7 @@ from vla0.devices import auto_precision, precision_dtype
 from vla0.errors import UserError
 from vla0.fsdp import fsdp_plugin, prepare_for_training
 from vla0.lock import FolderLock
+from vla0.records import read_record
 from vla0.run_folder import (  # noqa: F401  (last_checkpoint, checkpoint_dir: re-exported)
     ADAPTERS,
     STATE_DIR,
@@ -238,19 +239,19 @@ def check_out_folder(out: Path) -> None:
 def read_run_config(out: Path) -> tuple[dict, int | None]:
     """(the configuration saved in ``out/run_config.json``, the process count it recorded: None in runs
     from before the count was recorded)."""
-    path = Path(out) / RUN_CONFIG
-    try:
-        saved = json.loads(path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise UserError(f"{path} is not valid JSON ({e}): the run folder is damaged") from None
-    if not isinstance(saved, dict):
-        raise UserError(f"{path} is not a vla0 run configuration (a JSON object is expected)")
+    saved = read_record(Path(out) / RUN_CONFIG, fix="the run folder is damaged")
+    if saved is None:
+        raise UserError(f"{Path(out) / RUN_CONFIG} does not exist: {out} holds no run")
     return saved, saved.pop(PROCESSES, None)
 
 
-def raise_no_run(out: Path) -> None:
-    raise UserError(f"--resume: {out} holds no run to continue (no {RUN_CONFIG}, no checkpoint); check --out, "
-                    "or drop --resume to start a new run there")  # fmt: skip
+def check_run_folder(out: Path, resume: bool) -> None:
+    """What ``out`` must be before anything loads or the lock creates it: not a file, and, to
+    ``resume``, holding a run (a ``run_config.json`` or a checkpoint: a mistyped ``--out`` is an error)."""
+    check_out_folder(out)
+    if resume and not (out / RUN_CONFIG).is_file() and last_checkpoint(out) is None:
+        raise UserError(f"--resume: {out} holds no run to continue (no {RUN_CONFIG}, no checkpoint); check --out, "
+                        "or drop --resume to start a new run there")  # fmt: skip
 
 
 def resume_point(out: Path, resume: bool, processes: int) -> Path | None:
@@ -261,15 +262,13 @@ def resume_point(out: Path, resume: bool, processes: int) -> Path | None:
     count of ``--epochs`` and a ``scale_lr_by_world`` lr all depend on it, so a checkpoint is only
     continued by as many processes as wrote it.
     """
-    check_out_folder(out)
+    check_run_folder(out, resume)
     last = last_checkpoint(out)
     has_config = (out / RUN_CONFIG).is_file()
     if not resume:
         if has_config and last is not None:
             raise UserError(f"{out} already holds a run; pass --resume to continue it, or choose another --out")
         return None
-    if not has_config and last is None:
-        raise_no_run(out)
     recorded = read_run_config(out)[1] if has_config else None
     if last is not None and recorded is not None and recorded != processes:
         raise UserError(f"--resume: the run in {out} trained on {recorded} process(es), this launch has {processes}; "
@@ -295,9 +294,7 @@ def train(cfg: RunConfig, resume: bool = False) -> Path:
     try:
         # before the lock, which makes the folder: a file there or a mistyped --out to resume is one line, and
         # no new folder; the checks of what the run holds come after it (a busy folder names its holder)
-        check_out_folder(out)
-        if resume and not (out / RUN_CONFIG).is_file() and last_checkpoint(out) is None:
-            raise_no_run(out)
+        check_run_folder(out, resume)
         lock = FolderLock(out, "vla0 train").acquire() if accelerator.is_main_process else None
         check_shared_folder(accelerator, out)
         return _train(cfg, resume, accelerator, out)
