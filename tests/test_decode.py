@@ -240,7 +240,7 @@ def test_constraint_is_saved_with_the_checkpoint_and_old_ones_load_as_tokens(tra
         make_constraint("x", ActionTokens.from_chat(model.chat), 4, 10)
     from argparse import Namespace
 
-    from vla0.commands.evaluate import load_checkpoint
+    from vla0.loading import load_checkpoint
 
     flags = Namespace(ensemble=None, execute_steps=None, max_chunks=None, decode="speculative", constraint=None)
     policy, identity = load_checkpoint(tmp_path / "ckpt", flags, device="cpu")
@@ -290,7 +290,7 @@ def test_decode_flags_of_the_eval_commands(capsys, tmp_path):
     import argparse
 
     from vla0 import cli
-    from vla0.commands.evaluate import add_decode_flags
+    from vla0.commands.eval_flags import add_decode_flags
     from vla0.config import CONSTRAINTS
     from vla0.decode import DECODES
 

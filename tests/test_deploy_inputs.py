@@ -14,7 +14,6 @@ import pytest
 import torch
 from conftest import make_policy_config
 
-import vla0.commands.eval_libero  # noqa: F401  imported before a test patches load_checkpoint: it binds the name
 from vla0.cli import main
 from vla0.client import PolicyClient
 from vla0.errors import UserError
@@ -70,7 +69,7 @@ def test_serve_refuses_bad_input_in_one_line_before_loading_weights(folders, fla
     def no_loading(*args, **kwargs):
         raise AssertionError("vla0 serve loaded the weights before refusing a bad flag")
 
-    monkeypatch.setattr("vla0.commands.evaluate.load_checkpoint", no_loading)
+    monkeypatch.setattr("vla0.loading.load_checkpoint", no_loading)
     with _taken_port() as taken:
         fill = {"d": str(folders), "port": str(taken.getsockname()[1])}
         flags = [f.format(**fill) for f in flags]

@@ -426,11 +426,11 @@ def find_release(src: Path) -> Release:
 
 def check_model_folder(model: Path) -> None:
     """model_last/ holds a full transformers model and its processor, not LoRA adapters."""
-    from vla0.model import _check_folder_files
+    from vla0.model import check_folder_files
 
     if (model / "adapter_config.json").is_file():
         raise UserError(f"{model} holds LoRA adapters (adapter_config.json), not the full weights: merge them first")
-    _check_folder_files(model)  # config.json, readable weights
+    check_folder_files(model)  # config.json, readable weights
     if not any((model / f).is_file() for f in ("preprocessor_config.json", "processor_config.json")):
         raise UserError(f"{model} has no image processor (preprocessor_config.json): the release saves its processor")
     if not any((model / f).is_file() for f in ("tokenizer.json", "tokenizer_config.json", "vocab.json")):

@@ -12,10 +12,11 @@ A training sequence is then assembled from pieces without rendering the prompt t
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
-from vla0.errors import UserError
+from vla0.errors import UserError, one_line
 from vla0.prompt import build_messages
 
 IGNORE = -100  # label of tokens outside the loss
@@ -115,6 +116,12 @@ def render(processor, messages: list[dict], generation_prompt: bool, add_vision_
             messages, tokenize=False, add_generation_prompt=generation_prompt, **kwargs
         )
     except jinja2.TemplateError as e:  # compiled on first use: a broken chat_template.jinja
-        from vla0.model import template_error
-
         raise template_error(getattr(_tokenizer(processor), "name_or_path", "") or "the processor", e) from None
+
+
+def template_error(folder: Path | str, e: Exception) -> UserError:
+    """A chat template transformers could not compile, as one line naming where it is."""
+    path = Path(folder) / "chat_template.jinja"
+    where = str(path) if path.is_file() else f"the chat template of {folder} (tokenizer_config.json)"
+    line = f", line {e.lineno}" if getattr(e, "lineno", None) else ""
+    return UserError(f"{where}{line} is not a valid chat template: {one_line(e)}")

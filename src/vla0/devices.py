@@ -65,3 +65,21 @@ def _say_once(message: str) -> None:
         _said.add(message)
         if os.environ.get("RANK", "0") == "0":
             print(message, file=sys.stderr)
+def check_device(device: str | None) -> None:
+    """--device names a torch device this machine has (before the weights are loaded)."""
+    if device is None:
+        return
+    try:
+        parsed = torch.device(device)
+    except (RuntimeError, ValueError, TypeError):
+        raise UserError(f"--device {device!r} is not a torch device (cpu, cuda, cuda:1, mps, ...)") from None
+    if parsed.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0:
+            raise UserError(f"--device {device}: no CUDA GPU is available here (give --device cpu)")
+        if parsed.index is not None and parsed.index >= count:
+            raise UserError(f"--device {device}: this machine has {count} CUDA GPU(s), cuda:0..cuda:{count - 1}")
+    if parsed.type == "mps" and not torch.backends.mps.is_available():
+        raise UserError(f"--device {device}: MPS is not available here (give --device cpu)")
+
+

@@ -17,3 +17,8 @@ def check_flags(cfg, at_least: dict[int, tuple[str, ...]] = None, positive: tupl
     for name in positive:
         if not getattr(cfg, name) > 0:
             raise UserError(f"--{name.replace('_', '-')} must be > 0, got {getattr(cfg, name)}")
+
+
+def one_line(e: Exception) -> str:
+    """An exception's message as one line (its lines joined, at most 300 characters), for a UserError."""
+    return " ".join(line.strip() for line in str(e).splitlines() if line.strip())[:300]

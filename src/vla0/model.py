@@ -24,7 +24,7 @@ from vla0.decode import DECODES, ActionTokens, DecodeStats, check_choice, make_c
 from vla0.decode import decode as decode_batch
 from vla0.devices import as_device
 from vla0.encoder import SampleEncoder
-from vla0.errors import UserError
+from vla0.errors import UserError, one_line
 
 
 class AllowedTokens:
@@ -43,7 +43,7 @@ class AllowedTokens:
         return scores + self._mask.to(scores.dtype)
 
 
-def _check_folder_files(folder: Path) -> None:
+def check_folder_files(folder: Path) -> None:
     """config.json and the safetensors headers readable, or one line naming the broken file."""
     import json
 
@@ -89,18 +89,6 @@ def _check_processor_files(folder: Path) -> None:
                 raise UserError(f"{path} is not valid JSON: {e}") from e
 
 
-def template_error(folder: Path | str, e: Exception) -> UserError:
-    """A chat template transformers could not compile, as one line naming where it is."""
-    path = Path(folder) / "chat_template.jinja"
-    where = str(path) if path.is_file() else f"the chat template of {folder} (tokenizer_config.json)"
-    line = f", line {e.lineno}" if getattr(e, "lineno", None) else ""
-    return UserError(f"{where}{line} is not a valid chat template: {_one_line(e)}")
-
-
-def _one_line(e: Exception) -> str:
-    return " ".join(line.strip() for line in str(e).splitlines() if line.strip())[:300]
-
-
 def _check_loading_info(name: str, info: dict) -> None:
     """Every weight of the model came from the checkpoint and every checkpoint weight was used."""
     problems = []
@@ -130,7 +118,7 @@ def load_vlm(name_or_path: str, dtype=None, device=None, strict: bool | None = N
     if looks_local and not Path(name_or_path).expanduser().is_dir():
         raise UserError(f"model folder {name_or_path} does not exist")
     if looks_local:
-        _check_folder_files(Path(name_or_path).expanduser())
+        check_folder_files(Path(name_or_path).expanduser())
     strict = looks_local if strict is None else strict
     try:
         processor = AutoProcessor.from_pretrained(name_or_path)
@@ -139,9 +127,9 @@ def load_vlm(name_or_path: str, dtype=None, device=None, strict: bool | None = N
             name_or_path, dtype=dtype or torch.float32, output_loading_info=True, **placed
         )
     except StrictDataclassError as e:  # a config.json field of the wrong type or value
-        raise UserError(f"{name_or_path}: config.json is not a valid model config: {_one_line(e)}") from e
+        raise UserError(f"{name_or_path}: config.json is not a valid model config: {one_line(e)}") from e
     except (OSError, ValueError, TypeError, KeyError) as e:
-        raise UserError(f"cannot load the VLM {name_or_path!r}: {_one_line(e)}") from e
+        raise UserError(f"cannot load the VLM {name_or_path!r}: {one_line(e)}") from e
     except RuntimeError as e:  # transformers raises it for weights whose shapes differ from config.json
         raise UserError(f"the weights in {name_or_path} do not match its config.json (shapes differ)") from e
     if strict:

@@ -418,3 +418,20 @@ class ServerThread:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+def check_listen(host: str, port: int) -> None:
+    """Bind and release the address once (as the server will, SO_REUSEADDR): a taken port or a
+    foreign address is refused before minutes of loading weights."""
+    import socket
+
+    try:
+        infos = socket.getaddrinfo(host or None, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+        for family, kind, proto, _, address in infos:
+            with socket.socket(family, kind, proto) as sock:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                if family == socket.AF_INET6 and hasattr(socket, "IPPROTO_IPV6"):
+                    sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 1)  # as asyncio binds
+                sock.bind(address)
+    except OSError as e:
+        raise UserError(f"cannot listen on {host_port(host, port)}: {e.strerror or e}") from None

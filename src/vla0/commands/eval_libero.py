@@ -18,18 +18,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from vla0.commands.evaluate import (
-    add_decode_flags,
-    add_ensemble_flags,
-    add_parallel_flags,
-    add_token_flag,
-    is_served,
-    load_checkpoint,
-    load_served,
-    parallel_settings,
-    served_for,
-)
+from vla0.commands.eval_flags import add_decode_flags, add_ensemble_flags, add_parallel_flags, add_token_flag, parallel_settings
 from vla0.errors import UserError
+from vla0.loading import is_served, load_checkpoint, load_served, served_for
 
 FOUR_SUITES = "libero_spatial,libero_object,libero_goal,libero_10"
 

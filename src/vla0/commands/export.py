@@ -50,7 +50,7 @@ def check_out(out: Path, checkpoint: Path) -> None:
 
 
 def run(args) -> int:
-    from vla0.commands.serve import checkpoint_folder
+    from vla0.loading import checkpoint_folder
 
     if args.server_token and not args.server_url:
         raise UserError("--server-token needs --server-url")

@@ -22,7 +22,7 @@ from vla0.errors import UserError
 
 
 def add_parser(subparsers) -> None:
-    from vla0.commands.evaluate import add_decode_flags, add_ensemble_flags
+    from vla0.commands.eval_flags import add_decode_flags, add_ensemble_flags
 
     p = subparsers.add_parser("serve", help="serve a checkpoint to robots and simulators over a websocket",
                               description=__doc__.split("\n\n")[0].replace("``", ""),
@@ -81,66 +81,13 @@ def read_token(args) -> str | None:
     return token
 
 
-def checkpoint_folder(path: str, flag: str) -> Path:
-    """``path`` if it may be a checkpoint; for a run folder or a LeRobot policy folder, a UserError
-    naming the checkpoint inside it (``PolicyConfig.load`` says what else is wrong)."""
-    from vla0.config import not_a_checkpoint
-    from vla0.keys import CONFIG_FILE
-
-    folder = Path(path).expanduser()
-    if not folder.is_dir():
-        why = "it is a file" if folder.exists() else "it does not exist"
-        raise UserError(f"{flag} {path} is not a checkpoint folder ({why})")
-    if not (folder / CONFIG_FILE).is_file():
-        raise not_a_checkpoint(path)
-    return folder
-
-
-def check_device(device: str | None) -> None:
-    """--device names a torch device this machine has (before the weights are loaded)."""
-    if device is None:
-        return
-    import torch
-
-    try:
-        parsed = torch.device(device)
-    except (RuntimeError, ValueError, TypeError):
-        raise UserError(f"--device {device!r} is not a torch device (cpu, cuda, cuda:1, mps, ...)") from None
-    if parsed.type == "cuda":
-        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
-        if count == 0:
-            raise UserError(f"--device {device}: no CUDA GPU is available here (give --device cpu)")
-        if parsed.index is not None and parsed.index >= count:
-            raise UserError(f"--device {device}: this machine has {count} CUDA GPU(s), cuda:0..cuda:{count - 1}")
-    if parsed.type == "mps" and not torch.backends.mps.is_available():
-        raise UserError(f"--device {device}: MPS is not available here (give --device cpu)")
-
-
-def check_listen(host: str, port: int) -> None:
-    """Bind and release the address once (as the server will, SO_REUSEADDR): a taken port or a
-    foreign address is refused before minutes of loading weights."""
-    import socket
-
-    from vla0.server import host_port
-
-    try:
-        infos = socket.getaddrinfo(host or None, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
-        for family, kind, proto, _, address in infos:
-            with socket.socket(family, kind, proto) as sock:
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-                if family == socket.AF_INET6 and hasattr(socket, "IPPROTO_IPV6"):
-                    sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 1)  # as asyncio binds
-                sock.bind(address)
-    except OSError as e:
-        raise UserError(f"cannot listen on {host_port(host, port)}: {e.strerror or e}") from None
-
-
 def run(args) -> int:
     import asyncio
     import logging
 
-    from vla0.commands.evaluate import load_checkpoint
-    from vla0.server import PolicyServer, check_bind, host_port, listen_host
+    from vla0.devices import check_device
+    from vla0.loading import checkpoint_folder, load_checkpoint
+    from vla0.server import PolicyServer, check_bind, check_listen, host_port, listen_host
 
     args.host = listen_host(args.host)  # --host [::1] as in a URL
     token = read_token(args)
