@@ -20,7 +20,7 @@ from pathlib import Path
 
 from vla0.commands.eval_flags import add_decode_flags, add_ensemble_flags, add_parallel_flags, add_token_flag, parallel_settings
 from vla0.errors import UserError
-from vla0.loading import is_served, load_checkpoint, load_served, served_for
+from vla0 import loading  # looked up at each call (tests replace load_checkpoint)
 
 FOUR_SUITES = "libero_spatial,libero_object,libero_goal,libero_10"
 
@@ -76,8 +76,8 @@ def load_policy(args: argparse.Namespace):
         check_policy(SimpleNamespace(action_dim=config.action.action_dim, cameras=config.images.cameras))
         warn_frames(config.images.camera_shape)
 
-    if is_served(args.policy):
-        policy, identity = load_served(args.policy, args)
+    if loading.is_served(args.policy):
+        policy, identity = loading.load_served(args.policy, args)
         check_policy(policy)  # its action_dim and cameras: the server's metadata
         warn_frames(policy.metadata["camera_shape"])
         return policy, identity
@@ -85,7 +85,7 @@ def load_policy(args: argparse.Namespace):
     if not path.is_dir():
         raise UserError(f"--policy: {path} is not a checkpoint folder (or give ws://HOST:PORT or 'zero')")
 
-    return load_checkpoint(path, args, check, device=args.device)
+    return loading.load_checkpoint(path, args, check, device=args.device)
 
 
 def run_libero(args: argparse.Namespace) -> int:
@@ -95,7 +95,7 @@ def run_libero(args: argparse.Namespace) -> int:
     libero.resolve_tasks(args.suites, args.tasks)  # bad suites/tasks fail before the model loads
     policy, meta = load_policy(args)
     summary = libero.run(
-        served_for(policy, args.policy, num_envs),
+        loading.served_for(policy, args.policy, num_envs),
         args.suites,
         tasks=args.tasks,
         episodes=args.episodes,

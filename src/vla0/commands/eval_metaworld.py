@@ -26,7 +26,7 @@ from vla0.commands.eval_flags import (
     parallel_settings,
 )
 from vla0.errors import UserError
-from vla0.loading import is_served, load_checkpoint, load_served, served_for, trained_image_size
+from vla0 import loading  # looked up at each call (tests replace load_checkpoint)
 
 
 def add_metaworld_parser(simulators) -> None:
@@ -78,8 +78,8 @@ def load_policy(args):
         demos = str(Path(args.demos).resolve())
         # a partial, not a lambda: --num-envs sends it to the simulator processes
         return functools.partial(mw.goal_blind_policy, args.demos), {"policy": "blind", "demos": demos}
-    if is_served(spec):
-        policy, identity = load_served(spec, args)
+    if loading.is_served(spec):
+        policy, identity = loading.load_served(spec, args)
         if policy.action_dim != mw.ACTION_DIM:
             raise UserError(f"{spec} predicts {policy.action_dim}-D actions; Meta-World needs {mw.ACTION_DIM}")
         return policy, identity
@@ -90,7 +90,7 @@ def load_policy(args):
         if config.action.action_dim != mw.ACTION_DIM:
             raise UserError(f"{spec} predicts {config.action.action_dim}-D actions; Meta-World needs {mw.ACTION_DIM}")
 
-    return load_checkpoint(spec, args, check)
+    return loading.load_checkpoint(spec, args, check)
 
 
 def run_metaworld(args) -> int:
@@ -107,11 +107,11 @@ def run_metaworld(args) -> int:
         mw.check_disjoint(tasks, seeds, args.demos)
         demos_size = mw.load_demos_meta(args.demos)["image_size"]
     policy, identity = load_policy(args)
-    policy = served_for(policy, args.policy, num_envs)
+    policy = loading.served_for(policy, args.policy, num_envs)
     # render as the training frames were rendered, so the policy's own crop and resize match
     meta = getattr(policy, "metadata", None)  # a checkpoint, local or served; the baselines render only for videos
     checkpoint = meta is not None
-    trained = (trained_image_size(policy) or demos_size) if checkpoint else None
+    trained = (loading.trained_image_size(policy) or demos_size) if checkpoint else None
     image_size = args.image_size or trained or demos_size or mw.DEFAULT_IMAGE_SIZE
     if args.image_size and trained and args.image_size != trained:
         print(f"warning: rendering at {args.image_size} px, but {args.policy} was trained on {trained} px frames",
