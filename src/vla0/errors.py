@@ -21,4 +21,4 @@ def check_flags(cfg, at_least: dict[int, tuple[str, ...]] = None, positive: tupl
 
 def one_line(e: Exception) -> str:
     """An exception's message as one line (its lines joined, at most 300 characters), for a UserError."""
-    return " ".join(line.strip() for line in str(e).splitlines() if line.strip())[:300]
+    return " ".join(str(e).split())[:300] or "(no message)"

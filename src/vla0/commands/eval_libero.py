@@ -18,9 +18,15 @@ import argparse
 import sys
 from pathlib import Path
 
-from vla0.commands.eval_flags import add_decode_flags, add_ensemble_flags, add_parallel_flags, add_token_flag, parallel_settings
-from vla0.errors import UserError
 from vla0 import loading  # looked up at each call (tests replace load_checkpoint)
+from vla0.commands.eval_flags import (
+    add_decode_flags,
+    add_ensemble_flags,
+    add_parallel_flags,
+    add_token_flag,
+    parallel_settings,
+)
+from vla0.errors import UserError
 
 FOUR_SUITES = "libero_spatial,libero_object,libero_goal,libero_10"
 

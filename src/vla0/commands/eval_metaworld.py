@@ -17,6 +17,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from vla0 import loading  # looked up at each call (tests replace load_checkpoint)
 from vla0.commands.eval_flags import (
     BASELINES,
     add_decode_flags,
@@ -26,7 +27,6 @@ from vla0.commands.eval_flags import (
     parallel_settings,
 )
 from vla0.errors import UserError
-from vla0 import loading  # looked up at each call (tests replace load_checkpoint)
 
 
 def add_metaworld_parser(simulators) -> None:
