@@ -3,6 +3,7 @@ output folders (shards) of ``vla0 eval libero`` or ``vla0 eval metaworld`` into 
 
 vla0 eval libero --policy runs/x/checkpoints/last --suites libero_spatial,libero_object,libero_goal,libero_10
 vla0 eval libero --policy CKPT --shard 3/16 --out runs/libero/shard03     # one job of an array
+vla0 eval libero --policy CKPT --suites pro --out runs/libero/pro     # + LIBERO-PRO's perturbations: a robustness table
 vla0 eval libero --policy CKPT --num-envs 8     # 8 simulator processes, one batched decode call per step
 vla0 eval libero --policy CKPT --num-envs 2 --policy-per-env   # a small model on a CPU: a copy decodes in each
 vla0 eval merge runs/libero/shard* --out runs/libero/all
@@ -39,7 +40,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--policy", required=True,
                    help="checkpoint folder, ws://HOST:PORT of vla0 serve, or 'zero' (no-op actions: a harness check)")
     add_token_flag(p)
-    p.add_argument("--suites", default=FOUR_SUITES, help=f"comma list (default {FOUR_SUITES}; also libero_90)")
+    p.add_argument("--suites", default=FOUR_SUITES,
+                   help=f"comma list (default {FOUR_SUITES}; also libero_90, the LIBERO-PRO perturbations SUITE_swap, "
+                        "SUITE_object, SUITE_lan, SUITE_task of the four, and 'pro': the four and their 16 "
+                        "perturbations, with a robustness table)")  # fmt: skip
     p.add_argument("--tasks", default=None, help="comma list of task indices (0-9) or task names; default all")
     p.add_argument("--episodes", type=int, default=50, help="episodes per task = init states 0..N-1 (default 50)")
     p.add_argument("--out", default="runs/libero", help="output folder (default %(default)s); rerun the same command to resume")
