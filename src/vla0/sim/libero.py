@@ -45,6 +45,7 @@ from vla0.errors import UserError
 from vla0.keys import IMAGES, INSTRUCTION, STATE
 from vla0.sim.libero_pro import (
     PRO,
+    PRO_BASES,
     PRO_PERTURBATIONS,
     perturbation_suites,
     pro_suites,
@@ -72,7 +73,7 @@ SUITES = {
     "libero_10": ("Long", 520),
     "libero_90": ("L-90", 400),
 }
-PAPER_SUITES = ["libero_spatial", "libero_object", "libero_goal", "libero_10"]
+PAPER_SUITES = list(PRO_BASES)  # libero_spatial, libero_object, libero_goal, libero_10
 PAPER_ROW = {"Spatial": 97.0, "Object": 97.8, "Goal": 96.2, "Long": 87.6, "Avg": 94.7}  # VLA-0, paper
 SEED = 7
 SETTLE_STEPS = 10
