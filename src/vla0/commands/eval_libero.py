@@ -75,7 +75,8 @@ def load_policy(args: argparse.Namespace):
         return ZeroPolicy(7, gripper=-1.0), {"policy": "zero"}
     from types import SimpleNamespace
 
-    from vla0.sim.libero import RESOLUTION, check_policy
+    from vla0.sim.libero import check_policy
+    from vla0.sim.libero_env import RESOLUTION
 
     def warn_frames(shape):
         if shape and list(shape) != [RESOLUTION, RESOLUTION]:
