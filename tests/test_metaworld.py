@@ -18,6 +18,7 @@ from vla0.cli import main
 from vla0.errors import UserError
 from vla0.policy_base import ZeroPolicy
 from vla0.sim import metaworld as mw
+from vla0.sim import metaworld_env as mwe
 from vla0.sim.metaworld_demos import generate_demos
 from vla0.sim.results import EpisodeLog
 
@@ -93,7 +94,7 @@ def test_observation_images_are_upright_and_state_is_proprioception():
                 assert image.shape == (SIZE, SIZE, 3) and image.dtype == np.uint8
             assert_upright_corner(obs["images"]["corner"])
             np.testing.assert_allclose(obs["state"], obs[mw.RAW_OBS][:4])
-            assert obs["state"].shape == (mw.STATE_DIM,)
+            assert obs["state"].shape == (mwe.STATE_DIM,)
 
 
 @pytest.mark.slow
@@ -358,7 +359,7 @@ def test_full_state_gives_the_policy_all_39_numbers_and_the_cli_checks_the_check
     from vla0.model import VLA0Model
 
     kwargs = {"max_steps": 2, "image_size": 32, "cameras": (), "progress": False}
-    for full, dim in ((False, mw.STATE_DIM), (True, mw.FULL_STATE_DIM)):
+    for full, dim in ((False, mwe.STATE_DIM), (True, mwe.FULL_STATE_DIM)):
         policy = StateRecorder()
         mw.run(policy, ["reach-v3"], 1, out_dir=tmp_path / str(full), full_state=full, **kwargs)
         meta = json.loads((tmp_path / str(full) / "results.json").read_text())["meta"]
@@ -370,7 +371,7 @@ def test_full_state_gives_the_policy_all_39_numbers_and_the_cli_checks_the_check
     config = make_policy_config(tiny_model_dir, cameras=("corner", "topview"), dims=4)
     config.images.camera_shape = [32, 32]  # trained on 32 px frames: eval renders at 32 by default
     config.prompt.use_state = True
-    config.prompt.state_low, config.prompt.state_high = [-1.0] * mw.FULL_STATE_DIM, [1.0] * mw.FULL_STATE_DIM
+    config.prompt.state_low, config.prompt.state_high = [-1.0] * mwe.FULL_STATE_DIM, [1.0] * mwe.FULL_STATE_DIM
     VLA0Model.from_pretrained(str(tiny_model_dir), config).save_pretrained(tmp_path / "ckpt")
     argv = ["eval", "metaworld", "--policy", str(tmp_path / "ckpt"), "--tasks", "reach-v3", "--episodes", "1",
             "--max-steps", "1", "--out", str(tmp_path / "eval")]

@@ -31,6 +31,7 @@ from vla0.errors import UserError
 
 def add_metaworld_parser(simulators) -> None:
     from vla0.sim import metaworld as mw
+    from vla0.sim import metaworld_env as mwe
 
     p = simulators.add_parser("metaworld", help="Meta-World v3 tasks",
                               description=__doc__.split("\n\n")[1].replace("\n", " "))
@@ -55,7 +56,7 @@ def add_metaworld_parser(simulators) -> None:
     p.add_argument("--video", action="store_true", help="write an mp4 of every episode under OUT/videos")
     p.add_argument("--state", choices=("proprio", "full"), default="proprio",
                    help="what obs['state'] holds for a policy trained with the state in its prompt: proprio "
-                        f"({mw.STATE_DIM} numbers, the demos' observation.state; default) or full ({mw.FULL_STATE_DIM}, "
+                        f"({mwe.STATE_DIM} numbers, the demos' observation.state; default) or full ({mwe.FULL_STATE_DIM}, "
                         "goal included, observation.environment_state: a privileged diagnostic)")
     p.set_defaults(func=run_metaworld)
 
@@ -95,6 +96,7 @@ def load_policy(args):
 
 def run_metaworld(args) -> int:
     from vla0.sim import metaworld as mw
+    from vla0.sim import metaworld_env as mwe
     from vla0.sim.results import markdown_table
 
     tasks = mw.check_tasks(args.tasks)
@@ -118,9 +120,9 @@ def run_metaworld(args) -> int:
               file=sys.stderr, flush=True)  # fmt: skip
     cameras = mw.camera_names(args.cameras) if args.cameras else None
     if checkpoint and meta["use_state"]:
-        trained, dim = meta["state_dim"], mw.FULL_STATE_DIM if args.state == "full" else mw.STATE_DIM
+        trained, dim = meta["state_dim"], mwe.FULL_STATE_DIM if args.state == "full" else mwe.STATE_DIM
         if trained != dim:
-            hint = {mw.STATE_DIM: "proprio", mw.FULL_STATE_DIM: "full"}.get(trained)
+            hint = {mwe.STATE_DIM: "proprio", mwe.FULL_STATE_DIM: "full"}.get(trained)
             raise UserError(f"{args.policy} was trained with a {trained}-D state in its prompt; --state "
                             f"{args.state} gives {dim}" + (f": use --state {hint}" if hint else ""))
     summary = mw.run(policy, tasks, args.episodes, seeds, args.out,

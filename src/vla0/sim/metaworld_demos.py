@@ -28,24 +28,26 @@ from vla0.lock import FolderLock
 from vla0.records import read_record, write_record
 from vla0.sim import metaworld as mw
 from vla0.sim.metaworld import (
-    ACTION_DIM,
-    DEFAULT_CAMERAS,
-    DEFAULT_IMAGE_SIZE,
     DEFAULT_MAX_STEPS,
     DEMO_SEED_START,
     DEMOS_META_FILE,
     EVAL_SEED_START,
+    SUITE,
+    ExpertPolicy,
+    check_max_steps,
+    partial_folder,
+)
+from vla0.sim.metaworld_env import (
+    ACTION_DIM,
+    DEFAULT_CAMERAS,
+    DEFAULT_IMAGE_SIZE,
     FPS,
     INSTRUCTIONS,
     RAW_OBS,
     STATE_DIM,
-    SUITE,
-    ExpertPolicy,
     MetaWorldEnv,
     camera_names,
-    check_max_steps,
     check_tasks,
-    partial_folder,
 )
 from vla0.sim.runner import identity_difference
 
