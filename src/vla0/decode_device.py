@@ -19,6 +19,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from vla0.families import body_and_head, unwrap
+
 
 def upload(host: torch.Tensor | list, device: torch.device) -> torch.Tensor:
     """Host -> ``device`` without a synchronisation: from pinned memory with ``non_blocking``. The
@@ -47,10 +49,11 @@ class ActionHead:
     output layer (the full vocabulary is 151,936 rows for Qwen; argmax only ever looks at these)."""
 
     def __init__(self, vlm, ids: torch.Tensor):  # ids: [V] on the inputs' device
-        self.core = vlm.get_base_model() if hasattr(vlm, "get_base_model") else vlm
+        parts = body_and_head(vlm)
+        self.core = parts[0] if parts else unwrap(vlm)
         self.ids = ids
-        out = self.core.get_output_embeddings()
-        self.body = getattr(self.core, "model", None) if isinstance(out, torch.nn.Linear) else None
+        out = parts[2] if parts else None
+        self.body = parts[1] if isinstance(out, torch.nn.Linear) else None  # its weight rows are read below
         if self.body is not None:
             rows = ids if ids.device == out.weight.device else ids.to(out.weight.device)  # a model split over devices
             self.weight = out.weight[rows]

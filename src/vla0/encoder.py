@@ -14,10 +14,10 @@ from vla0.chat import IGNORE, ChatFormat, render
 from vla0.codec import ActionCodec
 from vla0.config import PolicyConfig
 from vla0.errors import UserError
+from vla0.families import family_of, pin_image_size
 from vla0.images import prepare_images
 from vla0.keys import IMAGES, INSTRUCTION, STATE
 from vla0.masking import mask_action_tokens
-from vla0.pinning import pin_image_size
 from vla0.prompt import build_messages, system_prompt
 
 # A VLA-0 prompt is a few hundred tokens; a prompt past this is a mistake even where the model has more positions.
@@ -39,8 +39,7 @@ class SampleEncoder:
         self.max_new_tokens = self.codec.max_text_tokens(config.action.horizon) + len(self.chat.end_ids)
         self.system = system_prompt(config.action.horizon, self.codec.action_dim, config.action.bins)
         vid = config.prompt.add_vision_id
-        template = getattr(processor, "chat_template", None) or getattr(self.tokenizer, "chat_template", None) or ""
-        has_ids = "add_vision_id" in str(template)  # Qwen's templates know "Picture N:" labels; SmolVLM's do not
+        has_ids = family_of(processor).has_vision_ids(processor)  # Qwen's templates know "Picture N:"; SmolVLM's not
         if vid and not has_ids:
             raise UserError(f"the chat template of {type(processor).__name__} has no vision ids (\"Picture N:\"); "
                             "set policy.prompt.add_vision_id false")  # fmt: skip

@@ -25,6 +25,7 @@ from vla0.decode import decode as decode_batch
 from vla0.devices import as_device
 from vla0.encoder import SampleEncoder
 from vla0.errors import UserError
+from vla0.families import body_and_head
 
 
 class AllowedTokens:
@@ -161,17 +162,16 @@ class SupervisedLoss(torch.nn.Module):
     def __init__(self, vlm):
         super().__init__()
         self.vlm = vlm
-        self.fast = hasattr(vlm, "model") and vlm.get_output_embeddings() is not None
+        self.fast = body_and_head(vlm) is not None
         self._no_split_modules = getattr(vlm, "_no_split_modules", None)
 
     def forward(self, labels: torch.Tensor, reduction: str = "mean", **batch) -> torch.Tensor:
         targets = labels[:, 1:]
         keep = targets != IGNORE
         if self.fast:
-            # A peft model wraps the VLM; its LoRA layers sit inside the base model's modules.
-            core = self.vlm.get_base_model() if hasattr(self.vlm, "get_base_model") else self.vlm
-            hidden = core.model(**batch, use_cache=False).last_hidden_state[:, :-1]  # [B, L-1, Hd]
-            logits = core.get_output_embeddings()(hidden[keep])  # [N, V]
+            _, body, head = body_and_head(self.vlm)  # self.vlm may have become a peft wrapper since
+            hidden = body(**batch, use_cache=False).last_hidden_state[:, :-1]  # [B, L-1, Hd]
+            logits = head(hidden[keep])  # [N, V]
         else:
             logits = self.vlm(**batch, use_cache=False).logits[:, :-1][keep]
         return F.cross_entropy(logits.float(), targets[keep], reduction=reduction)

@@ -9,6 +9,16 @@ system message (the VLA-0 prompt always brings its own).
 
 from __future__ import annotations
 
+from vla0.tiny_common import (
+    QWEN_SPECIAL_TOKENS,
+    build_qwen2_tokenizer,
+    build_small_tokenizer,
+    padded_rows,
+    qwen_vision_token_ids,
+    seeded_model,
+    text_sizes,
+)
+
 # Qwen3-VL's chat template, as published with the Instruct models, without tools and reasoning.
 QWEN3_VL_CHAT_TEMPLATE = (
     "{%- set image_count = namespace(value=0) %}{%- set video_count = namespace(value=0) %}"
@@ -35,6 +45,13 @@ PATCH_SIZE = 16
 MERGE_SIZE = 2
 
 
+def build_tiny(cfg):
+    """The tiny Qwen3-VL of a ``TinyModelConfig`` -> (model, processor): the real Qwen2 vocabulary, or a small one."""
+    tokenizer = build_small_tokenizer(cfg.vocab_size) if cfg.vocab_size else build_qwen2_tokenizer()
+    processor = build_qwen3_vl_processor(tokenizer)
+    return build_qwen3_vl_model(cfg, processor.tokenizer), processor
+
+
 def build_qwen3_vl_processor(tokenizer):
     from transformers import Qwen3VLProcessor
     from transformers.models.qwen2_vl.image_processing_qwen2_vl import Qwen2VLImageProcessor
@@ -52,8 +69,6 @@ def build_qwen3_vl_processor(tokenizer):
 def build_qwen3_vl_model(cfg, tokenizer):
     """A random ``Qwen3VLForConditionalGeneration`` sized by a ``TinyModelConfig``."""
     from transformers import Qwen3VLConfig, Qwen3VLForConditionalGeneration
-
-    from vla0.tiny import QWEN_SPECIAL_TOKENS, padded_rows, qwen_vision_token_ids, seeded_model, text_sizes
 
     ids = {t: tokenizer.convert_tokens_to_ids(t) for t in QWEN_SPECIAL_TOKENS}
     rows = padded_rows(tokenizer)

@@ -14,6 +14,8 @@ image is a square; no "Picture N:" labels.
 
 from __future__ import annotations
 
+from vla0.tiny_common import padded_rows, seeded_model, small_vocab_corpus, text_sizes
+
 # The special tokens of SmolVLM2's tokenizer that the processor and the template use.
 SMOLVLM_SPECIAL_TOKENS = ["<|endoftext|>", "<|im_start|>", "<|im_end|>", "<fake_token_around_image>", "<image>",
                           "<global-img>", "<end_of_utterance>", "<video>"]  # fmt: skip
@@ -32,14 +34,19 @@ SMOLVLM_CHAT_TEMPLATE = (
 PATCH_SIZE = 8
 SCALE_FACTOR = 2
 NATIVE_IMAGE_SIZE = 64  # (64 / 16) ** 2 = 16 image tokens per image at the native size
+DEFAULT_VOCAB = 512  # TinyModelConfig.vocab_size 0: SmolVLM2's own vocabulary is not available offline
+
+
+def build_tiny(cfg):
+    """The tiny SmolVLM2 of a ``TinyModelConfig`` -> (model, processor)."""
+    processor = build_smolvlm_processor(build_smolvlm_tokenizer(cfg.vocab_size or DEFAULT_VOCAB))
+    return build_smolvlm_model(cfg, processor.tokenizer), processor
 
 
 def build_smolvlm_tokenizer(vocab_size: int):
     """Byte-level BPE with SmolLM2's pre-tokenisation (digits single) and SmolVLM's special tokens."""
     from tokenizers import AddedToken, Tokenizer, decoders, models, pre_tokenizers, trainers
     from transformers import PreTrainedTokenizerFast
-
-    from vla0.tiny import _small_vocab_corpus
 
     bpe = Tokenizer(models.BPE())
     bpe.pre_tokenizer = pre_tokenizers.Sequence([
@@ -49,7 +56,7 @@ def build_smolvlm_tokenizer(vocab_size: int):
     bpe.decoder = decoders.ByteLevel()
     trainer = trainers.BpeTrainer(vocab_size=vocab_size - len(SMOLVLM_SPECIAL_TOKENS), show_progress=False,
                                   initial_alphabet=pre_tokenizers.ByteLevel.alphabet())  # fmt: skip
-    corpus = _small_vocab_corpus() + ["System: User: Assistant: User:<image>"]
+    corpus = small_vocab_corpus() + ["System: User: Assistant: User:<image>"]
     bpe.train_from_iterator(corpus, trainer)
     base = bpe.get_vocab_size()
     bpe.add_special_tokens([AddedToken(t, special=True, normalized=False) for t in SMOLVLM_SPECIAL_TOKENS])
@@ -77,8 +84,6 @@ def build_smolvlm_processor(tokenizer):
 def build_smolvlm_model(cfg, tokenizer):
     """A random ``SmolVLMForConditionalGeneration`` sized by a ``TinyModelConfig``."""
     from transformers import SmolVLMConfig, SmolVLMForConditionalGeneration
-
-    from vla0.tiny import padded_rows, seeded_model, text_sizes
 
     ids = {t: tokenizer.convert_tokens_to_ids(t) for t in SMOLVLM_SPECIAL_TOKENS}
     rows = padded_rows(tokenizer)

@@ -21,11 +21,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from vla0.families import family_named
     from vla0.tiny import count_parameters, make_tiny_model
 
     cfg = TinyModelConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TinyModelConfig)})
     out = make_tiny_model(args.dir, cfg)
     n = count_parameters(out)
-    name = {"qwen2_5_vl": "Qwen2.5-VL", "qwen3_vl": "Qwen3-VL", "smolvlm": "SmolVLM2"}[cfg.family]
-    print(f"tiny {name} ({n / 1e6:.2f}M parameters) written to {out}")
+    print(f"tiny {family_named(cfg.family).title} ({n / 1e6:.2f}M parameters) written to {out}")
     return 0

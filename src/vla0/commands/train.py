@@ -5,6 +5,11 @@ refused: it is a mistyped ``--out``, not a run): flags given beside it may only 
 budget and the cadence (``RESUME_MAY_CHANGE``); a flag (or a ``--preset``) that would change
 anything else is refused, naming the fields. ``vla0.train.resume_point`` checks the rest
 (the process count) once the launch is known.
+
+A preset's image and prompt values are fitted to the family of the ``--model`` it is given
+(``vla0.families.fit_to_model``, which reads the model's processor, not its weights): SmolVLM2
+gets separate square images at a size its processor takes, and one line on stderr says what
+was chosen. Values set on the command line are kept as given, and checked when the model loads.
 """
 
 from __future__ import annotations
@@ -14,10 +19,12 @@ import copy
 import dataclasses
 import json
 import os
+import sys
 from pathlib import Path
 
 from vla0.cliconfig import add_config_flags, apply_flags
 from vla0.errors import UserError
+from vla0.families import fit_to_model
 
 SHORTCUTS = {  # flag -> config field
     "dataset": "data.dataset",
@@ -111,6 +118,8 @@ def _resume_config(args: argparse.Namespace, flags: dict[str, str], run_file: Pa
     saved = from_dict(RunConfig, read_run_config(run_file.parent)[0])
     candidate = RUN_PRESETS[args.preset]() if args.preset else copy.deepcopy(saved)
     apply_flags(candidate, argparse.Namespace(), flags)
+    if args.preset:  # the preset as a new run on the run's model would have it
+        fit_to_model(candidate.policy, candidate.policy.model or saved.policy.model, set(flags))
     before, after = _flatten(dataclasses.asdict(saved)), _flatten(dataclasses.asdict(candidate))
     changed = []
     for path, old in before.items():
@@ -140,7 +149,17 @@ def build_config(args: argparse.Namespace):
             raise UserError(f"--resume: {out} holds no run to continue ({out / RUN_CONFIG} does not exist); "
                             "check --out, or drop --resume to start a new run there")  # fmt: skip
         return _resume_config(args, flags, out / RUN_CONFIG)
-    return apply_flags(preset(), argparse.Namespace(), flags)
+    cfg = apply_flags(preset(), argparse.Namespace(), flags)
+    family, changes = fit_to_model(cfg.policy, cfg.policy.model, set(flags))
+    if changes and int(os.environ.get("RANK", "0")) == 0:  # stderr: --print-config's stdout stays JSON
+        chosen = ", ".join(f"{path} {_show(value)}" for path, value in changes.items())
+        print(f"preset {args.preset or DEFAULT_PRESET} for a {family.name} model: {chosen} (the family's rules)",
+              file=sys.stderr)  # fmt: skip
+    return cfg
+
+
+def _show(value) -> str:
+    return str(value).lower() if isinstance(value, bool) else str(value)
 
 
 def run(args: argparse.Namespace) -> int:
