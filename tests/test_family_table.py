@@ -39,7 +39,7 @@ def _load(folder):
                          [("tiny_model_dir", "qwen2_5_vl", 28, True, True), ("qwen3_vl_dir", "qwen3_vl", 32, True, True),
                           ("smolvlm_model_dir", "smolvlm", 16, False, False)])  # fmt: skip
 def test_each_family_is_found_from_its_processor_and_model(request, fixture, name, multiple, tiles, vision_ids):
-    from vla0.families import body_and_head, family_of, family_of_model, family_named
+    from vla0.families import body_and_head, family_named, family_of, family_of_model
 
     vlm, processor = _load(request.getfixturevalue(fixture))
     family = family_of(processor)
@@ -122,7 +122,8 @@ def test_presets_fit_the_family_of_the_model(tiny_model_dir, qwen3_vl_dir, smolv
     assert (policy["images"]["tile"], policy["images"]["size"]) == (True, 64)
     assert err == "preset debug for a qwen3_vl model: policy.images.size 64 (the family's rules)\n"
     policy, err = _print_config(["--preset", "libero", "--model", str(smolvlm_model_dir)], capsys)
-    assert (policy["images"]["tile"], policy["images"]["size"], policy["prompt"]["add_vision_id"]) == (False, 224, False)
+    images, prompt = policy["images"], policy["prompt"]
+    assert (images["tile"], images["size"], prompt["add_vision_id"]) == (False, 224, False)
     assert err == ("preset libero for a smolvlm model: policy.images.tile false, policy.prompt.add_vision_id false "
                    "(the family's rules)\n")  # fmt: skip
     # what the user sets is kept as given (checked when the model loads); the rest is still fitted
@@ -147,7 +148,8 @@ def test_debug_preset_trains_smolvlm_and_says_what_it_chose(data, smolvlm_model_
     out = tmp_path / "run"
     assert main(_train(data, smolvlm_model_dir, out)) == 0
     err = capsys.readouterr().err
-    assert "preset debug for a smolvlm model: policy.images.tile false, policy.images.size 64 (the family's rules)" in err
+    line = "preset debug for a smolvlm model: policy.images.tile false, policy.images.size 64 (the family's rules)"
+    assert line in err
     saved = json.loads((out / "run_config.json").read_text())["policy"]
     assert (saved["images"]["tile"], saved["images"]["size"]) == (False, 64)
     ckpt = json.loads((out / "checkpoints" / "last" / "vla0_config.json").read_text())

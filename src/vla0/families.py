@@ -72,7 +72,8 @@ class SquareImages:
 
     def applies(self, processor) -> bool:
         ip = getattr(processor, "image_processor", None)
-        return hasattr(processor, "image_seq_len") and hasattr(ip, "max_image_size") and hasattr(ip, "do_image_splitting")
+        return (hasattr(processor, "image_seq_len") and hasattr(ip, "max_image_size")
+                and hasattr(ip, "do_image_splitting"))  # fmt: skip
 
     def cell(self, processor) -> int | None:
         """Pixels per image-token row: native side / sqrt(image_seq_len), when that is exact."""

@@ -102,4 +102,3 @@ def build_smolvlm_model(cfg, tokenizer):
                            pad_token_id=ids["<|im_end|>"])  # fmt: skip
     return seeded_model(SmolVLMForConditionalGeneration, config, cfg.seed, eos=ids["<end_of_utterance>"],
                         pad=ids["<|im_end|>"], bos=ids["<|im_start|>"])  # fmt: skip
-
