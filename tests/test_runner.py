@@ -175,6 +175,23 @@ def test_a_run_that_ended_before_its_first_episode_claims_nothing(tmp_path):
     assert json.loads((tmp_path / "run.json").read_text()) == {"policy": "b"}
 
 
+@pytest.mark.parametrize("where", ["afile", "afile/out"])
+def test_an_output_folder_that_is_a_file_is_one_line(tmp_path, where):
+    """FolderLock makes the folder: a file in its place was a FileExistsError traceback from mkdir."""
+    (tmp_path / "afile").write_text("x")
+    out = tmp_path / where
+    said = "is a file" if where == "afile" else f"is below {tmp_path / 'afile'}, which is a file"
+    with pytest.raises(UserError, match=f"^{out} {said}, not a folder: choose another folder$"):
+        run(out)
+    from vla0.ablate import MetaWorldAblation, ablate_metaworld
+
+    with pytest.raises(UserError, match=f"^{out} {said}, not a folder"):
+        ablate_metaworld(MetaWorldAblation(out=str(out)))
+    with pytest.raises(UserError, match=f"^{out} {said}, not a folder: give another --out$"):
+        _claim_quickstart(out)  # no lock: the claim itself checks
+    assert (tmp_path / "afile").read_text() == "x"
+
+
 def test_episodes_without_an_identity_are_refused(tmp_path):
     EpisodeLog(tmp_path).append(EpisodeResult("fake", "win", 0, 100, True, 3))
     with pytest.raises(UserError, match="no run.json"):

@@ -36,10 +36,10 @@ from pathlib import Path
 
 import numpy as np
 
+from vla0 import folders
 from vla0.config import check_bins
 from vla0.ensemble import check_execute_steps
 from vla0.errors import UserError, check_flags
-from vla0.records import differing_fields, read_record, write_record
 
 SETTINGS_FILE = "ablate.json"
 
@@ -148,18 +148,13 @@ def vla0_command(args: list[str]) -> list[str]:
 def claim(out: Path, settings: dict, create: bool = True) -> None:
     """``out`` belongs to these settings: a folder made with others is refused, naming the field.
     ``create=False``: the folder must already hold an ablation (for ``--report-only``)."""
-    path = out / SETTINGS_FILE
-    old = read_record(path)
-    if old is not None:
-        diffs = sorted(differing_fields(old, settings))
-        if diffs:
-            key = diffs[0]
-            raise UserError(f"{out} holds an ablation with other settings: {key} {old.get(key)!r} -> "
-                            f"{settings.get(key)!r}; use another --out")  # fmt: skip
-        return
-    if not create:
-        raise UserError(f"{out} holds no ablation ({SETTINGS_FILE} is missing); run it without --report-only first")
-    write_record(path, settings)
+
+    def refuse(old: dict, changed: list[str]) -> str:
+        key = sorted(changed)[0]
+        return f"{out} holds an ablation with other settings: {key} {old.get(key)!r} -> {settings.get(key)!r}; use another --out"
+
+    missing = None if create else f"{out} holds no ablation ({SETTINGS_FILE} is missing); run it without --report-only first"
+    folders.claim(out, settings, SETTINGS_FILE, refuse=refuse, missing=missing)
 
 
 def trained_to(run_dir: Path, steps: int | None) -> str:
@@ -556,7 +551,6 @@ def ablate_metaworld(cfg: MetaWorldAblation, command: str = "vla0 ablate metawor
         claim(out, {"benchmark": "metaworld", **settings_of(cfg)}, create=False)
         return write_report(out, variants, seeds, title, command, baselines=(GOAL_BLIND,), finished_only=True,
                             episodes=cfg.episodes * len(tasks))  # fmt: skip
-    out.mkdir(parents=True, exist_ok=True)
     with FolderLock(out, "vla0 ablate metaworld"):
         claim(out, {"benchmark": "metaworld", **settings_of(cfg)})
         t0 = time.time()
@@ -616,7 +610,6 @@ def ablate_libero(cfg: LiberoAblation, command: str = "vla0 ablate libero") -> s
     if cfg.report_only:
         claim(out, {"benchmark": "libero", **settings_of(cfg)}, create=False)
         return write_report(out, variants, seeds, title, command, group_by_suite=True, finished_only=True)
-    out.mkdir(parents=True, exist_ok=True)
     try:
         extra, launcher = shlex.split(cfg.train_flags), shlex.split(cfg.launcher)
     except ValueError as e:

@@ -49,6 +49,7 @@ from vla0.config import ActionConfig, MaskingConfig, PolicyConfig, PromptConfig
 from vla0.ensemble import EnsembleConfig
 from vla0.errors import UserError
 from vla0.filecopy import LINK_RISK, LINKED, REFLINKED, place
+from vla0.folders import blocking_file
 from vla0.images import ImageConfig
 from vla0.lock import partial_path, remove_stale_partials
 
@@ -539,8 +540,8 @@ def import_release(src: str, out: str | Path, copy: bool = False, cache_dir: str
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
     except OSError as e:  # a file where a folder of the path should be, a folder that cannot be written
-        blocker = next((d for d in out.absolute().parents if d.exists()), None)
-        why = f"{blocker} is a file, not a folder" if blocker and not blocker.is_dir() else e.strerror or e
+        blocker = blocking_file(out.parent)
+        why = f"{blocker} is a file, not a folder" if blocker is not None else e.strerror or e
         raise UserError(f"cannot create {out}: {why}") from None
     remove_stale_partials(out)
     tmp = partial_path(out)

@@ -22,6 +22,7 @@ import sys
 from pathlib import Path
 
 from vla0.errors import UserError
+from vla0.folders import not_a_folder
 
 LOCK_FILE = ".vla0.lock"
 # flock's answers on a filesystem without locks (rather than "held by another process")
@@ -35,6 +36,9 @@ class FolderLock:
         self._fd: int | None = None
 
     def acquire(self) -> FolderLock:
+        where = not_a_folder(self.folder)
+        if where is not None:
+            raise UserError(f"{self.folder} {where}, not a folder: choose another folder")
         self.folder.mkdir(parents=True, exist_ok=True)
         path = self.folder / LOCK_FILE
         fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)

@@ -25,8 +25,8 @@ import numpy as np
 from vla0.config import ActionConfig, MaskingConfig, PolicyConfig, check_bins
 from vla0.ensemble import EnsembleConfig, check_execute_steps
 from vla0.errors import UserError, check_flags
+from vla0.folders import claim
 from vla0.images import ImageConfig
-from vla0.records import differing_fields, read_record, write_record
 
 TINY = {"vocab_size": 512, "hidden_size": 128, "num_layers": 3, "num_heads": 4, "num_kv_heads": 2,
         "intermediate_size": 256, "vision_hidden_size": 96, "vision_depth": 2, "vision_heads": 4,
@@ -348,18 +348,17 @@ def claim_folder(cfg: QuickstartConfig, out: Path) -> None:
     """Record OUT's settings in OUT/quickstart_config.json; refuse a rerun with other settings.
 
     A rerun reuses the finished demos, training and evaluations, so one with another setting
-    (``--tile false`` on a tiled run) would report the old run under the new flags.
+    (``--tile false`` on a tiled run) would report the old run under the new flags. A field newer
+    than the record was at its default when the record was made; the speed-only ones may change.
     """
-    path = out / "quickstart_config.json"
     mine = dataclasses.asdict(cfg)
-    saved = read_record(path, fix="give another --out")
-    if saved is not None:  # a field newer than the record was at its default when the record was made
-        changed = differing_fields(saved, mine, ignore=SPEED_ONLY, missing_ok=True)
-        if changed:
-            diffs = ", ".join(f"--{k.replace('_', '-')} {saved[k]} -> {mine[k]}" for k in changed)
-            raise UserError(f"--out {out} holds a quickstart made with other settings ({diffs}): "
-                            "give another --out, or its settings to resume it")  # fmt: skip
-    write_record(path, mine)
+
+    def refuse(saved: dict, changed: list[str]) -> str:
+        diffs = ", ".join(f"--{k.replace('_', '-')} {saved[k]} -> {mine[k]}" for k in changed)
+        return f"--out {out} holds a quickstart made with other settings ({diffs}): give another --out, or its settings to resume it"
+
+    claim(out, mine, "quickstart_config.json", refuse=refuse, rewrite=True, ignore=SPEED_ONLY, missing_ok=True,
+          fix="give another --out")  # fmt: skip
 
 
 def quickstart(cfg: QuickstartConfig) -> str:

@@ -5,7 +5,8 @@ when it is started again on that folder, compares it with its own settings befor
 the same settings resume, others are refused with one line naming the fields. This module is
 the shared part: read a record (a broken one is one line, not a traceback), list the fields
 that differ, and write it atomically (a kill mid-write must not leave a torn record that then
-refuses every rerun). The wording of each refusal stays with its caller.
+refuses every rerun). What a record means for a folder (resume, refuse, write) is
+``vla0.folders.claim``; the wording of each refusal stays with its caller.
 """
 
 from __future__ import annotations

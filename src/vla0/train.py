@@ -34,6 +34,7 @@ from vla0.config import PolicyConfig, debug_policy, libero_policy
 from vla0.dataset import DataConfig, FrameDataset, ShardedBatchSampler, frames_of, open_dataset, open_frames, to_sample
 from vla0.devices import auto_precision, precision_dtype
 from vla0.errors import UserError
+from vla0.folders import not_a_folder
 from vla0.fsdp import fsdp_plugin, prepare_for_training
 from vla0.lock import FolderLock
 from vla0.records import read_record
@@ -228,10 +229,8 @@ PROCESSES = "processes"  # run_config.json's record of the process count beside 
 
 def check_out_folder(out: Path) -> None:
     """``out`` can hold a run: neither it nor a folder above it is a file (one line, before anything loads)."""
-    path = Path(out).absolute()
-    blocker = next((p for p in (path, *path.parents) if p.exists()), None)
-    if blocker is not None and not blocker.is_dir():
-        where = "is a file" if blocker == path else f"is below {blocker}, which is a file"
+    where = not_a_folder(out)
+    if where is not None:
         raise UserError(f"--out {out} {where}, not a folder: give a folder for the run (a new one, or a run's to "
                         "--resume it)")  # fmt: skip
 

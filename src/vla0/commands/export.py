@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 from vla0.errors import UserError
+from vla0.folders import blocking_file
 
 
 def add_parser(subparsers) -> None:
@@ -42,11 +43,9 @@ def check_out(out: Path, checkpoint: Path) -> None:
         raise UserError(f"{out} already exists and is not empty; choose a new --out")
     if checkpoint.is_dir() and out.resolve().is_relative_to(checkpoint.resolve()):
         raise UserError(f"--out {out} is inside the checkpoint {checkpoint}: choose a folder outside it")
-    for parent in out.absolute().parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise UserError(f"--out {out}: {parent} is a file, not a folder")
-            break
+    blocker = blocking_file(out)
+    if blocker is not None:
+        raise UserError(f"--out {out}: {blocker} is a file, not a folder")
 
 
 def run(args) -> int:

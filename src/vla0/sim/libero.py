@@ -46,8 +46,8 @@ from vla0.sim.results import EpisodeResult, markdown_table, summarize, write_res
 from vla0.sim.runner import (  # noqa: F401  (parse_shard: re-exported)
     IDENTITY_FILE,
     WorkItem,
+    check_shard,
     decode_rates,
-    identity_difference,
     parse_shard,
     policy_identity,
     run_episodes,
@@ -236,9 +236,7 @@ def work_items(tasks: list[LiberoTask], episodes: int, shard=(0, 1),
     task an episode follows the ones before it in that env, so a shard plays each task's history
     as one run does), or every n-th (task, episode) from i (the layout ``episodes``: for
     independent episodes, ``seed_every_episode``; long and short suites spread evenly)."""
-    i, n = shard
-    if n < 1 or not 0 <= i < n:
-        raise UserError(f"shard must be i/n with 0 <= i < n, got {i}/{n}")
+    i, n = check_shard(shard)
     if not 1 <= episodes <= EPISODES_PER_TASK:
         raise UserError(
             f"episodes must be in 1..{EPISODES_PER_TASK} (LIBERO has {EPISODES_PER_TASK} init states per task)"

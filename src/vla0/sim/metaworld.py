@@ -41,7 +41,7 @@ from vla0.keys import IMAGES, INSTRUCTION, STATE
 from vla0.policy_base import ChunkPolicy
 from vla0.sim.merge import merge_folders
 from vla0.sim.results import write_results
-from vla0.sim.runner import WorkItem, decode_rates, policy_identity, run_episodes
+from vla0.sim.runner import WorkItem, check_shard, decode_rates, policy_identity, run_episodes
 
 SUITE = "metaworld"
 FPS = 80  # Meta-World's control rate
@@ -470,9 +470,7 @@ def run(policy, tasks: str | Sequence[str], episodes: int, seeds: Sequence[int] 
     identity = {**name, **(meta or {}), "suite": SUITE, "max_steps": max_steps,
                 "image_size": image_size if cameras else None, "cameras": list(cameras),
                 "state": "full" if full_state else "proprio"}  # fmt: skip
-    i, n = shard
-    if n < 1 or not 0 <= i < n:
-        raise UserError(f"shard must be i/n with 0 <= i < n, got {i}/{n}")
+    i, n = check_shard(shard)
     items = [WorkItem(SUITE, task, episode, seed, max_steps, (task, seed))
              for task in tasks for episode, seed in enumerate(seeds)][i::n]  # fmt: skip
 

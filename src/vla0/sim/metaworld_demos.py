@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from vla0.errors import UserError
+from vla0.folders import claim, identity_difference
 from vla0.keys import IMAGES, INSTRUCTION, STATE
 from vla0.lock import FolderLock
 from vla0.records import read_record, write_record
@@ -47,7 +48,6 @@ from vla0.sim.metaworld import (
     check_tasks,
     partial_folder,
 )
-from vla0.sim.runner import identity_difference
 
 WRITER_THREADS = 2  # PNG encoding overlaps rendering: ~1.6x faster demos on 2 cores
 
@@ -113,15 +113,13 @@ def _finished_demos(out: Path, settings: dict) -> dict | None:
     is missing or empty; UserError for anything else there."""
     if not out.exists() or (out.is_dir() and not any(out.iterdir())):
         return None
-    meta = out / DEMOS_META_FILE
-    record = read_record(meta, fix="choose a new output folder") or {}
-    if "settings" not in record:
-        raise UserError(f"{out} already exists and is not empty (and is no dataset of this vla0 version); "
-                        "choose a new output folder")  # fmt: skip
-    diff = identity_difference(record["settings"], settings)
-    if diff:
-        raise UserError(f"{out} holds demos recorded with other settings: {diff}; choose a new output folder")
-    return record
+    fix = "choose a new output folder"
+
+    def refuse(old: dict, changed: list[str]) -> str:
+        return f"{out} holds demos recorded with other settings: {identity_difference(old, settings, changed)}; {fix}"
+
+    return claim(out, settings, DEMOS_META_FILE, refuse=refuse, section="settings", fix=fix,
+                 missing=f"{out} already exists and is not empty (and is no dataset of this vla0 version); {fix}")
 
 
 def _play(task: str, seed: int, image_size: int, cameras: Sequence[str], max_steps: int) -> tuple:

@@ -54,9 +54,9 @@ from typing import Any, Protocol
 import numpy as np
 
 from vla0.errors import UserError
+from vla0.folders import claim, identity_difference
 from vla0.lock import FolderLock
 from vla0.policy_base import EpisodeStream, refill
-from vla0.records import differing_fields, read_record, write_record
 from vla0.sim.results import EPISODES_FILE, EpisodeLog, EpisodeResult
 
 IDENTITY_FILE = "run.json"
@@ -149,30 +149,15 @@ def ensemble_identity(config) -> dict:
 
 
 def claim_folder(out: Path, identity: dict) -> None:
-    """Record ``identity`` in a new folder; refuse a folder that something else made."""
+    """Record ``identity`` in a folder without episodes yet; refuse a folder whose episodes something else made."""
     identity = json.loads(json.dumps(identity))  # tuples -> lists, as read back
-    path = out / IDENTITY_FILE
-    has_episodes = bool(EpisodeLog(out).read())
-    old = read_record(path) if has_episodes else None
-    if old is not None:
-        diff = identity_difference(old, identity)
-        if diff:
-            raise UserError(f"{out} holds episodes made by another run: {diff}; use another --out")
-        return
-    if has_episodes:
-        raise UserError(f"{out} holds episodes but no {IDENTITY_FILE} (an older vla0 made it), so nothing "
-                        "says what produced them; use another --out")  # fmt: skip
-    write_record(path, identity)  # a new folder, or one whose run ended before its first episode
 
+    def refuse(old: dict, changed: list[str]) -> str:
+        return f"{out} holds episodes made by another run: {identity_difference(old, identity, changed)}; use another --out"
 
-def identity_difference(old: dict, new: dict) -> str | None:
-    """'field: old vs new' for the first field that differs (new's order first), or None."""
-    diffs = differing_fields(old, new)
-    if not diffs:
-        return None
-    k = diffs[0]
-    more = f" (and {', '.join(diffs[1:])})" if diffs[1:] else ""
-    return f"{k} was {old.get(k)!r}, now {new.get(k)!r}{more}"
+    claim(out, identity, IDENTITY_FILE, refuse=refuse, empty=lambda folder: not EpisodeLog(folder).read(),
+          missing=f"{out} holds episodes but no {IDENTITY_FILE} (an older vla0 made it), so nothing "
+                  "says what produced them; use another --out")  # fmt: skip
 
 
 # ---------------------------------------------------------------- which shard
@@ -183,14 +168,24 @@ SHARD_LAUNCHERS = (("RANK", "WORLD_SIZE", "torchrun"),
                    ("SLURM_ARRAY_TASK_ID", "SLURM_ARRAY_TASK_COUNT", "a SLURM job array"))  # fmt: skip
 
 
+def is_shard(i: int, n: int) -> bool:
+    return n >= 1 and 0 <= i < n
+
+
+def check_shard(shard: tuple[int, int]) -> tuple[int, int]:
+    """``shard`` = (i, n) with 0 <= i < n, or one line."""
+    i, n = shard
+    if not is_shard(i, n):
+        raise UserError(f"shard must be i/n with 0 <= i < n, got {i}/{n}")
+    return i, n
+
+
 def parse_shard(text: str) -> tuple[int, int]:
     try:
         i, n = (int(x) for x in text.split("/"))
     except ValueError:
         raise UserError(f"--shard must look like i/n (e.g. 0/8), got {text!r}") from None
-    if n < 1 or not 0 <= i < n:
-        raise UserError(f"shard must be i/n with 0 <= i < n, got {text}")
-    return i, n
+    return check_shard((i, n))
 
 
 def resolve_shard(text: str | None, environ: Mapping[str, str] = os.environ) -> tuple[tuple[int, int], str]:
@@ -213,7 +208,7 @@ def resolve_shard(text: str | None, environ: Mapping[str, str] = os.environ) -> 
         except ValueError:
             raise UserError(f"{rank}={environ[rank]!r} and {count}={environ[count]!r} are not a shard (integers "
                             "expected); give --shard i/n") from None  # fmt: skip
-        if n < 1 or not 0 <= i < n:
+        if not is_shard(i, n):
             raise UserError(f"{rank}/{count} give shard {i}/{n}, not i/n with 0 <= i < n; give --shard i/n")
         found.append(((i, n), f"{rank}/{count} ({name})"))
     if len(found) == 2 and found[0][0] != found[1][0]:
