@@ -478,3 +478,13 @@ def test_render_contexts_end_quietly_when_another_exit_handler_ended_egl_first()
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
                          env={**os.environ, "MUJOCO_GL": "egl"})  # fmt: skip
     assert run.returncode == 0 and "Exception ignored" not in run.stderr and "EGLError" not in run.stderr, run.stderr
+
+
+@pytest.mark.parametrize("broken", ["{", "[1, 2]"])
+def test_a_damaged_demo_record_is_one_line(tmp_path, broken):
+    """vla0_demos.json was read with a bare json.loads: a torn one was a JSONDecodeError traceback."""
+    path = tmp_path / mw.DEMOS_META_FILE
+    path.parent.mkdir(parents=True)
+    path.write_text(broken)
+    with pytest.raises(UserError, match=f"^{path} (is not readable JSON|must hold a JSON object).*the dataset folder is damaged$"):
+        mw.load_demos_meta(tmp_path)

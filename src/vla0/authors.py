@@ -47,7 +47,7 @@ import numpy as np
 
 from vla0.config import ActionConfig, MaskingConfig, PolicyConfig, PromptConfig
 from vla0.ensemble import EnsembleConfig
-from vla0.errors import UserError
+from vla0.errors import UserError, one_line
 from vla0.filecopy import LINK_RISK, LINKED, REFLINKED, place
 from vla0.folders import blocking_file
 from vla0.images import ImageConfig
@@ -149,7 +149,7 @@ def safe_unpickle(data: bytes, where: str):
         raise UserError(f"{where} was refused: {e}, and only numpy arrays, dtypes and builtin containers "
                         "are admitted (nothing in it was run)") from None  # fmt: skip
     except Exception as e:  # truncated or corrupt streams raise anything from EOFError to IndexError
-        raise UserError(f"{where} is not a readable pickle ({type(e).__name__}: {_first_line(e)})") from None
+        raise UserError(f"{where} is not a readable pickle ({type(e).__name__}: {one_line(e)})") from None
 
 
 def read_stats(path: Path) -> tuple[list[float], list[float]]:
@@ -198,14 +198,10 @@ def read_config(path: Path) -> dict:
         raise UserError(f"{path}{line}: {e.problem} (read with yaml.safe_load: Python tags are refused, "
                         "nothing in the file runs)") from None  # fmt: skip
     except yaml.YAMLError as e:
-        raise UserError(f"{path} is not valid YAML: {_first_line(e)}") from None
+        raise UserError(f"{path} is not valid YAML: {one_line(e)}") from None
     if not isinstance(data, dict):
         raise UserError(f"{path} must hold a mapping (a yacs dump), got {type(data).__name__}")
     return data
-
-
-def _first_line(e: BaseException) -> str:
-    return " ".join(str(e).split())[:300] or "(no message)"
 
 
 def _check(value, kind: str, key: str):
@@ -456,7 +452,7 @@ def fetch_release(repo_id: str, cache_dir: str | Path | None = None) -> Path:
     except Exception as e:  # offline, unknown repo, network or auth: whatever the hub raises, one line
         raise UserError(
             f"{repo_id} is not a local folder and could not be fetched from the Hugging Face hub "
-            f"({type(e).__name__}: {_first_line(e)[:160]}); where you are online: hf download {repo_id} "
+            f"({type(e).__name__}: {one_line(e, 160)}); where you are online: hf download {repo_id} "
             f"--include '{MODEL_DIR}/*' --include {CONFIG_YAML} --include {STATS_FILE} --local-dir DIR, then "
             "vla0 import-authors DIR --out CKPT"
         ) from None
@@ -505,7 +501,7 @@ def _check_processor(folder: Path, config: PolicyConfig, shown: Path) -> None:
     try:
         processor = AutoProcessor.from_pretrained(str(folder))
     except (OSError, ValueError, TypeError, KeyError) as e:
-        raise UserError(f"the processor in {MODEL_DIR}/ cannot be loaded: {_first_line(e)}") from None
+        raise UserError(f"the processor in {MODEL_DIR}/ cannot be loaded: {one_line(e)}") from None
     try:
         SampleEncoder(processor, config)
     except UserError as e:  # it names the temporary folder the import is written into

@@ -16,7 +16,7 @@ import os
 import sys
 import traceback
 
-from vla0.errors import UserError
+from vla0.errors import UserError, one_line
 
 # (command, module); each module defines add_parser(subparsers) and sets args.func.
 COMMANDS = [
@@ -51,15 +51,10 @@ def build_parser() -> argparse.ArgumentParser:
         except Exception as e:  # a missing or broken module hides a whole command: say so
             raise CommandImportError(
                 f"command {command!r} cannot be loaded: importing {module} failed with {type(e).__name__}: "
-                f"{_first_line(e)}"
+                f"{one_line(e)}"
             ) from e
         mod.add_parser(sub)
     return parser
-
-
-def _first_line(e: BaseException) -> str:
-    text = str(e).strip()
-    return text.splitlines()[0] if text else "(no message)"
 
 
 def _debug_requested(argv: list[str]) -> bool:

@@ -20,6 +20,7 @@ from vla0.codec import ActionCodec
 from vla0.ensemble import EnsembleConfig
 from vla0.errors import UserError
 from vla0.images import ImageConfig
+from vla0.records import read_json
 
 DEFAULT_MODEL = "Qwen/Qwen2.5-VL-3B-Instruct"
 CONSTRAINTS = ("tokens", "grammar")  # PolicyConfig.constraint: what decoding may write (vla0.decode)
@@ -124,10 +125,7 @@ class PolicyConfig:
         path = Path(folder) / CONFIG_FILE
         if not path.is_file():
             raise not_a_checkpoint(folder)
-        try:
-            data = json.loads(path.read_text())
-        except (UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise UserError(f"{path} is not valid JSON: {e}") from e
+        data = read_json(path)
         try:
             return cls.from_dict(data)
         except UserError as e:

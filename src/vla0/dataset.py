@@ -13,15 +13,15 @@ uninterrupted run would have seen.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from vla0.errors import UserError
+from vla0.errors import UserError, one_line
 from vla0.keys import IMAGES, INSTRUCTION, STATE
+from vla0.records import read_json, read_record
 
 # Key names of known datasets: cameras (in prompt order), action, state.
 # (`physical-intelligence/libero` is not here: it is format v2.0, which vla0 does not read;
@@ -36,6 +36,7 @@ KEY_PRESETS = {
 LEROBOT_DEFAULTS = {"action_key": "action", "state_key": "observation.state"}
 KEY_CHOICES = ("auto", "lerobot", *KEY_PRESETS)
 VIDEO_BACKENDS = ("pyav", "torchcodec")  # what lerobot's decode_video_frames accepts
+DAMAGED = "the dataset folder is damaged"  # ends the line that a broken file of a local dataset gives
 
 
 @dataclass
@@ -99,10 +100,7 @@ def _resolve_source(name: str) -> tuple[str, Path | None]:
 def _check_complete(root: Path) -> None:
     """A dataset that vla0 is still writing (or that a killed writer left) says so in its record."""
     record = root / "meta" / "vla0_demos.json"
-    try:
-        complete = json.loads(record.read_text()).get("complete", True) if record.is_file() else True
-    except (OSError, ValueError, AttributeError):
-        raise UserError(f"{record} is damaged (not a JSON object)") from None
+    complete = (read_record(record, fix=DAMAGED) or {}).get("complete", True)
     if complete is False:
         raise UserError(f"dataset {root} is unfinished (complete: false in {record}); rerun the `vla0 demos` "
                         "command that made it")  # fmt: skip
@@ -110,10 +108,7 @@ def _check_complete(root: Path) -> None:
 
 def _read_info(root: Path) -> dict:
     path = root / "meta" / "info.json"
-    try:
-        info = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise UserError(f"{path} is not valid JSON ({e}): the dataset folder is damaged") from e
+    info = read_json(path, fix=DAMAGED)
     if not isinstance(info, dict):
         raise UserError(f"{path} is not a LeRobot info file (a JSON object is expected)")
     return info
@@ -124,10 +119,7 @@ def _check_files(root: Path) -> None:
     import pyarrow.parquet as pq
 
     for path in sorted((root / "meta").glob("*.json")):
-        try:
-            json.loads(path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise UserError(f"{path} is not valid JSON ({e}): the dataset folder is damaged") from e
+        read_json(path, fix=DAMAGED)
     data = sorted((root / "data").rglob("*.parquet"))
     if not data:
         raise UserError(f"dataset folder {root} has no data files (data/**/*.parquet)")
@@ -137,13 +129,8 @@ def _check_files(root: Path) -> None:
         try:
             pq.read_metadata(path)  # the footer only: cheap, and what truncation destroys
         except Exception as e:
-            raise UserError(f"{path} is not a readable parquet file ({type(e).__name__}: {_first_line(e)}); it is "
+            raise UserError(f"{path} is not a readable parquet file ({type(e).__name__}: {one_line(e)}); it is "
                             "damaged or was never finished (an interrupted recording)") from e  # fmt: skip
-
-
-def _first_line(e: BaseException) -> str:
-    text = str(e).strip()
-    return text.splitlines()[0] if text else "(no message)"
 
 
 def _chain(e: BaseException) -> list[BaseException]:
@@ -157,8 +144,8 @@ def _chain(e: BaseException) -> list[BaseException]:
 def _cause_text(e: BaseException) -> str:
     """``Type: first line`` of ``e``, plus that of its innermost cause where there is one."""
     inner = _chain(e)[-1]
-    text = f"{type(e).__name__}: {_first_line(e)}"
-    return text + (f" (caused by {type(inner).__name__}: {_first_line(inner)})" if inner is not e else "")
+    text = f"{type(e).__name__}: {one_line(e)}"
+    return text + (f" (caused by {type(inner).__name__}: {one_line(inner)})" if inner is not e else "")
 
 
 def _old_format_message(name: str, version: str) -> str:
@@ -198,7 +185,7 @@ def load_lerobot(repo_id: str, root: Path | None, name: str | None = None, **kwa
         hub = [x for x in chain if type(x).__module__.startswith(_HUB_MODULES)]
         if root is None and hub:  # a hub id and a relative path look alike: a mistyped folder ends up here
             raise UserError(f"dataset {name!r} not found: no such folder (and as a hub id it could not be "
-                            f"fetched: {type(hub[0]).__name__}: {_first_line(hub[0])})") from e  # fmt: skip
+                            f"fetched: {type(hub[0]).__name__}: {one_line(hub[0])})") from e  # fmt: skip
         where = f"folder {root}" if root else f"hub id {repo_id}"
         raise UserError(
             f"cannot open the LeRobot dataset ({where}): {_cause_text(e)} (vla0 --debug shows the traceback)"

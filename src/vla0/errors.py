@@ -7,6 +7,12 @@ class UserError(Exception):
     """A problem with the user's input (bad path, unknown key, bad value)."""
 
 
+def one_line(e: BaseException, limit: int = 300) -> str:
+    """The message of an exception from elsewhere (a library's, often several lines) as one line of
+    at most ``limit`` characters, for the UserError that names it; "(no message)" when it has none."""
+    return " ".join(str(e).split())[:limit] or "(no message)"
+
+
 def check_flags(cfg, at_least: dict[int, tuple[str, ...]] = None, positive: tuple[str, ...] = ()) -> None:
     """Refuse, as one line naming the flag, a field of ``cfg`` below its minimum
     (``at_least={1: ("steps",), 0: ("videos",)}``) or a ``positive`` one that is not > 0."""

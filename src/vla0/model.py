@@ -24,7 +24,8 @@ from vla0.decode import DECODES, ActionTokens, DecodeStats, check_choice, make_c
 from vla0.decode import decode as decode_batch
 from vla0.devices import as_device
 from vla0.encoder import SampleEncoder
-from vla0.errors import UserError
+from vla0.errors import UserError, one_line
+from vla0.records import read_json
 
 
 class AllowedTokens:
@@ -45,19 +46,12 @@ class AllowedTokens:
 
 def _check_folder_files(folder: Path) -> None:
     """config.json and the safetensors headers readable, or one line naming the broken file."""
-    import json
-
     from safetensors import safe_open
 
     cfg = folder / "config.json"
     if not cfg.is_file():
         raise UserError(f"{folder} has no config.json: not a transformers model folder")
-    try:
-        data = json.loads(cfg.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise UserError(f"{cfg} is not valid JSON: {e}") from e
-    if not isinstance(data, dict):
-        raise UserError(f"{cfg} must hold a JSON object, got {type(data).__name__}")
+    read_json(cfg, need_object=True)
     _check_processor_files(folder)
     weights = sorted(folder.glob("*.safetensors"))
     if not weights and not list(folder.glob("*.bin")):
@@ -78,15 +72,10 @@ PROCESSOR_JSON = ("tokenizer.json", "tokenizer_config.json", "special_tokens_map
 def _check_processor_files(folder: Path) -> None:
     """The tokenizer's and processor's JSON files parse, or one line naming the broken file
     (transformers' own errors name none)."""
-    import json
-
     for name in PROCESSOR_JSON:
         path = folder / name
         if path.is_file():
-            try:
-                json.loads(path.read_text())
-            except (UnicodeDecodeError, json.JSONDecodeError) as e:
-                raise UserError(f"{path} is not valid JSON: {e}") from e
+            read_json(path)
 
 
 def template_error(folder: Path | str, e: Exception) -> UserError:
@@ -94,11 +83,7 @@ def template_error(folder: Path | str, e: Exception) -> UserError:
     path = Path(folder) / "chat_template.jinja"
     where = str(path) if path.is_file() else f"the chat template of {folder} (tokenizer_config.json)"
     line = f", line {e.lineno}" if getattr(e, "lineno", None) else ""
-    return UserError(f"{where}{line} is not a valid chat template: {_one_line(e)}")
-
-
-def _one_line(e: Exception) -> str:
-    return " ".join(line.strip() for line in str(e).splitlines() if line.strip())[:300]
+    return UserError(f"{where}{line} is not a valid chat template: {one_line(e)}")
 
 
 def _check_loading_info(name: str, info: dict) -> None:
@@ -139,9 +124,9 @@ def load_vlm(name_or_path: str, dtype=None, device=None, strict: bool | None = N
             name_or_path, dtype=dtype or torch.float32, output_loading_info=True, **placed
         )
     except StrictDataclassError as e:  # a config.json field of the wrong type or value
-        raise UserError(f"{name_or_path}: config.json is not a valid model config: {_one_line(e)}") from e
+        raise UserError(f"{name_or_path}: config.json is not a valid model config: {one_line(e)}") from e
     except (OSError, ValueError, TypeError, KeyError) as e:
-        raise UserError(f"cannot load the VLM {name_or_path!r}: {_one_line(e)}") from e
+        raise UserError(f"cannot load the VLM {name_or_path!r}: {one_line(e)}") from e
     except RuntimeError as e:  # transformers raises it for weights whose shapes differ from config.json
         raise UserError(f"the weights in {name_or_path} do not match its config.json (shapes differ)") from e
     if strict:

@@ -3,8 +3,9 @@
 Every long job (an evaluation, an ablation, the quickstart) writes one into its folder and,
 when it is started again on that folder, compares it with its own settings before any work:
 the same settings resume, others are refused with one line naming the fields. This module is
-the shared part: read a record (a broken one is one line, not a traceback), list the fields
-that differ, and write it atomically (a kill mid-write must not leave a torn record that then
+the shared part: read a record (a broken one is one line, not a traceback: ``read_json``, which
+also reads the JSON of checkpoints, model folders and datasets), list the fields that differ,
+and write it atomically (a kill mid-write must not leave a torn record that then
 refuses every rerun). What a record means for a folder (resume, refuse, write) is
 ``vla0.folders.claim``; the wording of each refusal stays with its caller.
 """
@@ -18,17 +19,26 @@ from pathlib import Path
 from vla0.errors import UserError
 
 
+def read_json(path: Path, fix: str | None = None, *, need_object: bool = False,
+              unreadable: str = "is not valid JSON"):  # fmt: skip
+    """The JSON value in ``path``, or one line naming the file: ``PATH is not valid JSON: ERROR``, or
+    with ``fix`` ``PATH is not valid JSON (ERROR): FIX``; with ``need_object`` anything but an object
+    is ``PATH must hold a JSON object, got list`` (``: FIX``). ``unreadable`` words the first."""
+    try:
+        value = json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        raise UserError(f"{path} {unreadable} ({e}): {fix}" if fix else f"{path} {unreadable}: {e}") from e
+    if need_object and not isinstance(value, dict):
+        tail = f": {fix}" if fix else ""
+        raise UserError(f"{path} must hold a JSON object, got {type(value).__name__}{tail}")
+    return value
+
+
 def read_record(path: Path, fix: str = "use another --out") -> dict | None:
-    """The record at ``path``, or None when there is none."""
+    """The record at ``path`` (a JSON object), or None when there is none."""
     if not path.is_file():
         return None
-    try:
-        record = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, ValueError) as e:
-        raise UserError(f"{path} is not readable JSON ({e}): {fix}") from None
-    if not isinstance(record, dict):
-        raise UserError(f"{path} must hold a JSON object, got {type(record).__name__}: {fix}")
-    return record
+    return read_json(path, fix, need_object=True, unreadable="is not readable JSON")
 
 
 def differing_fields(old: dict, new: dict, ignore: Collection[str] = (), missing_ok: bool = False) -> list[str]:

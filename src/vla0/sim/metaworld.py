@@ -26,7 +26,6 @@ metaworld and mujoco are imported inside functions, so importing this module is 
 from __future__ import annotations
 
 import atexit
-import json
 import os
 import sys
 import warnings
@@ -39,6 +38,7 @@ from vla0.ensemble import EnsembleConfig
 from vla0.errors import UserError
 from vla0.keys import IMAGES, INSTRUCTION, STATE
 from vla0.policy_base import ChunkPolicy
+from vla0.records import read_record
 from vla0.sim.merge import merge_folders
 from vla0.sim.results import write_results
 from vla0.sim.runner import WorkItem, check_shard, decode_rates, policy_identity, run_episodes
@@ -330,7 +330,7 @@ def load_demos_meta(dataset_dir: str | Path) -> dict:
     if not path.exists():
         hint = f"; an unfinished one is in {partial_folder(dataset_dir)}" if partial_folder(dataset_dir).exists() else ""
         raise UserError(f"{dataset_dir} is not a vla0 Meta-World demo dataset (no {DEMOS_META_FILE}){hint}")
-    record = json.loads(path.read_text())
+    record = read_record(path, fix="the dataset folder is damaged")
     if record.get("complete") is False:  # datasets of older versions have no such field: finished
         raise UserError(f"{dataset_dir} is an unfinished demo dataset (complete: false in {DEMOS_META_FILE}): "
                         "rerun the `vla0 demos` command that made it")  # fmt: skip
