@@ -185,18 +185,11 @@ def build_tiny_model(config: TinyModelConfig | None = None, tokenizer=None):
         ids = {t: tokenizer.convert_tokens_to_ids(t) for t in QWEN_SPECIAL_TOKENS}
         if cfg.vocab_size:
             rows = padded_rows(tokenizer)
-    half_head = cfg.hidden_size // cfg.num_heads // 2
-    # mrope_section (temporal, height, width) must sum to head_dim / 2.
-    t_sec = half_head - 2 * (half_head * 3 // 8)
-    mrope = [t_sec, half_head * 3 // 8, half_head * 3 // 8]
+    mrope = mrope_section(cfg.hidden_size // cfg.num_heads)
     text_config = text_sizes(cfg, rows, bos=ids["<|endoftext|>"], eos=ids["<|im_end|>"], pad=ids["<|endoftext|>"],
                              rope_parameters={"rope_type": "default", "rope_theta": 1000000.0, "mrope_section": mrope})  # fmt: skip
     vision_config = dict(
-        depth=cfg.vision_depth,
-        hidden_size=cfg.vision_hidden_size,
-        intermediate_size=cfg.vision_intermediate_size,
-        num_heads=cfg.vision_heads,
-        out_hidden_size=cfg.hidden_size,
+        **qwen_vision_sizes(cfg),
         fullatt_block_indexes=[cfg.vision_depth - 1],
         window_size=112,
         patch_size=14,
@@ -207,6 +200,19 @@ def build_tiny_model(config: TinyModelConfig | None = None, tokenizer=None):
                               **qwen_vision_token_ids(ids))  # fmt: skip
     return seeded_model(Qwen2_5_VLForConditionalGeneration, config, cfg.seed, eos=ids["<|im_end|>"],
                         pad=ids["<|endoftext|>"], bos=ids["<|endoftext|>"])  # fmt: skip
+
+
+def mrope_section(head_dim: int) -> list[int]:
+    """Qwen's multimodal rope split (temporal, height, width) for a small head: it must sum to
+    head_dim / 2 (the 3B's [16, 24, 24] breaks small heads); height and width get 3/8 each."""
+    half = head_dim // 2
+    return [half - 2 * (half * 3 // 8), half * 3 // 8, half * 3 // 8]
+
+
+def qwen_vision_sizes(cfg: TinyModelConfig) -> dict:
+    """The vision tower's sizes from a ``TinyModelConfig``, as Qwen2.5-VL and Qwen3-VL name them."""
+    return dict(depth=cfg.vision_depth, hidden_size=cfg.vision_hidden_size, intermediate_size=cfg.vision_intermediate_size,
+                num_heads=cfg.vision_heads, out_hidden_size=cfg.hidden_size)  # fmt: skip
 
 
 def qwen_vision_token_ids(ids: dict[str, int]) -> dict[str, int]:

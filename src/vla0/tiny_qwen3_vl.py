@@ -53,22 +53,25 @@ def build_qwen3_vl_model(cfg, tokenizer):
     """A random ``Qwen3VLForConditionalGeneration`` sized by a ``TinyModelConfig``."""
     from transformers import Qwen3VLConfig, Qwen3VLForConditionalGeneration
 
-    from vla0.tiny import QWEN_SPECIAL_TOKENS, padded_rows, qwen_vision_token_ids, seeded_model, text_sizes
+    from vla0.tiny import (
+        QWEN_SPECIAL_TOKENS,
+        mrope_section,
+        padded_rows,
+        qwen_vision_sizes,
+        qwen_vision_token_ids,
+        seeded_model,
+        text_sizes,
+    )
 
     ids = {t: tokenizer.convert_tokens_to_ids(t) for t in QWEN_SPECIAL_TOKENS}
     rows = padded_rows(tokenizer)
     head_dim = cfg.hidden_size // cfg.num_heads
-    half = head_dim // 2
-    mrope = [half - 2 * (half * 3 // 8), half * 3 // 8, half * 3 // 8]  # (t, h, w), sums to head_dim / 2
+    mrope = mrope_section(head_dim)
     text_config = text_sizes(cfg, rows, bos=ids["<|endoftext|>"], eos=ids["<|im_end|>"], pad=ids["<|endoftext|>"],
                              head_dim=head_dim, rope_parameters={"rope_type": "default", "rope_theta": 5000000.0,
                                                                  "mrope_section": mrope, "mrope_interleaved": True})  # fmt: skip
     vision_config = dict(
-        depth=cfg.vision_depth,
-        hidden_size=cfg.vision_hidden_size,
-        intermediate_size=cfg.vision_intermediate_size,
-        num_heads=cfg.vision_heads,
-        out_hidden_size=cfg.hidden_size,
+        **qwen_vision_sizes(cfg),
         patch_size=PATCH_SIZE,
         spatial_merge_size=MERGE_SIZE,
         temporal_patch_size=2,
