@@ -129,6 +129,24 @@ def test_user_error_is_one_line_and_debug_shows_its_cause(fake_commands, capsys,
     assert "OSError: disk says no" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("argv, line", [
+    (["train", "--policy.nope", "1"], "vla0 train: error: unrecognized arguments: --policy.nope 1; see vla0 train --help"),
+    (["train", "--preset", "foo"], "vla0 train: error: argument --preset: invalid choice: 'foo' (choose from 'debug', "
+                                   "'libero'); see vla0 train --help"),
+    (["eval", "metaworld", "--tasks", "reach-v3"], "vla0 eval metaworld: error: the following arguments are required: "
+                                                   "--policy, --episodes, --out; see vla0 eval metaworld --help"),
+    (["ablate", "metaworld", "--bogus"], "vla0 ablate metaworld: error: unrecognized arguments: --bogus; "
+                                         "see vla0 ablate metaworld --help"),
+])  # fmt: skip
+def test_argparse_refusals_are_one_line_naming_the_command(capsys, argv, line):
+    """argparse printed its usage text (the whole command list for an unknown flag) above the error."""
+    try:
+        code = cli.main(argv)
+    except SystemExit as e:  # argparse's own refusals exit; an unknown flag is returned
+        code = e.code
+    assert code == 2 and capsys.readouterr().err == line + "\n"
+
+
 def test_interrupt_and_unexpected_errors(fake_commands, capsys):
     assert cli.main(["interrupt"]) == 130
     assert capsys.readouterr().err == "vla0 interrupt: interrupted\n"

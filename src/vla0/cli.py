@@ -16,7 +16,7 @@ import os
 import sys
 import traceback
 
-from vla0.errors import UserError, one_line
+from vla0.errors import OneLineParser, UserError, one_line
 
 # (command, module); each module defines add_parser(subparsers) and sets args.func.
 COMMANDS = [
@@ -41,7 +41,7 @@ class CommandImportError(Exception):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="vla0", description=DESCRIPTION)
+    parser = OneLineParser(prog="vla0", description=DESCRIPTION)
     parser.add_argument("--debug", action="store_true",
                         help="print the full traceback behind an error line (also: VLA0_DEBUG=1)")  # fmt: skip
     sub = parser.add_subparsers(dest="command", required=True)
@@ -84,7 +84,12 @@ def main(argv: list[str] | None = None) -> int:
             traceback.print_exception(e)
         print(f"vla0: error: {e}" + ("" if debug else " (vla0 --debug shows the traceback)"), file=sys.stderr)
         return 2
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:  # named by the command they were given to (argparse would name only "vla0")
+        inner = [getattr(args, k) for k in ("simulator", "benchmark", "format") if getattr(args, k, None)]
+        command = " ".join(["vla0", args.command, *inner[:1]])
+        print(f"{command}: error: unrecognized arguments: {' '.join(unknown)}; see {command} --help", file=sys.stderr)
+        return 2
     try:
         return int(args.func(args) or 0)
     except UserError as e:

@@ -2,9 +2,20 @@
 (``vla0 <command>: error: ...``, exit 2); ``vla0 --debug`` also prints the traceback of the
 exception a UserError was raised from."""
 
+import argparse
+
 
 class UserError(Exception):
     """A problem with the user's input (bad path, unknown key, bad value)."""
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse's own refusals (an unknown flag, a bad choice, a missing argument) as one line too,
+    ``vla0 train: error: unrecognized arguments: --policy.nope 1; see vla0 train --help``, not the
+    usage text; its subcommands' parsers are of this class as well."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message}; see {self.prog} --help\n")
 
 
 def one_line(e: BaseException, limit: int = 300) -> str:

@@ -29,7 +29,7 @@ from vla0.commands.evaluate import (
     parallel_settings,
     served_for,
 )
-from vla0.errors import UserError
+from vla0.errors import OneLineParser, UserError
 
 FOUR_SUITES = "libero_spatial,libero_object,libero_goal,libero_10"
 
@@ -141,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
     import sys
 
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    parser = argparse.ArgumentParser(prog="vla0 eval")
+    parser = OneLineParser(prog="vla0 eval")
     add_parser(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(argv)
     try:
