@@ -48,6 +48,7 @@ from vla0.authors_config import CONFIG_YAML, MODEL_DIR, STATS_FILE, policy_confi
 from vla0.config import PolicyConfig
 from vla0.errors import UserError, one_line
 from vla0.filecopy import LINK_RISK, LINKED, REFLINKED, place
+from vla0.folders import blocking_file
 from vla0.lock import partial_path, remove_stale_partials
 
 HUB_RELEASE = "ankgoyal/vla0-libero"
@@ -229,7 +230,7 @@ def fetch_release(repo_id: str, cache_dir: str | Path | None = None) -> Path:
     except Exception as e:  # offline, unknown repo, network or auth: whatever the hub raises, one line
         raise UserError(
             f"{repo_id} is not a local folder and could not be fetched from the Hugging Face hub "
-            f"({type(e).__name__}: {one_line(e)[:160]}); where you are online: hf download {repo_id} "
+            f"({type(e).__name__}: {one_line(e, 160)}); where you are online: hf download {repo_id} "
             f"--include '{MODEL_DIR}/*' --include {CONFIG_YAML} --include {STATS_FILE} --local-dir DIR, then "
             "vla0 import-authors DIR --out CKPT"
         ) from None
@@ -313,8 +314,8 @@ def import_release(src: str, out: str | Path, copy: bool = False, cache_dir: str
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
     except OSError as e:  # a file where a folder of the path should be, a folder that cannot be written
-        blocker = next((d for d in out.absolute().parents if d.exists()), None)
-        why = f"{blocker} is a file, not a folder" if blocker and not blocker.is_dir() else e.strerror or e
+        blocker = blocking_file(out.parent)
+        why = f"{blocker} is a file, not a folder" if blocker is not None else e.strerror or e
         raise UserError(f"cannot create {out}: {why}") from None
     remove_stale_partials(out)
     tmp = partial_path(out)

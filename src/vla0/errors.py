@@ -2,9 +2,26 @@
 (``vla0 <command>: error: ...``, exit 2); ``vla0 --debug`` also prints the traceback of the
 exception a UserError was raised from."""
 
+import argparse
+
 
 class UserError(Exception):
     """A problem with the user's input (bad path, unknown key, bad value)."""
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse's own refusals (an unknown flag, a bad choice, a missing argument) as one line too,
+    ``vla0 train: error: unrecognized arguments: --policy.nope 1; see vla0 train --help``, not the
+    usage text; its subcommands' parsers are of this class as well."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message}; see {self.prog} --help\n")
+
+
+def one_line(e: BaseException, limit: int = 300) -> str:
+    """The message of an exception from elsewhere (a library's, often several lines) as one line of
+    at most ``limit`` characters, for the UserError that names it; "(no message)" when it has none."""
+    return " ".join(str(e).split())[:limit] or "(no message)"
 
 
 def check_flags(cfg, at_least: dict[int, tuple[str, ...]] = None, positive: tuple[str, ...] = ()) -> None:
@@ -17,8 +34,3 @@ def check_flags(cfg, at_least: dict[int, tuple[str, ...]] = None, positive: tupl
     for name in positive:
         if not getattr(cfg, name) > 0:
             raise UserError(f"--{name.replace('_', '-')} must be > 0, got {getattr(cfg, name)}")
-
-
-def one_line(e: Exception) -> str:
-    """An exception's message as one line (its lines joined, at most 300 characters), for a UserError."""
-    return " ".join(str(e).split())[:300] or "(no message)"

@@ -26,6 +26,7 @@ from vla0.devices import as_device
 from vla0.encoder import SampleEncoder
 from vla0.errors import UserError, one_line
 from vla0.families import body_and_head
+from vla0.records import read_json
 
 
 class AllowedTokens:
@@ -46,19 +47,12 @@ class AllowedTokens:
 
 def check_folder_files(folder: Path) -> None:
     """config.json and the safetensors headers readable, or one line naming the broken file."""
-    import json
-
     from safetensors import safe_open
 
     cfg = folder / "config.json"
     if not cfg.is_file():
         raise UserError(f"{folder} has no config.json: not a transformers model folder")
-    try:
-        data = json.loads(cfg.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise UserError(f"{cfg} is not valid JSON: {e}") from e
-    if not isinstance(data, dict):
-        raise UserError(f"{cfg} must hold a JSON object, got {type(data).__name__}")
+    read_json(cfg, need_object=True)
     _check_processor_files(folder)
     weights = sorted(folder.glob("*.safetensors"))
     if not weights and not list(folder.glob("*.bin")):
@@ -79,15 +73,10 @@ PROCESSOR_JSON = ("tokenizer.json", "tokenizer_config.json", "special_tokens_map
 def _check_processor_files(folder: Path) -> None:
     """The tokenizer's and processor's JSON files parse, or one line naming the broken file
     (transformers' own errors name none)."""
-    import json
-
     for name in PROCESSOR_JSON:
         path = folder / name
         if path.is_file():
-            try:
-                json.loads(path.read_text())
-            except (UnicodeDecodeError, json.JSONDecodeError) as e:
-                raise UserError(f"{path} is not valid JSON: {e}") from e
+            read_json(path)
 
 
 def _check_loading_info(name: str, info: dict) -> None:

@@ -23,7 +23,9 @@ from vla0.tiny_common import (  # noqa: F401  (the tiny vocabulary's names, re-e
     QWEN_VOCAB_ROWS,
     build_qwen2_tokenizer,
     build_small_tokenizer,
+    mrope_section,
     padded_rows,
+    qwen_vision_sizes,
     qwen_vision_token_ids,
     seeded_model,
     set_generation_ids,
@@ -92,18 +94,11 @@ def build_tiny_model(config: TinyModelConfig | None = None, tokenizer=None):
         ids = {t: tokenizer.convert_tokens_to_ids(t) for t in QWEN_SPECIAL_TOKENS}
         if cfg.vocab_size:
             rows = padded_rows(tokenizer)
-    half_head = cfg.hidden_size // cfg.num_heads // 2
-    # mrope_section (temporal, height, width) must sum to head_dim / 2.
-    t_sec = half_head - 2 * (half_head * 3 // 8)
-    mrope = [t_sec, half_head * 3 // 8, half_head * 3 // 8]
+    mrope = mrope_section(cfg.hidden_size // cfg.num_heads)
     text_config = text_sizes(cfg, rows, bos=ids["<|endoftext|>"], eos=ids["<|im_end|>"], pad=ids["<|endoftext|>"],
                              rope_parameters={"rope_type": "default", "rope_theta": 1000000.0, "mrope_section": mrope})  # fmt: skip
     vision_config = dict(
-        depth=cfg.vision_depth,
-        hidden_size=cfg.vision_hidden_size,
-        intermediate_size=cfg.vision_intermediate_size,
-        num_heads=cfg.vision_heads,
-        out_hidden_size=cfg.hidden_size,
+        **qwen_vision_sizes(cfg),
         fullatt_block_indexes=[cfg.vision_depth - 1],
         window_size=112,
         patch_size=14,

@@ -153,3 +153,16 @@ def set_generation_ids(model, eos: int, pad: int, bos: int):
     model.generation_config.pad_token_id = pad
     model.generation_config.bos_token_id = bos
     return model
+
+
+def mrope_section(head_dim: int) -> list[int]:
+    """Qwen's multimodal rope split (temporal, height, width) for a small head: it must sum to
+    head_dim / 2 (the 3B's [16, 24, 24] breaks small heads); height and width get 3/8 each."""
+    half = head_dim // 2
+    return [half - 2 * (half * 3 // 8), half * 3 // 8, half * 3 // 8]
+
+
+def qwen_vision_sizes(cfg) -> dict:
+    """The vision tower's sizes from a ``TinyModelConfig``, as Qwen2.5-VL and Qwen3-VL name them."""
+    return dict(depth=cfg.vision_depth, hidden_size=cfg.vision_hidden_size, intermediate_size=cfg.vision_intermediate_size,
+                num_heads=cfg.vision_heads, out_hidden_size=cfg.hidden_size)  # fmt: skip

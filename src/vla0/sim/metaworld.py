@@ -22,7 +22,6 @@ functions, so importing this module is cheap.
 
 from __future__ import annotations
 
-import json
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -33,6 +32,7 @@ from vla0.ensemble import EnsembleConfig
 from vla0.errors import UserError
 from vla0.keys import IMAGES
 from vla0.policy_base import ChunkPolicy
+from vla0.records import read_record
 from vla0.sim.merge import merge_folders
 from vla0.sim.metaworld_env import (
     ACTION_DIM,
@@ -46,7 +46,7 @@ from vla0.sim.metaworld_env import (
     check_tasks,
 )
 from vla0.sim.results import write_results
-from vla0.sim.runner import WorkItem, decode_rates, policy_identity, run_episodes
+from vla0.sim.runner import WorkItem, check_shard, decode_rates, policy_identity, run_episodes
 
 SUITE = "metaworld"
 DEFAULT_MAX_STEPS = 300  # env limit is 500; the experts need 30-150 steps
@@ -113,7 +113,7 @@ def load_demos_meta(dataset_dir: str | Path) -> dict:
     if not path.exists():
         hint = f"; an unfinished one is in {partial_folder(dataset_dir)}" if partial_folder(dataset_dir).exists() else ""
         raise UserError(f"{dataset_dir} is not a vla0 Meta-World demo dataset (no {DEMOS_META_FILE}){hint}")
-    record = json.loads(path.read_text())
+    record = read_record(path, fix="the dataset folder is damaged")
     if record.get("complete") is False:  # datasets of older versions have no such field: finished
         raise UserError(f"{dataset_dir} is an unfinished demo dataset (complete: false in {DEMOS_META_FILE}): "
                         "rerun the `vla0 demos` command that made it")  # fmt: skip
@@ -253,9 +253,7 @@ def run(policy, tasks: str | Sequence[str], episodes: int, seeds: Sequence[int] 
     identity = {**name, **(meta or {}), "suite": SUITE, "max_steps": max_steps,
                 "image_size": image_size if cameras else None, "cameras": list(cameras),
                 "state": "full" if full_state else "proprio"}  # fmt: skip
-    i, n = shard
-    if n < 1 or not 0 <= i < n:
-        raise UserError(f"shard must be i/n with 0 <= i < n, got {i}/{n}")
+    i, n = check_shard(shard)
     items = [WorkItem(SUITE, task, episode, seed, max_steps, (task, seed))
              for task in tasks for episode, seed in enumerate(seeds)][i::n]  # fmt: skip
 
