@@ -10,10 +10,13 @@ command accepts (the config flags ``cliconfig`` generates included), a value giv
 with choices one of them, and a bare word only where the command takes one. Placeholders
 (``CKPT``, ``DIR``, ``<...>``, ``$VAR``, ``...``) stand for any value.
 
-For ``lerobot-*`` lines (and ``python -m lerobot_policy_vla0...``) only the plugin's part is
-checked: every ``--policy.NAME`` (other than LeRobot's ``type`` and ``path``) must be a field
-of ``VLA0Config``; LeRobot's own flags (``--dataset.*``, ``--env.*``, ``--robot.*``) are not
-checked here (they are LeRobot's, and the slow plugin tests run those lines).
+For ``lerobot-*`` lines (and ``python -m lerobot_policy_vla0.metaworld_steps``, which is
+lerobot-eval) every ``--policy.NAME`` (other than LeRobot's ``type`` and ``path``) must be a
+field of ``VLA0Config``. The test marked slow (it imports LeRobot's training and evaluation
+configs, ~10 s) walks every other flag through the dataclasses LeRobot's parser reads
+(``TrainPipelineConfig``, ``EvalPipelineConfig``, ``RolloutConfig``, ``RecordConfig``), with
+the ``--X.type=`` choices resolved (the simulated arm of ``tests/lerobot_plugins`` included);
+values are not checked there.
 
 No model is loaded: the parser only.
 """
@@ -25,6 +28,8 @@ import dataclasses
 import functools
 import re
 import shlex
+import types
+import typing
 from pathlib import Path
 
 import pytest
@@ -219,6 +224,74 @@ def lerobot_problems(args: list[str]) -> list[str]:
     return problems
 
 
+# the dataclass each LeRobot command parses its flags into (draccus: --a.b=V sets field b of a)
+LEROBOT_CONFIGS = {
+    "lerobot-train": ("lerobot.configs.train", "TrainPipelineConfig"),
+    "lerobot-eval": ("lerobot.configs.eval", "EvalPipelineConfig"),
+    "lerobot-rollout": ("lerobot.scripts.lerobot_rollout", "RolloutConfig"),  # importing it registers the robots
+    "lerobot-record": ("lerobot.scripts.lerobot_record", "RecordConfig"),
+}
+
+
+def _field_types(cls) -> dict:
+    try:
+        return typing.get_type_hints(cls)
+    except Exception:  # a forward reference draccus resolves itself
+        return {f.name: f.type for f in dataclasses.fields(cls)}
+
+
+def _one_type(hint):
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        rest = [a for a in typing.get_args(hint) if a is not type(None)]
+        return rest[0] if len(rest) == 1 else None
+    return hint
+
+
+def lerobot_flag_problems(args: list[str]) -> list[str]:
+    """Flags of a lerobot-* line that its config has no field for (the policy is vla0's unless a
+    ``--policy.type=`` says otherwise)."""
+    import importlib
+
+    tool = args[0] if args[0].startswith("lerobot-") else "lerobot-eval"  # -m lerobot_policy_vla0.metaworld_steps
+    if tool not in LEROBOT_CONFIGS:
+        return []
+    module, name = LEROBOT_CONFIGS[tool]
+    root = getattr(importlib.import_module(module), name)
+    chosen = dict(m.groups() for a in args if (m := re.match(r"--([\w.]+)\.type=(\S+)", a)))
+    chosen.setdefault("policy", "vla0")  # a --policy.path folder in these docs is a vla0 policy
+    problems = []
+    for arg in args[1:]:
+        if not arg.startswith("--") or arg.startswith("--env.episode_length") and tool != args[0]:
+            continue
+        parts = arg[2:].partition("=")[0].split(".")
+        cls, choice, prefix = root, None, []
+        for part in parts:
+            group = ".".join(prefix)
+            if part == "type" and choice is not None:  # --X.type= names a registered class
+                if chosen[group] not in choice.get_known_choices():
+                    problems.append(f"`{tool}`: no {group} type {chosen[group]!r}")
+                break
+            if (prefix == ["policy"] and part == "path") or cls is None:
+                break
+            fields = _field_types(cls)
+            if part not in fields:
+                problems.append(f"`{tool}` has no flag --{'.'.join(parts)} ({cls.__name__} has no field {part!r})")
+                break
+            hint, prefix = _one_type(fields[part]), [*prefix, part]
+            choice = hint if hint is not None and hasattr(hint, "get_known_choices") else None
+            if choice is not None:  # a choice: --X.type= picks the class
+                picked = chosen.get(".".join(prefix))
+                if picked in hint.get_known_choices():
+                    cls = hint.get_choice_class(picked)
+                else:  # no type given: the base class's fields; an unknown one is named at its --X.type
+                    cls = hint if picked is None else None
+            elif hint is not None and dataclasses.is_dataclass(hint):
+                cls = hint
+            else:  # a value (a dict, a list, a number): nothing below it to check
+                cls = None
+    return problems
+
+
 def test_every_documented_command_and_flag_exists():
     commands = documented_commands()
     vla0_lines = [c for c in commands if c.kind == "vla0"]
@@ -297,3 +370,35 @@ def test_the_collector_joins_continuations_and_reads_inline_spans_over_line_brea
     assert (8, "vla0 ablate metaworld --out runs/a", True) in codes
     assert [c.args for code in codes for c in commands_in(code[1], "x")] == [
         ["train", "--preset", "debug", "--steps", "5"], ["ablate", "metaworld", "--out", "runs/a"]]  # fmt: skip
+
+
+@pytest.mark.slow
+def test_every_documented_lerobot_flag_is_a_config_field(monkeypatch):
+    monkeypatch.syspath_prepend(str(ROOT / "tests" / "lerobot_plugins"))  # the simulated SO-101 arm and leader
+    import lerobot_policy_vla0  # noqa: F401  (registers --policy.type=vla0)
+    import lerobot_robot_sim_so101  # noqa: F401
+    import lerobot_teleoperator_sim_so101_leader  # noqa: F401
+
+    lines = [c for c in documented_commands() if c.kind == "lerobot" and len(c.args) > 1]
+    assert {c.args[0] for c in lines} >= {"lerobot-train", "lerobot-eval", "lerobot-rollout", "lerobot-record"}
+    failures = [f"{c.where}: {p}" for c in lines for p in lerobot_flag_problems(c.args)]
+    assert not failures, "documented LeRobot flags that LeRobot's config has no field for:\n" + "\n".join(failures)
+    # the walk refuses what LeRobot's parser would: a flag and a nested field that do not exist, an unknown type
+    assert lerobot_flag_problems(
+        [
+            "lerobot-train",
+            "--policy.type=vla0",
+            "--stepz=3",
+            "--dataset.repoid=x",
+            "--policy.horizn=3",
+            "--policy.horizon=4",
+            "--steps=3",
+        ]
+    ) == [  # fmt: skip
+        "`lerobot-train` has no flag --stepz (TrainPipelineConfig has no field 'stepz')",
+        "`lerobot-train` has no flag --dataset.repoid (DatasetConfig has no field 'repoid')",
+        "`lerobot-train` has no flag --policy.horizn (VLA0Config has no field 'horizn')",
+    ]
+    assert lerobot_flag_problems(["lerobot-rollout", "--robot.type=so102_follower", "--robot.port=/dev/x"]) == [
+        "`lerobot-rollout`: no robot type 'so102_follower'"
+    ]
