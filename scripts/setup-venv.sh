@@ -4,7 +4,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=${VENV:-.venv}
-EXTRAS=${VLA0_EXTRAS:-full,metaworld,libero,dev}
+EXTRAS=${VLA0_EXTRAS:-full,metaworld,libero,vla-eval,dev}
 
 find_python() {
   for cand in "${PYTHON:-}" python3.12 python3.13 python3; do  # 3.12: what lerobot is measured on here

@@ -11,6 +11,15 @@ requests arriving together share one model call (up to --max-batch). What the se
 is bounded: --max-connections connections (one more is refused with a reason, the others are
 served on), --max-pending requests waiting for the model, --max-message-mb a message. GET
 /healthz answers 200.
+
+  vla0 serve --policy CKPT --protocol vla-eval --port 8000               # for allenai's vla-eval
+
+--protocol vla-eval speaks vla-eval's own websocket protocol instead (docs/vla-eval.md): `vla-eval
+run --config CONFIG --no-docker` then evaluates the checkpoint on its benchmarks. Each episode has
+its own ensembling; episodes of concurrent shards share model calls (up to --max-batch); GET
+/health answers 200. LIBERO's cameras (agentview, wrist) fill the checkpoint's image and
+wrist_image unless --camera-map says otherwise. vla-eval's protocol has no token: it is served on
+a loopback address only.
 """
 
 from __future__ import annotations
@@ -19,6 +28,9 @@ import argparse
 from pathlib import Path
 
 from vla0.errors import UserError
+
+PROTOCOLS = ("vla0", "vla-eval")
+VLA0_ONLY = ("token", "token_file", "max_connections", "max_pending", "max_message_mb")  # flags of vla0's protocol
 
 
 def add_parser(subparsers) -> None:
@@ -52,6 +64,12 @@ def add_parser(subparsers) -> None:
     p.add_argument("--max-message-mb", type=float, default=None,
                    help="the largest message read, in MiB; a larger one closes its connection (code 1009) "
                         "(default: every camera at 1024x1024 as float64, plus 1 MiB)")  # fmt: skip
+    p.add_argument("--protocol", choices=PROTOCOLS, default="vla0",
+                   help="vla0 (vla0's own, docs/serving.md) or vla-eval (allenai's vla-eval, docs/vla-eval.md) "
+                        "(default %(default)s)")  # fmt: skip
+    p.add_argument("--camera-map", default=None,
+                   help="with --protocol vla-eval: vla-eval's camera=the checkpoint's camera, comma-separated "
+                        "(default agentview=image,wrist=wrist_image,wrist=image2: LIBERO's)")  # fmt: skip
     add_ensemble_flags(p)
     add_decode_flags(p)
     p.add_argument("--device", default=None, help="torch device (default cuda if available)")
@@ -143,6 +161,10 @@ def run(args) -> int:
     from vla0.server import PolicyServer, check_bind, host_port, listen_host
 
     args.host = listen_host(args.host)  # --host [::1] as in a URL
+    if args.protocol == "vla-eval":
+        return run_vla_eval(args)
+    if args.camera_map is not None:
+        raise UserError("--camera-map is for --protocol vla-eval: vla0's own protocol names the checkpoint's cameras")
     token = read_token(args)
     check_bind(args.host, token)  # before minutes of loading weights
     for flag in ("max_batch", "max_connections", "max_pending"):  # before minutes of loading weights
@@ -169,5 +191,44 @@ def run(args) -> int:
     try:
         asyncio.run(server.serve(args.host, args.port))
     except OSError as e:  # the port was taken meanwhile, the address is not this machine's
+        raise UserError(f"cannot listen on {host_port(args.host, args.port)}: {e.strerror or e}") from None
+    return 0
+
+
+def run_vla_eval(args) -> int:
+    """``--protocol vla-eval``: the checkpoint as a ``vla0.integrations.vla_eval.VLA0ModelServer``."""
+    import logging
+
+    from vla0.commands.evaluate import load_checkpoint
+    from vla0.server import host_port, is_loopback
+
+    given = [f"--{f.replace('_', '-')}" for f in VLA0_ONLY if getattr(args, f) is not None]
+    if given:
+        raise UserError(f"{', '.join(given)}: only with --protocol vla0 (vla-eval's protocol has no token and no "
+                        "such limits)")  # fmt: skip
+    if not is_loopback(args.host):
+        raise UserError(f"refusing to listen on {args.host} with --protocol vla-eval: its protocol has no token, "
+                        "so anyone who can reach it could use the model; bind 127.0.0.1 (vla-eval's Docker "
+                        "benchmarks share the host's network) or tunnel to it")  # fmt: skip
+    if args.max_batch < 1:
+        raise UserError(f"--max-batch must be >= 1, got {args.max_batch}")
+    if not 0 <= args.port <= 65535:
+        raise UserError(f"--port must be 0..65535, got {args.port}")
+    try:
+        from vla0.integrations.vla_eval import VLA0ModelServer, parse_camera_map, serve
+    except ImportError as e:
+        raise UserError(f"--protocol vla-eval needs vla-eval ({e}): pip install 'vla0[vla-eval]'") from None
+
+    camera_map = parse_camera_map(args.camera_map)  # before minutes of loading weights
+    policy_dir = checkpoint_folder(args.policy, "--policy")
+    check_listen(args.host, args.port)
+    check_device(args.device)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s vla0 serve: %(message)s")
+    logging.getLogger("websockets").setLevel(logging.WARNING)
+    policy, _ = load_checkpoint(policy_dir, args, device=args.device)
+    server = VLA0ModelServer(policy, camera_map=camera_map, max_batch_size=args.max_batch)
+    try:
+        serve(server, args.host, args.port, name=str(policy_dir))
+    except OSError as e:
         raise UserError(f"cannot listen on {host_port(args.host, args.port)}: {e.strerror or e}") from None
     return 0

@@ -289,9 +289,14 @@ def env_action(action) -> list[float]:
     a = np.asarray(action, dtype=np.float64).reshape(-1)
     if a.shape != (ACTION_DIM,):
         raise ValueError(f"the policy returned an action of shape {np.shape(action)}; LIBERO needs ({ACTION_DIM},)")
-    a = a.copy()
-    a[-1] = 1.0 if a[-1] > 0 else -1.0  # gripper: +1 close, -1 open
-    return a.tolist()
+    return snap_gripper(a).tolist()
+
+
+def snap_gripper(action: np.ndarray) -> np.ndarray:
+    """A copy with the last dimension (the gripper: +1 close, -1 open) snapped to -1 / +1 by its sign."""
+    a = np.array(action, dtype=np.float64)
+    a[-1] = 1.0 if a[-1] > 0 else -1.0
+    return a
 
 
 def run_episode(env, policy, task: LiberoTask, state: np.ndarray, limit: int, fast=False, frames=None,
