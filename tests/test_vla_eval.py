@@ -271,7 +271,9 @@ def test_vla0_serve_protocol_vla_eval_runs_an_episode(checkpoint):
         info = results[0]["server_info"]
         assert info["model_server"] == "VLA0ModelServer" and info["observation_params"] == {"send_wrist_image": True}
         proc.send_signal(signal.SIGINT)
-        proc.communicate(timeout=60)
+        _, rest = proc.communicate(timeout=60)
+        assert proc.returncode == 130 and "vla0 serve: interrupted" in rest
+        assert "EPISODE_END" in rest and "Traceback" not in rest
     finally:
         proc.kill()
         proc.wait()
@@ -314,3 +316,13 @@ def test_action_spec_and_gripper(policy):
         VLA0ModelServer(policy, action_spec={"position": POSITION_DELTA, "gripper": GRIPPER_CLOSE_01})
     with pytest.raises(UserError, match="state_form must be one of robosuite, as-sent"):
         VLA0ModelServer(policy, state_form="canonical")
+
+
+def test_from_pretrained_takes_the_checkpoint_and_the_server_settings(checkpoint):
+    server = VLA0ModelServer.from_pretrained(checkpoint, device="cpu", camera_map="front=image,wrist=wrist_image",
+                                             max_batch_size=2)  # fmt: skip
+    assert server.sources == {"image": "front", "wrist_image": "wrist"} and server.max_batch_size == 2
+    assert server.ensemble.mode == "v1" and server.ensemble.execute_steps == 1  # the imported checkpoint's
+    assert set(server.get_observation_spec()) == {"front", "wrist", "language"}
+    with pytest.raises(UserError, match="max_batch_size must be >= 1"):
+        VLA0ModelServer(server.policy, max_batch_size=0)
