@@ -146,8 +146,9 @@ def run_vla_eval(args) -> int:
     """``--protocol vla-eval``: the checkpoint as a ``vla0.integrations.vla_eval.VLA0ModelServer``."""
     import logging
 
-    from vla0.commands.evaluate import load_checkpoint
-    from vla0.server import host_port, is_loopback
+    from vla0.devices import check_device
+    from vla0.loading import checkpoint_folder, load_checkpoint
+    from vla0.server import check_listen, host_port, is_loopback
 
     given = [f"--{f.replace('_', '-')}" for f in VLA0_ONLY if getattr(args, f) is not None]
     if given:
