@@ -16,11 +16,11 @@ from vla0.ablate import (
     GOAL_BLIND,
     VARIANTS,
     MetaWorldAblation,
-    interval,
     metaworld_train_args,
     parse_variants,
-    report,
 )
+from vla0.ablate_report import report
+from vla0.ablate_stats import interval
 from vla0.cli import main
 from vla0.commands.train import _flatten as flatten
 from vla0.errors import UserError
