@@ -23,7 +23,7 @@ from vla0.errors import UserError
 from vla0.observations import as_observation
 from vla0.policy import Policy
 from vla0.server import PolicyServer, ServerThread
-from vla0.sim.runner import checkpoint_identity
+from vla0.sim.identity import checkpoint_identity
 from vla0.wire import DTYPES, Limits, WireError, from_wire, pack, to_wire, unpack
 
 REPO = Path(__file__).resolve().parents[1]

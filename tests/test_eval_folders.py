@@ -19,7 +19,7 @@ from test_libero import CountingPolicy, FakeEnv, lines
 from vla0.cli import main
 from vla0.errors import UserError
 from vla0.sim import libero as L
-from vla0.sim import runner
+from vla0.sim.identity import model_placement, policy_identity
 
 KW = {"suites": "libero_spatial", "tasks": "0,1", "episodes": 2, "max_steps": 3, "env_factory": FakeEnv,
       "progress": False}  # fmt: skip
@@ -98,8 +98,8 @@ def test_the_models_device_and_dtype_are_part_of_the_folder_identity(tiny_model_
     with pytest.raises(UserError, match=r"device was 'cpu', now 'meta' \(and dtype\)"):
         L.run(policy, out_dir=tmp_path, **kw)
     assert len(lines(tmp_path)) == 1
-    assert runner.model_placement(CountingPolicy()) == {} and "device" not in runner.policy_identity(CountingPolicy())
-    assert runner.policy_identity(policy)["device"] == "meta"  # the device's type: every cuda:N of torchrun is "cuda"
+    assert model_placement(CountingPolicy()) == {} and "device" not in policy_identity(CountingPolicy())
+    assert policy_identity(policy)["device"] == "meta"  # the device's type: every cuda:N of torchrun is "cuda"
 
 
 @pytest.mark.slow

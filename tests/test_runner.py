@@ -9,9 +9,11 @@ import pytest
 
 from vla0.ensemble import EnsembleConfig
 from vla0.errors import UserError
+from vla0.folders import identity_difference
 from vla0.lock import FolderLock
 from vla0.policy_base import ChunkPolicy
 from vla0.sim import runner
+from vla0.sim.identity import IDENTITY_FILE, checkpoint_identity, claim_folder
 from vla0.sim.results import EpisodeLog, EpisodeResult
 from vla0.sim.runner import WorkItem, run_episodes
 
@@ -206,9 +208,9 @@ def test_a_finished_episode_with_another_seed_is_refused(tmp_path):
 
 
 def test_identity_difference_names_the_first_field():
-    assert runner.identity_difference({"a": 1, "b": [1]}, {"a": 1, "b": [1]}) is None
-    assert runner.identity_difference({"a": 1, "b": 2}, {"a": 3, "b": 4}) == "a was 1, now 3 (and b)"
-    assert runner.identity_difference({"a": 1, "old": 1}, {"a": 1}) == "old was 1, now None"
+    assert identity_difference({"a": 1, "b": [1]}, {"a": 1, "b": [1]}) is None
+    assert identity_difference({"a": 1, "b": 2}, {"a": 3, "b": 4}) == "a was 1, now 3 (and b)"
+    assert identity_difference({"a": 1, "old": 1}, {"a": 1}) == "old was 1, now None"
 
 
 def _fake_checkpoint(folder, weights=b"\x00" * 300_000):
@@ -220,16 +222,16 @@ def _fake_checkpoint(folder, weights=b"\x00" * 300_000):
 
 
 def test_checkpoint_identity_sees_config_and_weights(tmp_path):
-    a = runner.checkpoint_identity(_fake_checkpoint(tmp_path / "a"))
-    b = runner.checkpoint_identity(_fake_checkpoint(tmp_path / "b"))
+    a = checkpoint_identity(_fake_checkpoint(tmp_path / "a"))
+    b = checkpoint_identity(_fake_checkpoint(tmp_path / "b"))
     assert a["policy"] == str((tmp_path / "a").resolve()) and a["policy_digest"] == b["policy_digest"]
     trained = bytearray(300_000)
     trained[-5] = 1  # one byte near the end of the weights: another training step
-    c = runner.checkpoint_identity(_fake_checkpoint(tmp_path / "c", bytes(trained)))
+    c = checkpoint_identity(_fake_checkpoint(tmp_path / "c", bytes(trained)))
     assert c["policy_digest"] != a["policy_digest"]
     (tmp_path / "b" / "vla0_config.json").write_text(json.dumps({"action": {"horizon": 8}}))
-    assert runner.checkpoint_identity(tmp_path / "b")["policy_digest"] != a["policy_digest"]
-    assert runner.checkpoint_identity("Qwen/Qwen2.5-VL-3B-Instruct") == {"policy": "Qwen/Qwen2.5-VL-3B-Instruct"}
+    assert checkpoint_identity(tmp_path / "b")["policy_digest"] != a["policy_digest"]
+    assert checkpoint_identity("Qwen/Qwen2.5-VL-3B-Instruct") == {"policy": "Qwen/Qwen2.5-VL-3B-Instruct"}
 
 
 # ---------------------------------------------------------------- one writer
@@ -297,7 +299,7 @@ def _claim_quickstart(out):
     claim_folder(QuickstartConfig(out=str(out)), out)
 
 
-@pytest.mark.parametrize("claim, name", [(lambda out: runner.claim_folder(out, {"policy": "zero"}), runner.IDENTITY_FILE),
+@pytest.mark.parametrize("claim, name", [(lambda out: claim_folder(out, {"policy": "zero"}), IDENTITY_FILE),
                                          (_claim_ablation, "ablate.json"),
                                          (_claim_quickstart, "quickstart_config.json")])  # fmt: skip
 @pytest.mark.parametrize("broken", ["{", "[1, 2]", "\xff"])

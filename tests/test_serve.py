@@ -140,7 +140,7 @@ def test_served_actions_equal_the_local_policy_and_metadata_says_what_it_serves(
     assert meta["model"] == local.config.model and meta["policy_digest"] == "d1" and meta["max_batch"] == 16
     assert {k: meta[k] for k in local.metadata} == local.metadata
     # where the served weights live: an evaluation through this server records them in its folder
-    from vla0.sim.runner import policy_identity
+    from vla0.sim.identity import policy_identity
 
     assert (meta["device"], meta["dtype"]) == ("cpu", "float32")
     assert {k: policy_identity(client)[k] for k in ("device", "dtype")} == {"device": "cpu", "dtype": "float32"}

@@ -17,7 +17,7 @@ from conftest import make_policy_config
 from vla0.cli import main
 from vla0.errors import UserError
 from vla0.model import VLA0Model
-from vla0.sim.runner import resolve_shard
+from vla0.sim.shards import resolve_shard
 
 TIMING = ("seconds",)  # the only fields of an episode record that may differ between N = 1 and N > 1
 
@@ -120,7 +120,8 @@ def test_libero_four_envs_give_the_episodes_of_one(tiny_model, tmp_path):
 
 
 def test_work_units_keep_a_shared_env_in_order_and_spread_independent_episodes():
-    from vla0.sim.runner import WorkItem, work_units
+    from vla0.sim.runner import WorkItem
+    from vla0.sim.vectorised import work_units
 
     items = [WorkItem("s", t, e, 0, 1, t) for t in ("a", "b") for e in range(3)] + [WorkItem("s", "a", 9, 0, 1, "a")]
     units = [[(i.task, i.episode) for i in u] for u in work_units(items, independent=False)]

@@ -38,7 +38,7 @@ def load_served(url: str, args):
     checkpoint refuses another). ``(client, identity)``."""
     from vla0.client import PolicyClient
     from vla0.ensemble import EnsembleConfig
-    from vla0.sim.runner import ensemble_identity
+    from vla0.sim.identity import ensemble_identity
 
     for flag in ("ensemble", "execute_steps", "max_chunks"):
         if getattr(args, flag, None) is not None:
@@ -83,7 +83,7 @@ def load_checkpoint(path: str | Path, args, check=None, device: str | None = Non
 
     from vla0.config import PolicyConfig
     from vla0.policy import Policy  # the model stack, loaded only for a real checkpoint
-    from vla0.sim.runner import checkpoint_identity, ensemble_identity
+    from vla0.sim.identity import checkpoint_identity, ensemble_identity
 
     path = Path(path).expanduser()
     config = PolicyConfig.load(path)

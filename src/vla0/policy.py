@@ -37,7 +37,7 @@ DECODE_COUNTERS = tuple(f.name for f in dataclasses.fields(DecodeStats))  # mode
 def placement(model: VLA0Model) -> dict:
     """``{"device": "cuda", "dtype": "bfloat16"}``: where the weights live (the device's type: every
     torchrun rank has its own cuda:N) and in what precision. bf16 on a GPU and fp32 on a CPU decode
-    different actions, so an evaluation folder records it (``vla0.sim.runner.model_placement``)."""
+    different actions, so an evaluation folder records it (``vla0.sim.identity.model_placement``)."""
     parameter = next(model.vlm.parameters())
     return {"device": parameter.device.type, "dtype": str(parameter.dtype).removeprefix("torch.")}
 

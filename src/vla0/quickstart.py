@@ -183,7 +183,7 @@ def baselines(cfg: QuickstartConfig, model: str, demos: Path, policy_config: Pol
     from vla0.model import VLA0Model
     from vla0.policy import Policy
     from vla0.sim import metaworld as mw
-    from vla0.sim.runner import checkpoint_identity
+    from vla0.sim.identity import checkpoint_identity
 
     rows = {}
     if cfg.untrained_episodes:  # --untrained-episodes 0: no untrained row (and no model loaded for it)
@@ -268,7 +268,7 @@ def evaluate_all(cfg: QuickstartConfig, ckpt: Path, model: str, demos: Path, out
                  helper=None) -> dict[str, dict]:
     """Every row; what ``helper`` (``start_baselines``) finished is read back, the rest played here."""
     from vla0.policy import Policy
-    from vla0.sim.runner import checkpoint_identity
+    from vla0.sim.identity import checkpoint_identity
 
     trained = Policy.from_pretrained(ckpt, device="cpu", decode=cfg.decode)
     if helper is not None:

@@ -42,7 +42,7 @@ def parallel_settings(args) -> tuple[tuple[int, int], int]:
     """(shard, num_envs) from the flags and the launcher's environment; prints the shard's source.
     Refuses --policy-per-env where there is nothing to copy (a baseline, a served policy) or one env."""
     from vla0.loading import is_served
-    from vla0.sim.runner import resolve_shard, shard_line
+    from vla0.sim.shards import resolve_shard, shard_line
 
     if args.num_envs < 1:
         raise UserError(f"--num-envs must be >= 1, got {args.num_envs}")

@@ -35,6 +35,9 @@ import numpy as np
 
 from vla0.errors import UserError
 from vla0.keys import IMAGES, INSTRUCTION, STATE
+from vla0.sim.counters import decode_rates
+from vla0.sim.episode import WorkItem
+from vla0.sim.identity import IDENTITY_FILE, policy_identity
 from vla0.sim.libero_env import (
     EPISODES_PER_TASK,
     SUITES,
@@ -56,15 +59,8 @@ from vla0.sim.libero_pro import (
 )
 from vla0.sim.merge import merge_folders
 from vla0.sim.results import EpisodeResult, markdown_table, summarize, write_results
-from vla0.sim.runner import (  # noqa: F401  (parse_shard: re-exported)
-    IDENTITY_FILE,
-    WorkItem,
-    check_shard,
-    decode_rates,
-    parse_shard,
-    policy_identity,
-    run_episodes,
-)
+from vla0.sim.runner import run_episodes
+from vla0.sim.shards import check_shard, parse_shard  # noqa: F401  (parse_shard: re-exported)
 
 PAPER_SUITES = list(PRO_BASES)  # libero_spatial, libero_object, libero_goal, libero_10
 PAPER_ROW = {"Spatial": 97.0, "Object": 97.8, "Goal": 96.2, "Long": 87.6, "Avg": 94.7}  # VLA-0, paper
@@ -217,7 +213,7 @@ def run_episode(env, policy, task: LiberoTask, state: np.ndarray, limit: int, fa
 
 
 class LiberoSim:
-    """The ``vla0.sim.runner.Simulator`` of the protocol: one env per task, seeded once when
+    """The ``vla0.sim.episode.Simulator`` of the protocol: one env per task, seeded once when
     it is built (the authors' evaluation), or before every episode."""
 
     fps = FPS

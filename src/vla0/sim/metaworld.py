@@ -33,6 +33,9 @@ from vla0.errors import UserError
 from vla0.keys import IMAGES
 from vla0.policy_base import ChunkPolicy
 from vla0.records import read_record
+from vla0.sim.counters import decode_rates
+from vla0.sim.episode import WorkItem
+from vla0.sim.identity import policy_identity
 from vla0.sim.merge import merge_folders
 from vla0.sim.metaworld_env import (
     ACTION_DIM,
@@ -46,7 +49,8 @@ from vla0.sim.metaworld_env import (
     check_tasks,
 )
 from vla0.sim.results import write_results
-from vla0.sim.runner import WorkItem, check_shard, decode_rates, policy_identity, run_episodes
+from vla0.sim.runner import run_episodes
+from vla0.sim.shards import check_shard
 
 SUITE = "metaworld"
 DEFAULT_MAX_STEPS = 300  # env limit is 500; the experts need 30-150 steps
@@ -183,7 +187,7 @@ def eval_seeds(episodes: int, seed_start: int = EVAL_SEED_START) -> list[int]:
 
 
 class MetaWorldSim:
-    """The ``vla0.sim.runner.Simulator`` of Meta-World: one fresh env per episode (its seed
+    """The ``vla0.sim.episode.Simulator`` of Meta-World: one fresh env per episode (its seed
     fixes the goal and objects), rendered at ``image_size``; videos show the cameras side by side."""
 
     fps = FPS
