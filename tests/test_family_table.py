@@ -111,7 +111,7 @@ def _print_config(argv, capsys):
 
 
 def test_presets_fit_the_family_of_the_model(tiny_model_dir, qwen3_vl_dir, smolvlm_model_dir, capsys):
-    from vla0.train import debug_run, libero_run
+    from vla0.train_config import debug_run, libero_run
 
     policy, err = _print_config(["--model", str(tiny_model_dir)], capsys)  # Qwen2.5-VL: the preset as it is
     assert (policy["images"]["tile"], policy["images"]["size"]) == (True, 56) and err == ""

@@ -17,7 +17,8 @@ from conftest import make_policy_config, random_sample
 from fsdp_cpu import make_accelerator
 from lerobot_utils import make_dataset
 
-from vla0.train import TrainConfig, _add_lora, _make_accelerator
+from vla0.train import TrainConfig, _make_accelerator
+from vla0.train_lora import add_lora
 
 HERE = Path(__file__).parent
 ENV = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "HF_HUB_OFFLINE": "1", "PYTHONUNBUFFERED": "1"}
@@ -196,7 +197,7 @@ def test_lora_under_fsdp_prepares_and_the_optimizer_holds_the_prepared_parameter
 
     cpu_fsdp = make_accelerator(TrainConfig(fsdp=True, mixed_precision="no"))
     model = VLA0Model.from_pretrained(str(tiny_model_dir), make_policy_config(tiny_model_dir))
-    model.vlm = model.loss_module.vlm = _add_lora(model.vlm, 2)
+    model.vlm = model.loss_module.vlm = add_lora(model.vlm, 2)
     # FSDP1 with use_orig_params=False fails here: "Must flatten tensors with uniform requires_grad"
     module = cpu_fsdp.prepare(model.loss_module)
     assert isinstance(module, FSDP)

@@ -150,7 +150,8 @@ def test_a_two_process_run_is_not_resumed_by_one(dataset, tiny_model_dir, tmp_pa
 def test_the_python_api_refuses_before_the_lock_makes_a_folder(dataset, tiny_model_dir, tmp_path, no_weights, case):
     """``vla0.train.train`` itself, not only the command: a file as the run folder, or ``resume=True`` on a
     mistyped folder, is one UserError, and the lock never creates the folder."""
-    from vla0.train import DataConfig, RunConfig, TrainConfig, train
+    from vla0.dataset import DataConfig
+    from vla0.train import RunConfig, TrainConfig, train
 
     out = tmp_path / ("afile" if case == "file" else "typo")
     if case == "file":

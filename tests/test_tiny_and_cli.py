@@ -67,7 +67,7 @@ def test_config_flags_override_presets_and_validate():
     import argparse
 
     from vla0.cliconfig import add_config_flags, apply_flags
-    from vla0.train import RunConfig, libero_run
+    from vla0.train_config import RunConfig, libero_run
 
     p = argparse.ArgumentParser()
     add_config_flags(p, RunConfig)

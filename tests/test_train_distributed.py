@@ -96,7 +96,7 @@ def test_a_lora_checkpoint_merges_on_the_cpu_not_on_the_models_device(tiny_model
     from peft import LoraConfig, get_peft_model
 
     from vla0.run_folder import ADAPTERS, STATE_DIR, save_checkpoint
-    from vla0.train import lora_targets
+    from vla0.train_lora import lora_targets
 
     model = _fresh_model(tiny_model_dir)
     model.vlm = get_peft_model(model.vlm, LoraConfig(r=4, lora_alpha=8, target_modules=lora_targets(model.vlm)))

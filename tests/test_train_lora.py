@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from vla0.tiny import TinyModelConfig, make_tiny_model
-from vla0.train import _add_lora, lora_targets
+from vla0.train_lora import add_lora, lora_targets
 
 
 @pytest.mark.parametrize("family", ["qwen2_5_vl", "smolvlm", "qwen3_vl"])
@@ -25,7 +25,7 @@ def test_lora_targets_are_the_language_models_linear_layers(family, tmp_path, ti
     assert head_name not in targets
     vision = linears - in_decoder - {head_name}
     assert vision, "the tiny model has a vision tower with Linear layers"  # so the exclusion is tested
-    peft_vlm = _add_lora(vlm, 2)
+    peft_vlm = add_lora(vlm, 2)
     trainable = [n for n, p in peft_vlm.named_parameters() if p.requires_grad]
     assert trainable and all("lora_" in n for n in trainable)
     lora_layers = {n.split(".lora_")[0].removeprefix("base_model.model.") for n in trainable}

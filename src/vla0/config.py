@@ -4,7 +4,7 @@
 beside the weights and the processor): the base model, the action codec (horizon, bins,
 per-dimension min/max), the images, the prompt options, the masked-action augmentation
 used in training, and the default ensembling. Training options live in
-``vla0.train.TrainConfig``.
+``vla0.train_config.TrainConfig``.
 """
 
 from __future__ import annotations

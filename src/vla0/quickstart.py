@@ -135,7 +135,7 @@ def check_demos_dataset(cfg: QuickstartConfig) -> Path:
 def run_config(cfg: QuickstartConfig, model: str, demos: Path, out: Path):
     """The `vla0 train` configuration of the quickstart's training (OUT/train)."""
     from vla0.dataset import DataConfig
-    from vla0.train import RunConfig, TrainConfig
+    from vla0.train_config import RunConfig, TrainConfig
 
     run_dir = out / "train"
     policy = PolicyConfig(
@@ -247,7 +247,7 @@ def start_baselines(cfg: QuickstartConfig, model: str, demos: Path, out: Path):
     """A spawned process playing the baseline rows during training, or None when they run after it."""
     import multiprocessing
 
-    from vla0.train import policy_from_dataset
+    from vla0.train_config import policy_from_dataset
 
     if not cfg.baselines_beside_training or cfg.model:  # a user's model: one copy in memory at a time
         return None

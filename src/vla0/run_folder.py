@@ -1,5 +1,7 @@
 """The run folder's checkpoints: write one (weights once, atomically, a full disk reported),
-find the last complete one, prune old ones, and drop metrics past a resumed step.
+find the last complete one, prune old ones, and drop metrics past a resumed step; and the
+checks of the folder itself: ``run_config.json`` (the saved configuration and process count)
+and ``resume_point``, the checkpoint a run continues from.
 
 A checkpoint ``checkpoints/step_NNNNNN`` is a complete policy (weights, processor,
 ``vla0_config.json``) plus ``training_state/``: optimizer, scheduler, RNG states and step,
@@ -24,6 +26,8 @@ from pathlib import Path
 import torch
 
 from vla0.errors import UserError
+from vla0.folders import not_a_folder
+from vla0.records import read_record
 
 STATE_DIR = "training_state"
 TRAINER_STATE = "trainer_state.json"
@@ -258,3 +262,56 @@ def truncate_metrics(path: Path, step: int) -> None:
     tmp = path.with_suffix(".tmp")
     tmp.write_text("".join(keep))
     os.replace(tmp, path)
+
+
+RUN_CONFIG = "run_config.json"
+PROCESSES = "processes"  # run_config.json's record of the process count beside the configuration
+
+
+def check_out_folder(out: Path) -> None:
+    """``out`` can hold a run: neither it nor a folder above it is a file (one line, before anything loads)."""
+    where = not_a_folder(out)
+    if where is not None:
+        raise UserError(f"--out {out} {where}, not a folder: give a folder for the run (a new one, or a run's to "
+                        "--resume it)")  # fmt: skip
+
+
+def read_run_config(out: Path) -> tuple[dict, int | None]:
+    """(the configuration saved in ``out/run_config.json``, the process count it recorded: None in runs
+    from before the count was recorded)."""
+    saved = read_record(Path(out) / RUN_CONFIG, fix="the run folder is damaged")
+    if saved is None:
+        raise UserError(f"{Path(out) / RUN_CONFIG} does not exist: {out} holds no run")
+    return saved, saved.pop(PROCESSES, None)
+
+
+def check_run_folder(out: Path, resume: bool) -> None:
+    """What ``out`` must be before anything loads or the lock creates it: not a file, and, to
+    ``resume``, holding a run (a ``run_config.json`` or a checkpoint: a mistyped ``--out`` is an error)."""
+    check_out_folder(out)
+    if resume and not (out / RUN_CONFIG).is_file() and last_checkpoint(out) is None:
+        raise UserError(f"--resume: {out} holds no run to continue (no {RUN_CONFIG}, no checkpoint); check --out, "
+                        "or drop --resume to start a new run there")  # fmt: skip
+
+
+def resume_point(out: Path, resume: bool, processes: int) -> Path | None:
+    """The checkpoint a run in ``out`` continues from (None: it starts at step 0), after the checks
+    that keep a resume exact: ``resume`` needs a run there, and the run's process count.
+
+    The process count is part of the run: the global batch, the sampler's epoch positions, the step
+    count of ``--epochs`` and a ``scale_lr_by_world`` lr all depend on it, so a checkpoint is only
+    continued by as many processes as wrote it.
+    """
+    check_run_folder(out, resume)
+    last = last_checkpoint(out)
+    has_config = (out / RUN_CONFIG).is_file()
+    if not resume:
+        if has_config and last is not None:
+            raise UserError(f"{out} already holds a run; pass --resume to continue it, or choose another --out")
+        return None
+    recorded = read_run_config(out)[1] if has_config else None
+    if last is not None and recorded is not None and recorded != processes:
+        raise UserError(f"--resume: the run in {out} trained on {recorded} process(es), this launch has {processes}; "
+                        f"the data order, the global batch and the --epochs step count depend on it: resume it with "
+                        f"{recorded} process(es), or start a new run")  # fmt: skip
+    return last

@@ -23,119 +23,37 @@ import dataclasses
 import json
 import math
 import time
-from dataclasses import dataclass, field
 from datetime import timedelta
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from vla0.config import PolicyConfig, debug_policy, libero_policy
-from vla0.dataset import DataConfig, FrameDataset, ShardedBatchSampler, frames_of, open_dataset, open_frames, to_sample
+from vla0.dataset import FrameDataset, ShardedBatchSampler, frames_of, open_dataset, open_frames, to_sample
 from vla0.devices import auto_precision, precision_dtype
 from vla0.errors import UserError
-from vla0.folders import not_a_folder
 from vla0.fsdp import fsdp_plugin, prepare_for_training
 from vla0.lock import FolderLock
-from vla0.records import read_record
 from vla0.run_folder import (  # noqa: F401  (last_checkpoint, checkpoint_dir: re-exported)
     ADAPTERS,
+    PROCESSES,
+    RUN_CONFIG,
     STATE_DIR,
     TRAINER_STATE,
+    check_run_folder,
     check_shared_folder,
     checkpoint_dir,
     keep_weights_out_of_state,
     last_checkpoint,
     load_adapters,
     load_training_state,
+    resume_point,
     save_checkpoint,
     truncate_metrics,
 )
-
-
-@dataclass
-class TrainConfig:
-    out: str = "runs/vla0"  # run folder
-    steps: int | None = None  # optimizer steps (or give epochs)
-    epochs: float | None = None
-    batch_size: int = 8  # per device, per micro-batch
-    grad_accum: int = 1  # micro-batches per optimizer step (global batch = batch x accum x devices)
-    lr: float = 5e-6
-    scale_lr_by_world: bool = False  # lr x number of processes (the authors' LIBERO config)
-    weight_decay: float = 0.0
-    betas: list[float] = field(default_factory=lambda: [0.9, 0.999])
-    schedule: str = "constant"  # constant | cosine
-    warmup_steps: int = 0
-    max_grad_norm: float = 0.0  # 0 = no clipping (the paper)
-    mixed_precision: str = "auto"  # auto (bf16 on GPUs that have it, else fp16; none on CPU) | bf16 | fp16 | no
-    gradient_checkpointing: bool = False
-    lora_rank: int = 0  # > 0: train LoRA adapters (peft) instead of the full model
-    fsdp: bool = False  # shard parameters/gradients/optimizer (full fine-tuning of 3B on small cards)
-    save_every: int = 1000
-    keep_last: int = 3  # periodic checkpoints kept (0 = all)
-    log_every: int = 10
-    val_every: int = 0  # 0 = validate only at the end (if there are held-out episodes)
-    val_samples: int = 64
-    seed: int = 0
-    threads: int = 0  # torch CPU threads (0 = leave as is)
-    tensorboard: bool = True
-    wandb: bool = False
-    record_samples: bool = False  # write the frame indices each rank trained on (checks sharding)
-
-    def __post_init__(self):
-        if self.schedule not in ("constant", "cosine"):
-            raise UserError(f"schedule must be constant or cosine, got {self.schedule!r}")
-        if self.mixed_precision not in ("auto", "bf16", "fp16", "no"):
-            raise UserError(f"mixed_precision must be auto, bf16, fp16 or no, got {self.mixed_precision!r}")
-        for name in ("batch_size", "grad_accum", "save_every", "log_every"):
-            if getattr(self, name) < 1:
-                raise UserError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.steps is not None and self.steps < 1:
-            raise UserError(f"--train.steps must be >= 1, got {self.steps}")
-        if self.epochs is not None and self.epochs <= 0:
-            raise UserError(f"--train.epochs must be > 0, got {self.epochs}")
-        if self.steps is not None and self.epochs is not None:
-            raise UserError("give --steps or --epochs, not both")
-        if not self.lr > 0:
-            raise UserError(f"--train.lr must be > 0, got {self.lr}")
-        for name in ("keep_last", "warmup_steps", "val_every", "threads", "lora_rank", "weight_decay", "max_grad_norm"):
-            if getattr(self, name) < 0:
-                raise UserError(f"--train.{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
-        if self.val_samples < 1:
-            raise UserError(f"--train.val-samples must be >= 1, got {self.val_samples}")
-        if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
-            raise UserError(f"--train.betas must be two numbers in [0, 1), got {self.betas}")
-
-
-@dataclass
-class RunConfig:
-    policy: PolicyConfig = field(default_factory=PolicyConfig)
-    data: DataConfig = field(default_factory=DataConfig)
-    train: TrainConfig = field(default_factory=TrainConfig)
-
-
-def libero_run() -> RunConfig:
-    """The paper's LIBERO recipe (authors' LIBERO config: 24 epochs, batch 8 per GPU)."""
-    policy = libero_policy()
-    policy.images.cameras = []  # from the dataset's key preset
-    return RunConfig(
-        policy=policy,
-        data=DataConfig(dataset="lerobot/libero", keys="lerobot/libero"),
-        train=TrainConfig(epochs=24, batch_size=8, lr=5e-6, mixed_precision="auto", save_every=2000),
-    )
-
-
-def debug_run() -> RunConfig:
-    """A tiny random model (built on the fly) for smoke runs on a CPU."""
-    policy = debug_policy(model="")
-    policy.images.cameras = []  # all the dataset's cameras
-    return RunConfig(
-        policy=policy,
-        train=TrainConfig(steps=20, batch_size=4, lr=1e-3, save_every=10, log_every=1, val_samples=8),
-    )
-
-
-RUN_PRESETS = {"libero": libero_run, "debug": debug_run}
+from vla0.train_config import RunConfig, TrainConfig, fill_from_dataset
+from vla0.train_log import MetricsLogger
+from vla0.train_lora import add_lora
 
 
 # -- the loop ------------------------------------------------------------------------
@@ -223,59 +141,6 @@ def validate(model, val_ds, info, frames: np.ndarray, n: int, batch_size: int) -
     }
 
 
-RUN_CONFIG = "run_config.json"
-PROCESSES = "processes"  # run_config.json's record of the process count beside the configuration
-
-
-def check_out_folder(out: Path) -> None:
-    """``out`` can hold a run: neither it nor a folder above it is a file (one line, before anything loads)."""
-    where = not_a_folder(out)
-    if where is not None:
-        raise UserError(f"--out {out} {where}, not a folder: give a folder for the run (a new one, or a run's to "
-                        "--resume it)")  # fmt: skip
-
-
-def read_run_config(out: Path) -> tuple[dict, int | None]:
-    """(the configuration saved in ``out/run_config.json``, the process count it recorded: None in runs
-    from before the count was recorded)."""
-    saved = read_record(Path(out) / RUN_CONFIG, fix="the run folder is damaged")
-    if saved is None:
-        raise UserError(f"{Path(out) / RUN_CONFIG} does not exist: {out} holds no run")
-    return saved, saved.pop(PROCESSES, None)
-
-
-def check_run_folder(out: Path, resume: bool) -> None:
-    """What ``out`` must be before anything loads or the lock creates it: not a file, and, to
-    ``resume``, holding a run (a ``run_config.json`` or a checkpoint: a mistyped ``--out`` is an error)."""
-    check_out_folder(out)
-    if resume and not (out / RUN_CONFIG).is_file() and last_checkpoint(out) is None:
-        raise UserError(f"--resume: {out} holds no run to continue (no {RUN_CONFIG}, no checkpoint); check --out, "
-                        "or drop --resume to start a new run there")  # fmt: skip
-
-
-def resume_point(out: Path, resume: bool, processes: int) -> Path | None:
-    """The checkpoint a run in ``out`` continues from (None: it starts at step 0), after the checks
-    that keep a resume exact: ``resume`` needs a run there, and the run's process count.
-
-    The process count is part of the run: the global batch, the sampler's epoch positions, the step
-    count of ``--epochs`` and a ``scale_lr_by_world`` lr all depend on it, so a checkpoint is only
-    continued by as many processes as wrote it.
-    """
-    check_run_folder(out, resume)
-    last = last_checkpoint(out)
-    has_config = (out / RUN_CONFIG).is_file()
-    if not resume:
-        if has_config and last is not None:
-            raise UserError(f"{out} already holds a run; pass --resume to continue it, or choose another --out")
-        return None
-    recorded = read_run_config(out)[1] if has_config else None
-    if last is not None and recorded is not None and recorded != processes:
-        raise UserError(f"--resume: the run in {out} trained on {recorded} process(es), this launch has {processes}; "
-                        f"the data order, the global batch and the --epochs step count depend on it: resume it with "
-                        f"{recorded} process(es), or start a new run")  # fmt: skip
-    return last
-
-
 def train(cfg: RunConfig, resume: bool = False) -> Path:
     """Run (or, with ``resume``, continue) training; return the final checkpoint folder.
 
@@ -316,7 +181,7 @@ def _train(cfg: RunConfig, resume: bool, accelerator, out: Path) -> Path:
     pc = cfg.policy
     ds, info = open_dataset(cfg.data, cameras=pc.images.cameras or None, horizon=pc.action.horizon,
                                  with_state=pc.prompt.use_state)  # fmt: skip
-    _fill_from_dataset(pc, info, resumed=resume_from is not None)
+    fill_from_dataset(pc, info, resumed=resume_from is not None)
     frames = frames_of(ds, info.train_episodes)
     val_frames = frames_of(ds, info.val_episodes) if info.val_episodes else np.empty(0, int)
     del ds
@@ -346,7 +211,7 @@ def _train(cfg: RunConfig, resume: bool, accelerator, out: Path) -> Path:
         else:
             model.vlm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
     if tc.lora_rank:
-        model.vlm = _add_lora(model.vlm, tc.lora_rank)
+        model.vlm = add_lora(model.vlm, tc.lora_rank)
         model.loss_module.vlm = model.vlm
         if resume_from is not None:
             load_adapters(model.loss_module, resume_from / STATE_DIR / ADAPTERS)
@@ -381,7 +246,7 @@ def _train(cfg: RunConfig, resume: bool, accelerator, out: Path) -> Path:
     sampler = ShardedBatchSampler(frames, tc.batch_size, rank, world, tc.seed, start=step * tc.grad_accum)
     loader = torch.utils.data.DataLoader(train_ds, batch_sampler=sampler, collate_fn=_Collate(model.encoder),
                                          num_workers=cfg.data.num_workers)  # fmt: skip
-    logger = _Logger(out, cfg, main)
+    logger = MetricsLogger(out, cfg, main)
     from tqdm.auto import tqdm
 
     bar = tqdm(total=total, initial=step, disable=not main, desc="train", dynamic_ncols=True)
@@ -439,48 +304,6 @@ def _train(cfg: RunConfig, resume: bool, accelerator, out: Path) -> Path:
     return last_checkpoint(out)
 
 
-def policy_from_dataset(cfg: RunConfig) -> PolicyConfig:
-    """The policy config a new run of ``cfg`` trains and saves: ``cfg.policy`` completed from
-    its dataset as ``train`` completes it (``cfg`` itself is left as it is)."""
-    pc = PolicyConfig.from_dict(cfg.policy.to_dict())
-    _, info = open_dataset(cfg.data, cameras=pc.images.cameras or None, horizon=pc.action.horizon,
-                           with_state=pc.prompt.use_state)  # fmt: skip
-    _fill_from_dataset(pc, info, resumed=False)
-    return pc
-
-
-def _fill_from_dataset(pc: PolicyConfig, info, resumed: bool) -> None:
-    """Complete the policy config from the dataset (cameras, action/state statistics, frame size).
-
-    A resumed run keeps its own statistics (its codec): a dataset that no longer matches them
-    is refused instead of silently retraining on another codec.
-    """
-    pc.images.cameras = info.cameras
-    low, high = info.action_low.tolist(), info.action_high.tolist()
-    if resumed and pc.action.low is not None:
-        if len(pc.action.low) != len(low):
-            raise UserError(f"the run was trained on {len(pc.action.low)}-D actions but the dataset "
-                            f"{info.repo_id} now has {len(low)}-D ones; resume on the run's data")  # fmt: skip
-        if [pc.action.low, pc.action.high] != [low, high]:
-            raise UserError(f"the action min/max of the dataset {info.repo_id} differ from the run's (the data "
-                            "changed since the run started); resume on the run's data or start a new run")  # fmt: skip
-    pc.action.low, pc.action.high = low, high
-    pc.action.__post_init__()
-    if pc.prompt.use_state and not (resumed and pc.prompt.state_low is not None):
-        pc.prompt.state_low, pc.prompt.state_high = info.state_low.tolist(), info.state_high.tolist()
-    pc.images.camera_shape = _frame_shape(info.features.get(info.cameras[0], {}))
-
-
-def _frame_shape(feature: dict) -> list[int] | None:
-    """[H, W] of a LeRobot image/video feature (its shape is (H, W, 3), or named otherwise)."""
-    shape, names = feature.get("shape"), feature.get("names")
-    if not shape or len(shape) != 3:
-        return None
-    if isinstance(names, list) and "height" in names and "width" in names:
-        return [int(shape[names.index("height")]), int(shape[names.index("width")])]
-    return [int(shape[0]), int(shape[1])]
-
-
 def _validate(accelerator, module, model, model_path: str, tc: TrainConfig, val_ds, info, frames) -> dict:
     """Held-out metrics on the main process (other ranks return {}).
 
@@ -504,65 +327,7 @@ def _validate(accelerator, module, model, model_path: str, tc: TrainConfig, val_
     dtype = precision_dtype(accelerator.mixed_precision)
     copy = VLA0Model.from_pretrained(model_path, model.config, dtype=dtype, device=accelerator.device)
     if tc.lora_rank:
-        copy.vlm = _add_lora(copy.vlm, tc.lora_rank)
+        copy.vlm = add_lora(copy.vlm, tc.lora_rank)
         copy.loss_module.vlm = copy.vlm
     copy.loss_module.load_state_dict(state)
     return validate(copy, val_ds, info, frames, tc.val_samples, tc.batch_size)
-
-
-def lora_targets(vlm) -> list[str]:
-    """The full names of the ``Linear`` layers of the language model: not the vision tower, not
-    the output head. Derived from the model, so any VLM family whose language model transformers
-    exposes through ``get_decoder()`` works."""
-    decoder = vlm.get_decoder()
-    head = vlm.get_output_embeddings()
-    prefix = next(name for name, m in vlm.named_modules() if m is decoder)
-    names = [f"{prefix}.{n}" if prefix else n for n, m in decoder.named_modules()
-             if isinstance(m, torch.nn.Linear) and m is not head]  # fmt: skip
-    if not names:
-        raise UserError(f"found no Linear layers in the language model of {type(vlm).__name__} to put LoRA on")
-    return names
-
-
-def _add_lora(vlm, rank: int):
-    try:
-        from peft import LoraConfig, get_peft_model
-    except ImportError as e:
-        raise UserError("LoRA needs peft: pip install 'vla0[lora]'") from e
-    return get_peft_model(vlm, LoraConfig(r=rank, lora_alpha=2 * rank, target_modules=lora_targets(vlm)))
-
-
-class _Logger:
-    def __init__(self, out: Path, cfg: RunConfig, main: bool):
-        self.main = main
-        self.path = out / "metrics.jsonl"
-        self.tb = self.wandb = None
-        if not main:
-            return
-        if cfg.train.tensorboard:
-            from torch.utils.tensorboard import SummaryWriter
-
-            self.tb = SummaryWriter(str(out / "tb"))
-        if cfg.train.wandb:
-            try:
-                import wandb
-            except ImportError as e:
-                raise UserError("--train.wandb needs the wandb package: pip install wandb") from e
-            self.wandb = wandb.init(project="vla0", config=dataclasses.asdict(cfg), dir=str(out))
-
-    def log(self, step: int, values: dict) -> None:
-        if not self.main:
-            return
-        with open(self.path, "a") as f:
-            f.write(json.dumps({"step": step, "time": time.time(), **values}) + "\n")
-        for k, v in values.items():
-            if self.tb is not None:
-                self.tb.add_scalar(k, v, step)
-        if self.wandb is not None:
-            self.wandb.log(values, step=step)
-
-    def close(self) -> None:
-        if self.tb is not None:
-            self.tb.close()
-        if self.wandb is not None:
-            self.wandb.finish()

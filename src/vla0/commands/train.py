@@ -3,7 +3,7 @@
 ``--resume`` continues a run from its own ``run_config.json`` (a folder without one is
 refused: it is a mistyped ``--out``, not a run): flags given beside it may only change the
 budget and the cadence (``RESUME_MAY_CHANGE``); a flag (or a ``--preset``) that would change
-anything else is refused, naming the fields. ``vla0.train.resume_point`` checks the rest
+anything else is refused, naming the fields. ``vla0.run_folder.resume_point`` checks the rest
 (the process count) once the launch is known.
 
 A preset's image and prompt values are fitted to the family of the ``--model`` it is given
@@ -54,7 +54,7 @@ RESOLVED_BY_TRAIN = {
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from vla0.train import RUN_PRESETS, RunConfig
+    from vla0.train_config import RUN_PRESETS, RunConfig
 
     p = sub.add_parser(
         "train",
@@ -113,7 +113,8 @@ def _flatten(d: dict, prefix: str = "") -> dict:
 def _resume_config(args: argparse.Namespace, flags: dict[str, str], run_file: Path):
     """The run's own configuration, with only the budget/cadence flags applied."""
     from vla0.config import from_dict
-    from vla0.train import RUN_PRESETS, RunConfig, read_run_config
+    from vla0.run_folder import read_run_config
+    from vla0.train_config import RUN_PRESETS, RunConfig
 
     saved = from_dict(RunConfig, read_run_config(run_file.parent)[0])
     candidate = RUN_PRESETS[args.preset]() if args.preset else copy.deepcopy(saved)
@@ -138,7 +139,8 @@ def _resume_config(args: argparse.Namespace, flags: dict[str, str], run_file: Pa
 
 
 def build_config(args: argparse.Namespace):
-    from vla0.train import RUN_CONFIG, RUN_PRESETS, check_out_folder
+    from vla0.run_folder import RUN_CONFIG, check_out_folder
+    from vla0.train_config import RUN_PRESETS
 
     flags = _with_budget(given_flags(args))
     preset = RUN_PRESETS[args.preset or DEFAULT_PRESET]
@@ -163,7 +165,8 @@ def _show(value) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from vla0.train import check_out_folder, train
+    from vla0.run_folder import check_out_folder
+    from vla0.train import train
 
     cfg = build_config(args)
     if args.print_config:
