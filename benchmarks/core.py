@@ -31,9 +31,9 @@ def main():
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     from vla0.config import ActionConfig, PolicyConfig
-    from vla0.images import ImageConfig
-    from vla0.model import VLA0Model
-    from vla0.tiny import TinyModelConfig, count_parameters, make_tiny_model
+    from vla0.model.vlm import VLA0Model
+    from vla0.recipe.images import ImageConfig
+    from vla0.testing.tiny import TinyModelConfig, count_parameters, make_tiny_model
 
     d = make_tiny_model(Path(tempfile.mkdtemp()) / "tiny", TinyModelConfig(vocab_size=args.vocab_size))
     cfg = PolicyConfig(model=str(d), action=ActionConfig(8, 1000, [-1.0] * 7, [1.0] * 7),

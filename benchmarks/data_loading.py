@@ -3,7 +3,7 @@
 A training sample is frame t with the actions t .. t+H-1. Lerobot's ``delta_timestamps``
 query reads those H rows whole (datasets' column indexing formats every column), so for a
 dataset that stores images it also decodes every camera image of the H - 1 rows ahead.
-``vla0.dataset.FutureActions`` reads frame t alone and takes the actions from the action
+``vla0.train.dataset.FutureActions`` reads frame t alone and takes the actions from the action
 column held in memory. Both are timed in one run, interleaved frame by frame on the same
 random frames, after checking that they return identical tensors.
 
@@ -32,7 +32,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=300, help="random frames to read with each")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    from vla0.dataset import DataConfig, load_lerobot, open_dataset, open_frames
+    from vla0.train.dataset import DataConfig, load_lerobot, open_dataset, open_frames
 
     _, info = open_dataset(DataConfig(dataset=args.dataset, allow_constant_dims=True), None, horizon=args.horizon)
     ours = open_frames(info, args.horizon)

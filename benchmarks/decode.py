@@ -69,7 +69,7 @@ def run_methods(model, grammar, streams: list[list[dict]], single: int) -> list[
     streams, interleaved step by step so that other load on the machine hits them alike."""
     import dataclasses
 
-    from vla0.decode import shifted_draft
+    from vla0.model.decode import shifted_draft
 
     dims, horizon = model.codec.action_dim, model.config.action.horizon
     feats = [[model.encode(o) for o in s] for s in streams]
@@ -134,16 +134,16 @@ def table(rows: list[dict], title: str) -> str:
 def grammar_twin(model):
     import dataclasses
 
-    from vla0.model import VLA0Model
+    from vla0.model.vlm import VLA0Model
 
     return VLA0Model(model.vlm, model.processor, dataclasses.replace(model.config, constraint="grammar"))
 
 
 def part_a(args) -> str:
     from vla0.config import ActionConfig, PolicyConfig
-    from vla0.images import ImageConfig
-    from vla0.model import VLA0Model
-    from vla0.tiny import TinyModelConfig, make_tiny_model
+    from vla0.model.vlm import VLA0Model
+    from vla0.recipe.images import ImageConfig
+    from vla0.testing.tiny import TinyModelConfig, make_tiny_model
 
     folder = make_tiny_model(Path(tempfile.mkdtemp()) / "tiny", TinyModelConfig())
     cfg = PolicyConfig(model=str(folder), action=ActionConfig(8, 1000, [-1.0] * 7, [1.0] * 7),
@@ -163,9 +163,9 @@ def part_a(args) -> str:
 
 
 def part_b(args) -> str:
-    from vla0.ensemble import EnsembleConfig
     from vla0.keys import IMAGES, INSTRUCTION
-    from vla0.policy import Policy
+    from vla0.policy.ensemble import EnsembleConfig
+    from vla0.policy.local import Policy
     from vla0.sim import metaworld as mw
 
     ensemble = EnsembleConfig(mode="v1", execute_steps=1, max_chunks=8)

@@ -14,7 +14,7 @@
      weights and gradients under bf16 autocast, AdamW's two moments). On the CPU both steps run
      and nothing is measured.
   4. Chunk latency of greedy, speculative (drafted from the previous chunk) and one-step decoding
-     through ``vla0.policy.Policy``: median ms, forwards and generated tokens per chunk.
+     through ``vla0.policy.local.Policy``: median ms, forwards and generated tokens per chunk.
   5. Host-device syncs per chunk of each decoding, counted with ``torch.cuda.set_sync_debug_mode``.
      CUDA only.
 
@@ -23,7 +23,7 @@ use ``--train-layers`` (4), since a checkpoint holds float32 weights and their A
 at 4 layers, two of them on disk during the resume: a 64 GB disk holds that). Everything else is
 as published (vision tower, vocabulary), with LIBERO's shapes (two 256 px cameras tiled at 224,
 H 8, D 7, B 1000, batch 8). Only the public entry points are called: ``vla0 train`` through
-torchrun, ``vla0.policy.Policy``, ``VLA0Model.loss``. The exit status is 1 when a check failed.
+torchrun, ``vla0.policy.local.Policy``, ``VLA0Model.loss``. The exit status is 1 when a check failed.
 """
 
 from __future__ import annotations
@@ -92,7 +92,7 @@ def setup_for(args) -> Setup:
 def base_model(s: Setup, folder: Path, layers: int) -> Path:
     """A saved model + processor for `vla0 train`: the 3B shapes with ``layers`` text layers (CUDA) or the tiny model."""
     if s.device == "cpu":
-        from vla0.tiny import TinyModelConfig, make_tiny_model
+        from vla0.testing.tiny import TinyModelConfig, make_tiny_model
 
         return make_tiny_model(folder, TinyModelConfig(vocab_size=512))
     vlm, processor = real_shapes(layers, "cuda")
@@ -104,7 +104,7 @@ def base_model(s: Setup, folder: Path, layers: int) -> Path:
 
 
 def real_shapes(layers: int, device: str):
-    from vla0.shapes import build_qwen25_vl_3b, build_qwen25_vl_3b_processor
+    from vla0.testing.shapes import build_qwen25_vl_3b, build_qwen25_vl_3b_processor
 
     with torch.device(device):  # initialised where it runs: seconds on a GPU, minutes on the CPU
         vlm = build_qwen25_vl_3b(layers, dtype=torch.bfloat16)
@@ -113,8 +113,8 @@ def real_shapes(layers: int, device: str):
 
 def policy_config(s: Setup, model: str):
     from vla0.config import ActionConfig, PolicyConfig
-    from vla0.ensemble import EnsembleConfig
-    from vla0.images import ImageConfig
+    from vla0.policy.ensemble import EnsembleConfig
+    from vla0.recipe.images import ImageConfig
 
     return PolicyConfig(model=model, action=ActionConfig(s.horizon, s.bins, [-1.0] * DIMS, [1.0] * DIMS),
                         images=ImageConfig(cameras=list(CAMERAS), size=s.size, crop_scale=0.875, tile=True),
@@ -123,7 +123,7 @@ def policy_config(s: Setup, model: str):
 
 def in_process_model(s: Setup):
     """The model of checks 3-5: the 3B shapes with ``layers`` text layers on the GPU, or the tiny model."""
-    from vla0.model import VLA0Model
+    from vla0.model.vlm import VLA0Model
 
     if s.device == "cuda":
         vlm, processor = real_shapes(s.layers, "cuda")
@@ -291,7 +291,7 @@ def decode_stream(policy, observations: list[dict], steps: int | None, sync) -> 
 
 
 def check_decoding(s: Setup, model) -> dict:
-    from vla0.policy import Policy
+    from vla0.policy.local import Policy
 
     rng = np.random.default_rng(1)
     stream = [observation(rng, s.side) for _ in range(s.chunks + 1)]
@@ -402,7 +402,7 @@ def main(argv: list[str] | None = None) -> int:
     record = {"machine": machine(s.device), "device": s.device, "seconds": round(time.perf_counter() - started, 1),
               "model": ("Qwen2.5-VL-3B shapes, random weights, bf16: "
                         f"{s.layers} text layers in process, {s.train_layers} in the training runs"
-                        if s.device == "cuda" else "vla0.tiny (vocabulary 512), float32"),
+                        if s.device == "cuda" else "vla0.testing.tiny (vocabulary 512), float32"),
               "policy": f"two {s.side}px cameras tiled at {s.size}, H {s.horizon}, D {DIMS}, B {s.bins}, batch {s.batch}",
               "checks": results}  # fmt: skip
     Path(args.json).write_text(json.dumps(record, indent=2))

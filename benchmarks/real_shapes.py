@@ -57,7 +57,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--layers", type=int, default=2, help="text layers (published: 36)")
     ap.add_argument("--dtype", choices=["auto", "float32", "bfloat16"], default="auto",
-                    help="auto: bfloat16 where the CPU multiplies it natively, else float32 (vla0.shapes.cpu_dtype)")
+                    help="auto: bfloat16 where the CPU multiplies it natively, else float32 (vla0.testing.shapes.cpu_dtype)")
     ap.add_argument("--optimizer", choices=["sgd", "adamw"], default="sgd",
                     help="adamw keeps two more copies of the weights")  # fmt: skip
     ap.add_argument("--batch-size", type=int, default=1)
@@ -65,9 +65,15 @@ def main():
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     from vla0.config import libero_policy
-    from vla0.model import VLA0Model
-    from vla0.shapes import MODEL_ID, build_qwen25_vl_3b, build_qwen25_vl_3b_processor, cpu_dtype, expected_parameters
-    from vla0.tiny import count_parameters
+    from vla0.model.vlm import VLA0Model
+    from vla0.testing.shapes import (
+        MODEL_ID,
+        build_qwen25_vl_3b,
+        build_qwen25_vl_3b_processor,
+        cpu_dtype,
+        expected_parameters,
+    )
+    from vla0.testing.tiny import count_parameters
 
     dtype = cpu_dtype() if args.dtype == "auto" else getattr(torch, args.dtype)
     args.dtype = str(dtype).removeprefix("torch.")

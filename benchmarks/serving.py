@@ -9,7 +9,7 @@ whole 281-token budget, so each model call costs the same. Reported: the time pe
 locally and through the server (one client), and the throughput (acts per second over all
 clients) with 1, 4 and 16 concurrent clients, the server started with ``--max-batch 1``
 (no batching) and ``--max-batch 16``. The server is the real command in a subprocess;
-clients are ``vla0.client.PolicyClient`` in threads of this process.
+clients are ``vla0.serve.client.PolicyClient`` in threads of this process.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import numpy as np  # noqa: E402
 
-from vla0.wire import pack, unpack  # noqa: E402
+from vla0.serve.wire import pack, unpack  # noqa: E402
 
 CAMERAS = ("image", "wrist_image")
 SIDE = 256  # camera frames as LIBERO renders them
@@ -38,9 +38,9 @@ SIDE = 256  # camera frames as LIBERO renders them
 
 def make_checkpoint(folder: Path) -> Path:
     from vla0.config import ActionConfig, PolicyConfig
-    from vla0.images import ImageConfig
-    from vla0.model import VLA0Model
-    from vla0.tiny import TinyModelConfig, make_tiny_model
+    from vla0.model.vlm import VLA0Model
+    from vla0.recipe.images import ImageConfig
+    from vla0.testing.tiny import TinyModelConfig, make_tiny_model
 
     base = make_tiny_model(folder / "tiny", TinyModelConfig(vocab_size=512))
     config = PolicyConfig(model=str(base), action=ActionConfig(8, 1000, [-1.0] * 7, [1.0] * 7),
@@ -105,7 +105,7 @@ def wire_round_trip(url: str, obs: dict, repeats: int = 100) -> float:
 
 def throughput(url: str, clients: int, calls: int, rng) -> tuple[float, float]:
     """(acts per second over all clients, median seconds per act)."""
-    from vla0.client import PolicyClient
+    from vla0.serve.client import PolicyClient
 
     conns = [PolicyClient(url, timeout=600) for _ in range(clients)]
     streams = [[observation(rng) for _ in range(calls)] for _ in range(clients)]
@@ -138,8 +138,8 @@ def main() -> None:
     args = ap.parse_args()
     import torch
 
-    from vla0.client import PolicyClient
-    from vla0.policy import Policy
+    from vla0.policy.local import Policy
+    from vla0.serve.client import PolicyClient
 
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(0)

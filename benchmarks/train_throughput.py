@@ -33,10 +33,10 @@ class RenderTwiceEncoder:
         self.e = encoder
 
     def encode(self, sample, train=False, rng=None):
-        from vla0.chat import IGNORE, render
-        from vla0.images import prepare_images
-        from vla0.masking import mask_action_tokens
-        from vla0.prompt import build_messages
+        from vla0.recipe.chat import IGNORE, render
+        from vla0.recipe.images import prepare_images
+        from vla0.recipe.masking import mask_action_tokens
+        from vla0.recipe.prompt import build_messages
 
         e = self.e
         rng = rng if rng is not None else np.random.default_rng()
@@ -73,10 +73,10 @@ def main():
     from lerobot_utils import make_dataset
 
     from vla0.config import ActionConfig, PolicyConfig
-    from vla0.dataset import DataConfig, open_dataset, open_frames, to_sample
-    from vla0.images import ImageConfig
-    from vla0.model import VLA0Model
-    from vla0.tiny import count_parameters, make_tiny_model
+    from vla0.model.vlm import VLA0Model
+    from vla0.recipe.images import ImageConfig
+    from vla0.testing.tiny import count_parameters, make_tiny_model
+    from vla0.train.dataset import DataConfig, open_dataset, open_frames, to_sample
 
     tmp = Path(tempfile.mkdtemp())
     model_dir = make_tiny_model(tmp / "tiny")

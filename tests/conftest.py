@@ -28,7 +28,7 @@ SMALL_VOCAB = 512
 @pytest.fixture(scope="session")
 def tiny_model_dir(tmp_path_factory):
     """Small vocabulary: fast."""
-    from vla0.tiny import TinyModelConfig, make_tiny_model
+    from vla0.testing.tiny import TinyModelConfig, make_tiny_model
 
     return make_tiny_model(tmp_path_factory.mktemp("tiny"), TinyModelConfig(vocab_size=SMALL_VOCAB))
 
@@ -56,7 +56,7 @@ def built_once_per_run(tmp_path_factory, name: str, build):
 def qwen_model_dir(tmp_path_factory):
     """The real Qwen2 vocabulary: for token ids and the chat template. Built once per run
     (converting the 151,643-token tiktoken file takes seconds)."""
-    from vla0.tiny import TinyModelConfig, make_tiny_model
+    from vla0.testing.tiny import TinyModelConfig, make_tiny_model
 
     return built_once_per_run(tmp_path_factory, "tiny-qwen", lambda folder: make_tiny_model(folder, TinyModelConfig()))
 
@@ -64,7 +64,7 @@ def qwen_model_dir(tmp_path_factory):
 @pytest.fixture(scope="session")
 def smolvlm_model_dir(tmp_path_factory):
     """A tiny SmolVLM2 (SmolVLMForConditionalGeneration + SmolVLMProcessor), small vocabulary."""
-    from vla0.tiny import TinyModelConfig, make_tiny_model
+    from vla0.testing.tiny import TinyModelConfig, make_tiny_model
 
     return make_tiny_model(tmp_path_factory.mktemp("tiny-smolvlm"), TinyModelConfig(family="smolvlm"))
 
@@ -74,7 +74,7 @@ def qwen_vlm(qwen_model_dir):
     """The real-vocabulary model and processor -> (vlm, processor), loaded once per process
     (~2.5 s, nearly all of it the 151,643-token tokenizer). ``VLA0Model(*qwen_vlm, config)`` pins
     the processor's image size in place: such tests all use 56 px; copy the processor to pin another."""
-    from vla0.model import load_vlm
+    from vla0.model.vlm import load_vlm
 
     return load_vlm(str(qwen_model_dir))
 
@@ -91,7 +91,7 @@ def tokenizer(processor):
 
 def make_policy_config(model_dir, tile=True, cameras=("image", "wrist_image"), size=56, horizon=4, dims=7, bins=100):
     from vla0.config import ActionConfig, PolicyConfig
-    from vla0.images import ImageConfig
+    from vla0.recipe.images import ImageConfig
 
     return PolicyConfig(
         model=str(model_dir),
@@ -112,14 +112,14 @@ def random_sample(rng, cameras=("image", "wrist_image"), horizon=4, dims=7, side
 
 @pytest.fixture(scope="session")
 def tiny_model(tiny_model_dir):
-    from vla0.model import VLA0Model
+    from vla0.model.vlm import VLA0Model
 
     return VLA0Model.from_pretrained(str(tiny_model_dir), make_policy_config(tiny_model_dir))
 
 
 def overfit_model(model_dir, cfg, steps: int, lr: float):
     """Train a fresh model on two fixed samples for ``steps`` -> (model, samples, losses)."""
-    from vla0.model import VLA0Model
+    from vla0.model.vlm import VLA0Model
 
     torch.manual_seed(0)
     model = VLA0Model.from_pretrained(str(model_dir), cfg)
@@ -166,7 +166,7 @@ def trajectory_episode(horizon: int, length: int):
 
 
 def trajectory_model(model_dir, horizon: int, dims: int, bins: int):
-    from vla0.model import VLA0Model
+    from vla0.model.vlm import VLA0Model
 
     assert dims == 3, "the trajectory has 3 dimensions"
     return VLA0Model.from_pretrained(str(model_dir), make_policy_config(model_dir, horizon=horizon, dims=dims, bins=bins))

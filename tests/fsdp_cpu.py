@@ -2,7 +2,7 @@
 
 Accelerate applies its FSDP plugin only on GPU backends (a CPU run stays plain DDP or one process),
 but torch's FSDP1 itself runs on the CPU over gloo. This script starts a one-process gloo group,
-lets ``vla0.train._make_accelerator`` build its accelerator as on a GPU machine (CUDA reported
+lets ``vla0.train.loop._make_accelerator`` build its accelerator as on a GPU machine (CUDA reported
 available while it runs, so the ``--train.fsdp`` guard passes and the plugin is vla0's own), and
 keeps the plugin that Accelerate would drop: ``prepare`` then wraps the model in FSDP, and the
 run trains, validates, checkpoints and resumes through the same code a GPU run does.
@@ -21,7 +21,7 @@ import torch.distributed as dist  # noqa: E402
 from accelerate.state import PartialState  # noqa: E402
 from accelerate.utils import DistributedType  # noqa: E402
 
-import vla0.train  # noqa: E402
+import vla0.train.loop  # noqa: E402
 from vla0.cli import main  # noqa: E402
 
 
@@ -45,7 +45,7 @@ class CpuFsdpAccelerator(accelerate.Accelerator):
         return model
 
 
-def make_accelerator(cfg, _real=vla0.train._make_accelerator):
+def make_accelerator(cfg, _real=vla0.train.loop._make_accelerator):
     with mock.patch.object(torch.cuda, "is_available", return_value=True), \
             mock.patch.object(accelerate, "Accelerator", CpuFsdpAccelerator):  # fmt: skip
         return _real(cfg)
@@ -56,5 +56,5 @@ if __name__ == "__main__":
         os.environ.update(RANK="0", WORLD_SIZE="1", MASTER_ADDR="127.0.0.1")
         os.environ.setdefault("MASTER_PORT", "29517")
     dist.init_process_group("gloo")
-    vla0.train._make_accelerator = make_accelerator
+    vla0.train.loop._make_accelerator = make_accelerator
     sys.exit(main(sys.argv[1:]))

@@ -12,18 +12,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vla0.ablate import (
+from vla0.cli import main
+from vla0.cli.train import _flatten as flatten
+from vla0.errors import UserError
+from vla0.experiments.ablate import (
     GOAL_BLIND,
     VARIANTS,
     MetaWorldAblation,
     metaworld_train_args,
     parse_variants,
 )
-from vla0.ablate_report import report
-from vla0.ablate_stats import interval
-from vla0.cli import main
-from vla0.commands.train import _flatten as flatten
-from vla0.errors import UserError
+from vla0.experiments.ablate_report import report
+from vla0.experiments.ablate_stats import interval
 
 ENV = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl"}
 
@@ -149,7 +149,7 @@ def test_report_only_tables_the_carried_run_without_running_anything(tmp_path, c
     """docs/ablation-run (the documented run's finished evaluations, as the runner wrote them)
     -> `--report-only`: a row per finished variant x seed, counted from the episode logs; no
     lock, no model, no demos."""
-    from vla0.lock import FolderLock
+    from vla0.storage.lock import FolderLock
 
     carried = Path(__file__).parents[1] / "docs" / "ablation-run"
     out = tmp_path / "abl"

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import pytest
 
 from vla0 import cli
-from vla0.cliconfig import field_comments, type_name
+from vla0.cli.flags import field_comments, type_name
 
 FAKE_COMMANDS = '''
 from vla0.errors import UserError
@@ -106,7 +106,7 @@ def test_field_comments_come_from_the_source():
 def test_a_command_module_that_fails_to_import_is_an_error(monkeypatch, capsys, tmp_path):
     (tmp_path / "vla0_broken_command.py").write_text("import a_package_that_is_not_installed_xyz\n")
     monkeypatch.syspath_prepend(str(tmp_path))
-    for module, cause in (("vla0.commands.not_there", "No module named 'vla0.commands.not_there'"),
+    for module, cause in (("vla0.cli.not_there", "No module named 'vla0.cli.not_there'"),
                           ("vla0_broken_command", "No module named 'a_package_that_is_not_installed_xyz'")):  # fmt: skip
         monkeypatch.setattr(cli, "COMMANDS", [*cli.COMMANDS[:1], ("ghost", module)])
         assert cli.main(["--help"]) == 2
@@ -157,7 +157,7 @@ def test_interrupt_and_unexpected_errors(fake_commands, capsys):
 def test_torchcodec_fallback_warning_is_silenced(caplog):
     from lerobot.utils.import_utils import get_safe_default_video_backend
 
-    from vla0.quiet import quiet
+    from vla0.cli.quiet import quiet
 
     quiet()
     logger = logging.getLogger("lerobot.utils.import_utils")

@@ -1,4 +1,4 @@
-"""``vla0.client`` and the wire format: the robot side of ``vla0 serve``.
+"""``vla0.serve.client`` and the wire format: the robot side of ``vla0 serve``.
 
 The codec round-trips every admitted dtype exactly and refuses the rest by name; the client
 imports and acts with torch unimportable; after a server restart mid-episode it refuses to act
@@ -18,13 +18,13 @@ import pytest
 from conftest import make_policy_config, random_sample
 
 from vla0.cli import main
-from vla0.client import EpisodeLost, PolicyClient, ServerTimeout, ServerUnavailable
 from vla0.errors import UserError
-from vla0.observations import as_observation
-from vla0.policy import Policy
-from vla0.server import PolicyServer, ServerThread
+from vla0.policy.local import Policy
+from vla0.policy.observations import as_observation
+from vla0.serve.client import EpisodeLost, PolicyClient, ServerTimeout, ServerUnavailable
+from vla0.serve.server import PolicyServer, ServerThread
+from vla0.serve.wire import DTYPES, Limits, WireError, from_wire, pack, to_wire, unpack
 from vla0.sim.identity import checkpoint_identity
-from vla0.wire import DTYPES, Limits, WireError, from_wire, pack, to_wire, unpack
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -136,7 +136,7 @@ def test_the_client_imports_and_acts_without_torch(checkpoint, local):
                     raise ImportError(f"blocked: {{name}}")
         sys.meta_path.insert(0, Block())
         import numpy as np
-        from vla0.client import PolicyClient
+        from vla0.serve.client import PolicyClient
         rng = np.random.default_rng(0)
         obs = {{"images": {{k: np.frombuffer(bytes.fromhex(v), np.uint8).reshape(64, 64, 3) for k, v in {{
             {", ".join(f"{k!r}: {v.tobytes().hex()!r}" for k, v in obs["images"].items())}}}.items()}},
@@ -219,7 +219,7 @@ def test_an_unreachable_server_and_a_bad_address_are_one_line(tmp_path):
 @pytest.fixture(scope="module")
 def metaworld_checkpoints(tiny_model_dir, tmp_path_factory):
     """Two 4-D checkpoints with Meta-World's cameras that differ only in their bins (and so in digest)."""
-    from vla0.model import VLA0Model
+    from vla0.model.vlm import VLA0Model
 
     folders = []
     for bins in (20, 30):

@@ -1,5 +1,5 @@
 """``PolicyClient`` when the connection goes: an episode is never resumed on a fresh stream, and
-every failure is one of ``vla0.client``'s exceptions, never one of websockets' own.
+every failure is one of ``vla0.serve.client``'s exceptions, never one of websockets' own.
 
 A real server (the tiny trained checkpoint) on an ephemeral port is stopped mid-episode and
 started again on the same port: the client must refuse to go on (the server's ensembling
@@ -23,9 +23,9 @@ import pytest
 from conftest import random_sample
 from websockets.exceptions import WebSocketException
 
-from vla0.client import ClientError, EpisodeLost, PolicyClient, ServerTimeout, ServerUnavailable
-from vla0.policy import Policy
-from vla0.server import PolicyServer, ServerThread
+from vla0.policy.local import Policy
+from vla0.serve.client import ClientError, EpisodeLost, PolicyClient, ServerTimeout, ServerUnavailable
+from vla0.serve.server import PolicyServer, ServerThread
 
 
 @pytest.fixture(scope="module")
@@ -96,7 +96,7 @@ class DyingListener:
 
 
 def one_line_client_error(error: BaseException) -> str:
-    """The failure as the caller sees it: one of vla0.client's exceptions, one line, nothing of websockets."""
+    """The failure as the caller sees it: one of vla0.serve.client's exceptions, one line, nothing of websockets."""
     assert isinstance(error, ClientError) and not isinstance(error, WebSocketException), repr(error)
     assert error.__cause__ is None and (error.__suppress_context__ or error.__context__ is None), "a chained error"
     assert "\n" not in str(error)
@@ -168,7 +168,7 @@ def test_a_timeout_mid_episode_loses_the_episode(checkpoint, local):
         client.close()
 
 
-# -- item 23: every failure is a vla0.client exception --------------------------------------
+# -- item 23: every failure is a vla0.serve.client exception --------------------------------------
 def test_a_server_that_closes_what_it_accepts_is_server_unavailable_never_a_websockets_error():
     """websockets' handshake raises ConnectionClosedError when the server closes first (about a third
     of the attempts here): twenty clients, two or three attempts each, must all get ServerUnavailable."""

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from vla0 import codec as C
-from vla0.codec import ActionCodec, CodecError
+from vla0.recipe import codec as C
+from vla0.recipe.codec import ActionCodec, CodecError
 
 LOW = np.array([-1.0, -0.5, 0.0, -2.0, 10.0, -1.0, -1.0])
 HIGH = np.array([1.0, 0.5, 3.0, 2.0, 20.0, 1.0, 1.0])

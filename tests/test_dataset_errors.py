@@ -12,8 +12,8 @@ import sys
 import pytest
 from lerobot_utils import make_dataset
 
-from vla0.dataset import DataConfig, open_dataset
 from vla0.errors import UserError
+from vla0.train.dataset import DataConfig, open_dataset
 
 
 @pytest.fixture(scope="module")
@@ -103,7 +103,7 @@ def test_unfinished_demo_datasets_are_named_as_such(good, tmp_path):
 def test_lerobot_refusing_old_data_gives_the_conversion_message(good, tmp_path, version):
     # The path of a hub download, where no local check ran first: lerobot's own refusal (for v2.0 a
     # NotImplementedError asking to contact its maintainers) becomes the conversion advice.
-    from vla0.dataset import load_lerobot
+    from vla0.train.dataset import load_lerobot
 
     root = shutil.copytree(good, tmp_path / "ds")
     _set_info(codebase_version=version)(root)

@@ -1,4 +1,4 @@
-"""vla0.decode: greedy equals transformers' generate token for token (real and small vocabulary,
+"""vla0.model.decode: greedy equals transformers' generate token for token (real and small vocabulary,
 batched and left-padded), the number grammar accepts exactly the codec's canonical text and
 never leaves anything to repair, speculative decoding from the previous chunk gives greedy's
 output over a trained policy's episode with fewer forwards, batched equals one by one, and
@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 from conftest import TRAJECTORY, make_policy_config, random_sample
 
-from vla0.decode import (
+from vla0.errors import UserError
+from vla0.model.decode import (
     ActionTokens,
     NumberGrammar,
     TextState,
@@ -20,16 +21,15 @@ from vla0.decode import (
     make_constraint,
     shifted_draft,
 )
-from vla0.ensemble import EnsembleConfig
-from vla0.errors import UserError
-from vla0.model import AllowedTokens, VLA0Model
-from vla0.policy import Policy
+from vla0.model.vlm import AllowedTokens, VLA0Model
+from vla0.policy.ensemble import EnsembleConfig
+from vla0.policy.local import Policy
 
 H, D, BINS, EPISODE = TRAJECTORY  # the trained policy's chunk: 12 numbers; 8 observations
 
 
 def reference_generate(model: VLA0Model, batch: dict, max_new: int) -> list[list[int]]:
-    """What vla0 decoded with before vla0.decode: transformers' generate with a token mask."""
+    """What vla0 decoded with before vla0.model.decode: transformers' generate with a token mask."""
     batch = model._to_device(copy.deepcopy(batch))
     batch.pop("labels", None)
     out = model.vlm.generate(**batch, logits_processor=[AllowedTokens(model.chat.allowed_ids)], do_sample=False,
@@ -240,7 +240,7 @@ def test_constraint_is_saved_with_the_checkpoint_and_old_ones_load_as_tokens(tra
         make_constraint("x", ActionTokens.from_chat(model.chat), 4, 10)
     from argparse import Namespace
 
-    from vla0.loading import load_checkpoint
+    from vla0.policy.loading import load_checkpoint
 
     flags = Namespace(ensemble=None, execute_steps=None, max_chunks=None, decode="speculative", constraint=None)
     policy, identity = load_checkpoint(tmp_path / "ckpt", flags, device="cpu")
@@ -290,9 +290,9 @@ def test_decode_flags_of_the_eval_commands(capsys, tmp_path):
     import argparse
 
     from vla0 import cli
-    from vla0.commands.eval_flags import add_decode_flags
+    from vla0.cli.eval_flags import add_decode_flags
     from vla0.config import CONSTRAINTS
-    from vla0.decode import DECODES
+    from vla0.model.decode import DECODES
 
     p = argparse.ArgumentParser()
     add_decode_flags(p)

@@ -1,10 +1,10 @@
-"""vla0.decode synchronises host and device at most once per forward (docs/decoding.md).
+"""vla0.model.decode synchronises host and device at most once per forward (docs/decoding.md).
 
 On a GPU every ``tolist``/``item``/``bool`` of a device tensor, every ``nonzero`` or boolean-mask
 index, every blocking host-to-device copy (``.to(device)``, ``torch.tensor(..., device=)``,
 indexing with a Python list) stalls the host until the device has caught up. This machine has
 no GPU, so the test counts the calls that would be such a transfer, with a ``TorchFunctionMode``
-around ``vla0.decode.decode``, bucketed per forward of the model. The model's own code (its
+around ``vla0.model.decode.decode``, bucketed per forward of the model. The model's own code (its
 forward, the positions it computes for generation) is generate's and is not counted. Each
 forward may read once (the greedy choices) and upload once, from pinned memory with
 ``non_blocking`` (no synchronisation); a blocking copy is one too many. Greedy, the grammar, the
@@ -22,8 +22,8 @@ import torch
 from conftest import make_policy_config, random_sample
 from torch.overrides import TorchFunctionMode
 
-import vla0.model
-from vla0.model import VLA0Model
+import vla0.model.vlm
+from vla0.model.vlm import VLA0Model
 
 READS = {"tolist", "item", "__bool__", "__int__", "__float__", "__index__", "cpu", "numpy", "nonzero", "masked_select",
          "unique", "argwhere"}  # fmt: skip
@@ -95,7 +95,7 @@ class Transfers(TorchFunctionMode):
 @pytest.fixture
 def count(monkeypatch):
     """``count(model, fn)`` -> (``fn()``, the ``Transfers`` of every decode loop it ran)."""
-    decode = vla0.model.decode_batch
+    decode = vla0.model.vlm.decode_batch
 
     def run(model, fn):
         runs = []
@@ -109,11 +109,11 @@ def count(monkeypatch):
                 mode.close()
                 runs.append(mode)
 
-        monkeypatch.setattr(vla0.model, "decode_batch", counted)
+        monkeypatch.setattr(vla0.model.vlm, "decode_batch", counted)
         try:
             return fn(), runs
         finally:
-            monkeypatch.setattr(vla0.model, "decode_batch", decode)
+            monkeypatch.setattr(vla0.model.vlm, "decode_batch", decode)
 
     return run
 

@@ -15,8 +15,8 @@ import torch
 from conftest import make_policy_config
 
 from vla0.cli import main
-from vla0.client import PolicyClient
 from vla0.errors import UserError
+from vla0.serve.client import PolicyClient
 
 
 @pytest.fixture
@@ -69,7 +69,7 @@ def test_serve_refuses_bad_input_in_one_line_before_loading_weights(folders, fla
     def no_loading(*args, **kwargs):
         raise AssertionError("vla0 serve loaded the weights before refusing a bad flag")
 
-    monkeypatch.setattr("vla0.loading.load_checkpoint", no_loading)
+    monkeypatch.setattr("vla0.policy.loading.load_checkpoint", no_loading)
     with _taken_port() as taken:
         fill = {"d": str(folders), "port": str(taken.getsockname()[1])}
         flags = [f.format(**fill) for f in flags]
@@ -108,7 +108,7 @@ def test_client_refuses_bad_input_in_one_line_at_once(url, kwargs, line):
 def test_server_url_and_token_lines():
     """The server's log line and ServerThread.url give an address a client accepts; a token no client
     could send is refused when the server is made."""
-    from vla0.server import PolicyServer, ServerThread, is_loopback, listen_host
+    from vla0.serve.server import PolicyServer, ServerThread, is_loopback, listen_host
 
     stub = SimpleNamespace(ensembler=SimpleNamespace(config=None), metadata={"cameras": ["image"]})
     assert ServerThread(PolicyServer(stub), host="::1", port=8000).url == "ws://[::1]:8000"

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from vla0.ensemble import ActionEnsembler, EnsembleConfig
+from vla0.policy.ensemble import ActionEnsembler, EnsembleConfig
 
 
 def chunk(values):

@@ -83,8 +83,8 @@ def test_the_models_device_and_dtype_are_part_of_the_folder_identity(tiny_model_
     """bf16 on a GPU and fp32 on a CPU decode different actions: their episodes never share a
     folder. Moving the weights to bf16, or to another device (``meta`` stands in for a GPU
     here: refused before any decode), is refused naming the field."""
-    from vla0.model import VLA0Model
-    from vla0.policy import Policy
+    from vla0.model.vlm import VLA0Model
+    from vla0.policy.local import Policy
 
     policy = Policy(VLA0Model.from_pretrained(str(tiny_model_dir), make_policy_config(tiny_model_dir)))
     kw = {**KW, "suites": "libero_10", "tasks": "5", "episodes": 1, "max_steps": 1}

@@ -55,7 +55,7 @@ def test_link_hard_links_read_only_and_says_what_it_risks(checkpoint, tmp_path, 
 def test_a_copy_of_a_read_only_file_is_writable(tmp_path):
     """A release linked once with --link is read-only; a later default import copies it into a file
     that a save can rewrite (as non-root too), and the original keeps its bytes and its mode."""
-    from vla0.filecopy import COPIED, LINKED, REFLINKED, place
+    from vla0.storage.filecopy import COPIED, LINKED, REFLINKED, place
 
     src = tmp_path / "blob"
     src.write_bytes(b"weights" * 1000)

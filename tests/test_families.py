@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 from conftest import make_policy_config, overfit_model, random_sample
 
-from vla0.chat import IGNORE, render
 from vla0.errors import UserError
-from vla0.prompt import build_messages
+from vla0.recipe.chat import IGNORE, render
+from vla0.recipe.prompt import build_messages
 
 SIZE = 64  # SmolVLM: every image a square; the tiny one has one image token per 16x16 pixels
 CAMERAS = ("image", "wrist_image")
@@ -20,8 +20,8 @@ def smol_config(model_dir, **kw):
 def test_tiny_smolvlm_is_a_plain_transformers_model(smolvlm_model_dir):
     from transformers import AutoModelForImageTextToText, AutoProcessor
 
-    from vla0.chat import ChatFormat
-    from vla0.tiny import count_parameters
+    from vla0.recipe.chat import ChatFormat
+    from vla0.testing.tiny import count_parameters
 
     vlm, info = AutoModelForImageTextToText.from_pretrained(smolvlm_model_dir, output_loading_info=True)
     proc = AutoProcessor.from_pretrained(smolvlm_model_dir)
@@ -40,7 +40,7 @@ def test_tiny_smolvlm_is_a_plain_transformers_model(smolvlm_model_dir):
 
 def _reference(model, sample):
     """Render prompt and whole conversation with the processor and diff them (the authors' way)."""
-    from vla0.images import prepare_images
+    from vla0.recipe.images import prepare_images
 
     images = prepare_images(sample["images"], model.config.images, train=False)
     text = model.codec.encode(sample["actions"])
@@ -53,7 +53,7 @@ def _reference(model, sample):
 
 
 def test_smolvlm_label_mask_is_exactly_action_text_plus_end_of_turn(smolvlm_model_dir):
-    from vla0.model import VLA0Model
+    from vla0.model.vlm import VLA0Model
 
     model = VLA0Model.from_pretrained(str(smolvlm_model_dir), smol_config(smolvlm_model_dir))
     tok = model.tokenizer
@@ -74,7 +74,7 @@ def test_smolvlm_label_mask_is_exactly_action_text_plus_end_of_turn(smolvlm_mode
 
 
 def test_smolvlm_image_size_rules_come_from_its_processor(smolvlm_model_dir):
-    from vla0.model import VLA0Model
+    from vla0.model.vlm import VLA0Model
 
     with pytest.raises(UserError, match="resizes every image to a square.*set policy.images.tile false"):
         VLA0Model.from_pretrained(str(smolvlm_model_dir), make_policy_config(smolvlm_model_dir, tile=True, size=SIZE))
@@ -92,7 +92,7 @@ def test_smolvlm_image_size_rules_come_from_its_processor(smolvlm_model_dir):
 
 @pytest.fixture(scope="module")
 def qwen3_vl_model_dir(tmp_path_factory):
-    from vla0.tiny import TinyModelConfig, make_tiny_model
+    from vla0.testing.tiny import TinyModelConfig, make_tiny_model
 
     return make_tiny_model(tmp_path_factory.mktemp("tiny-qwen3-vl"), TinyModelConfig(family="qwen3_vl", vocab_size=512))
 
@@ -107,7 +107,7 @@ def smol_overfit(smolvlm_model_dir):
 
 
 def _check_overfit_model(overfit, tmp_path, vlm_class):
-    from vla0.policy import Policy
+    from vla0.policy.local import Policy
 
     model, samples, losses = overfit
     assert losses[-1] < 0.1 * losses[0]
@@ -133,7 +133,7 @@ def test_smolvlm_overfits_generates_constrained_saves_and_acts(smol_overfit, tmp
 
 
 def test_qwen3_vl_label_mask_and_size_rule(qwen3_vl_model_dir):
-    from vla0.model import VLA0Model
+    from vla0.model.vlm import VLA0Model
 
     with pytest.raises(UserError, match="multiples of 32 .patch 16 x merge 2."):
         VLA0Model.from_pretrained(str(qwen3_vl_model_dir), make_policy_config(qwen3_vl_model_dir, size=56))
@@ -175,7 +175,7 @@ def smol_trained(smolvlm_model_dir, tmp_path_factory):
 
 
 def test_vla0_train_runs_on_smolvlm(smol_trained):
-    from vla0.policy import Policy
+    from vla0.policy.local import Policy
 
     policy = Policy.from_pretrained(smol_trained, device="cpu")
     assert type(policy.model.vlm).__name__ == "SmolVLMForConditionalGeneration"
@@ -186,7 +186,7 @@ def test_vla0_train_runs_on_smolvlm(smol_trained):
 
 @pytest.mark.slow
 def test_smolvlm_checkpoint_runs_a_metaworld_episode(smol_trained, tmp_path):
-    from vla0.policy import Policy
+    from vla0.policy.local import Policy
     from vla0.sim import metaworld
 
     policy = Policy.from_pretrained(smol_trained, device="cpu")

@@ -1,4 +1,4 @@
-"""vla0.families: one entry per VLM family (size rule, vision ids, body and head, tiny builder), the
+"""vla0.model.families: one entry per VLM family (size rule, vision ids, body and head, tiny builder), the
 lookup from real processors and models, no import cycle among the family files, and presets that
 `vla0 train` fits to the family of the `--model` it is given."""
 
@@ -19,7 +19,7 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "vla0"
 
 @pytest.fixture(scope="module")
 def qwen3_vl_dir(tmp_path_factory):
-    from vla0.tiny import TinyModelConfig, make_tiny_model
+    from vla0.testing.tiny import TinyModelConfig, make_tiny_model
 
     return make_tiny_model(tmp_path_factory.mktemp("tiny-qwen3"), TinyModelConfig(family="qwen3_vl", vocab_size=512))
 
@@ -30,7 +30,7 @@ def data(tmp_path_factory):
 
 
 def _load(folder):
-    from vla0.model import load_vlm
+    from vla0.model.vlm import load_vlm
 
     return load_vlm(str(folder))
 
@@ -39,7 +39,7 @@ def _load(folder):
                          [("tiny_model_dir", "qwen2_5_vl", 28, True, True), ("qwen3_vl_dir", "qwen3_vl", 32, True, True),
                           ("smolvlm_model_dir", "smolvlm", 16, False, False)])  # fmt: skip
 def test_each_family_is_found_from_its_processor_and_model(request, fixture, name, multiple, tiles, vision_ids):
-    from vla0.families import body_and_head, family_named, family_of, family_of_model
+    from vla0.model.families import body_and_head, family_named, family_of, family_of_model
 
     vlm, processor = _load(request.getfixturevalue(fixture))
     family = family_of(processor)
@@ -56,7 +56,7 @@ def test_each_family_is_found_from_its_processor_and_model(request, fixture, nam
 def test_an_unlisted_processor_class_gets_its_image_processors_rule_and_its_templates_vision_ids(tiny_model_dir):
     from transformers import AutoProcessor
 
-    from vla0.families import PIXEL_BUDGET, family_of, pin_image_size
+    from vla0.model.families import PIXEL_BUDGET, family_of, pin_image_size
 
     processor = AutoProcessor.from_pretrained(tiny_model_dir)
 
@@ -90,17 +90,17 @@ def _imports(path: Path) -> set[str]:
 
 
 def test_no_family_file_imports_a_file_that_imports_it_back():
-    files = {f"vla0.{p.stem}": p for p in SRC.glob("*.py")}
+    files = {".".join(("vla0", *p.relative_to(SRC).with_suffix("").parts)): p for p in SRC.rglob("*.py")}
     graph = {name: {m for m in _imports(p) if m in files} for name, p in files.items()}
 
     def reaches(start, goal, seen=()):
         return any(n == goal or (n not in seen and reaches(n, goal, (*seen, n))) for n in graph[start])
 
-    for name in ("vla0.families", "vla0.tiny", "vla0.tiny_common", "vla0.tiny_smolvlm", "vla0.tiny_qwen3_vl",
-                 "vla0.decode_device"):  # fmt: skip
+    for name in ("vla0.model.families", "vla0.testing.tiny", "vla0.testing.tiny_common", "vla0.testing.tiny_smolvlm",
+                 "vla0.testing.tiny_qwen3_vl", "vla0.model.decode_device"):  # fmt: skip
         assert not reaches(name, name), f"{name} is in an import cycle"
-    assert graph["vla0.families"] == {"vla0.errors"}  # the table knows no model code: everything may import it
-    assert "vla0.tiny" not in graph["vla0.tiny_smolvlm"] | graph["vla0.tiny_qwen3_vl"] | graph["vla0.tiny_common"]
+    assert graph["vla0.model.families"] == {"vla0.errors"}  # the table knows no model code: everything may import it
+    assert "vla0.testing.tiny" not in graph["vla0.testing.tiny_smolvlm"] | graph["vla0.testing.tiny_qwen3_vl"] | graph["vla0.testing.tiny_common"]
 
 
 def _print_config(argv, capsys):
@@ -111,7 +111,7 @@ def _print_config(argv, capsys):
 
 
 def test_presets_fit_the_family_of_the_model(tiny_model_dir, qwen3_vl_dir, smolvlm_model_dir, capsys):
-    from vla0.train_config import debug_run, libero_run
+    from vla0.train.config import debug_run, libero_run
 
     policy, err = _print_config(["--model", str(tiny_model_dir)], capsys)  # Qwen2.5-VL: the preset as it is
     assert (policy["images"]["tile"], policy["images"]["size"]) == (True, 56) and err == ""

@@ -17,8 +17,8 @@ from conftest import make_policy_config, random_sample
 from fsdp_cpu import make_accelerator
 from lerobot_utils import make_dataset
 
-from vla0.train import TrainConfig, _make_accelerator
-from vla0.train_lora import add_lora
+from vla0.train.loop import TrainConfig, _make_accelerator
+from vla0.train.lora import add_lora
 
 HERE = Path(__file__).parent
 ENV = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "HF_HUB_OFFLINE": "1", "PYTHONUNBUFFERED": "1"}
@@ -74,7 +74,7 @@ def test_lora_under_fsdp_on_one_process_is_refused_before_the_model_loads():
 def test_auto_precision_is_bf16_only_where_the_gpu_has_it(capsys):
     assert _accelerator_arguments(TrainConfig(), bf16=True)["mixed_precision"] == "bf16"
     assert _accelerator_arguments(TrainConfig(), bf16=False)["mixed_precision"] == "fp16"  # V100, T4
-    from vla0.devices import auto_precision
+    from vla0.model.devices import auto_precision
 
     _accelerator_arguments(TrainConfig(), bf16=False)
     said = [line for line in capsys.readouterr().err.splitlines() if "no native bf16" in line]
@@ -84,8 +84,8 @@ def test_auto_precision_is_bf16_only_where_the_gpu_has_it(capsys):
 
 
 def test_the_policy_takes_a_torch_device_and_chooses_its_dtype_by_native_bf16(tiny_model, tmp_path):
-    from vla0.model import VLA0Model
-    from vla0.policy import Policy
+    from vla0.model.vlm import VLA0Model
+    from vla0.policy.local import Policy
 
     tiny_model.save_pretrained(tmp_path / "ckpt")
     policy = Policy.from_pretrained(tmp_path / "ckpt", device=torch.device("cpu"))
@@ -108,7 +108,7 @@ def test_the_policy_takes_a_torch_device_and_chooses_its_dtype_by_native_bf16(ti
 def test_load_vlm_reads_the_weights_straight_onto_the_device(tiny_model_dir):
     from transformers import AutoModelForImageTextToText
 
-    from vla0.model import load_vlm
+    from vla0.model.vlm import load_vlm
 
     seen, real = [], AutoModelForImageTextToText.from_pretrained
 
@@ -141,13 +141,13 @@ class _FsdpStub:
 
 @pytest.mark.filterwarnings("ignore:for vlm:UserWarning")  # loading weights into meta tensors is a no-op
 def test_fsdp_validation_decodes_a_copy_on_the_device_in_the_training_dtype(tiny_model_dir, monkeypatch):
-    import vla0.train
-    from vla0.model import VLA0Model
+    import vla0.train.loop
+    from vla0.model.vlm import VLA0Model
 
     model = VLA0Model.from_pretrained(str(tiny_model_dir), make_policy_config(tiny_model_dir))
     copies = []
-    monkeypatch.setattr(vla0.train, "validate", lambda copy, *args: copies.append(copy) or {})
-    vla0.train._validate(_FsdpStub(), model.loss_module, model, str(tiny_model_dir), TrainConfig(), None, None,
+    monkeypatch.setattr(vla0.train.loop, "validate", lambda copy, *args: copies.append(copy) or {})
+    vla0.train.loop._validate(_FsdpStub(), model.loss_module, model, str(tiny_model_dir), TrainConfig(), None, None,
                          None)  # fmt: skip
     (copy,) = copies
     assert copy is not model and copy.device == torch.device("meta")
@@ -177,7 +177,7 @@ def gloo_group(monkeypatch):
 
 
 def test_under_fsdp_bf16_the_rope_buffers_stay_float32(gloo_group, tiny_model_dir):
-    from vla0.model import VLA0Model
+    from vla0.model.vlm import VLA0Model
 
     accelerator = make_accelerator(TrainConfig(fsdp=True, mixed_precision="bf16"))
     model = VLA0Model.from_pretrained(str(tiny_model_dir), make_policy_config(tiny_model_dir))
@@ -193,7 +193,7 @@ def test_under_fsdp_bf16_the_rope_buffers_stay_float32(gloo_group, tiny_model_di
 def test_lora_under_fsdp_prepares_and_the_optimizer_holds_the_prepared_parameters(gloo_group, tiny_model_dir):
     from torch.distributed.fsdp import FullyShardedDataParallel as FSDP
 
-    from vla0.model import VLA0Model
+    from vla0.model.vlm import VLA0Model
 
     cpu_fsdp = make_accelerator(TrainConfig(fsdp=True, mixed_precision="no"))
     model = VLA0Model.from_pretrained(str(tiny_model_dir), make_policy_config(tiny_model_dir))
@@ -201,7 +201,7 @@ def test_lora_under_fsdp_prepares_and_the_optimizer_holds_the_prepared_parameter
     # FSDP1 with use_orig_params=False fails here: "Must flatten tensors with uniform requires_grad"
     module = cpu_fsdp.prepare(model.loss_module)
     assert isinstance(module, FSDP)
-    from vla0.fsdp import prepare_for_training
+    from vla0.train.fsdp import prepare_for_training
 
     module, optimizer = prepare_for_training(cpu_fsdp, module, lambda params: torch.optim.AdamW(params, lr=1e-3))
     stepped = [p for group in optimizer.param_groups for p in group["params"]]

@@ -21,9 +21,9 @@ import pytest
 import torch
 import yaml
 
-from vla0 import authors
 from vla0.cli import main
 from vla0.errors import UserError
+from vla0.importers import authors
 
 LOW = np.array([-0.9375] * 3 + [-0.258, -0.375, -0.367, -1.0], np.float32)
 HIGH = np.array([0.9375] * 3 + [0.356, 0.375, 0.375, 1.0], np.float32)
@@ -83,7 +83,7 @@ def imported(tiny_model_dir, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def policy(imported):
-    from vla0.policy import Policy
+    from vla0.policy.local import Policy
 
     return Policy.from_pretrained(imported.out, device="cpu")
 
@@ -107,7 +107,7 @@ def test_import_maps_the_release_onto_the_policy_config(imported):
 
 
 def test_imported_policy_predicts_and_runs_the_libero_observation(imported, policy):
-    from vla0.commands.eval_libero import load_policy
+    from vla0.cli.eval_libero import load_policy
     from vla0.sim.libero import env_action, observation
 
     chunk = policy.predict_chunk(obs(np.random.default_rng(0)))
@@ -128,9 +128,9 @@ def test_imported_policy_predicts_and_runs_the_libero_observation(imported, poli
 
 def test_imported_checkpoint_serves_unchanged(imported):
     """vla0 serve's server on the imported folder: the client gets exactly the local policy's chunk."""
-    from vla0.client import PolicyClient
-    from vla0.policy import Policy
-    from vla0.server import PolicyServer, ServerThread
+    from vla0.policy.local import Policy
+    from vla0.serve.client import PolicyClient
+    from vla0.serve.server import PolicyServer, ServerThread
 
     local, served = (Policy.from_pretrained(imported.out, device="cpu") for _ in range(2))
     o = obs(np.random.default_rng(2))
@@ -172,7 +172,7 @@ def test_a_save_into_the_import_cannot_change_the_release(tiny_model_dir, tmp_pa
     """Copies, not hard links: transformers' save_pretrained rewrites config.json and the processor's files
     in place, and through a hard link that rewrote the release (or the hub cache) too."""
     from vla0.config import PolicyConfig
-    from vla0.model import VLA0Model
+    from vla0.model.vlm import VLA0Model
 
     release = make_release(tmp_path / "release", tiny_model_dir)
     before = release_files(release)
@@ -402,7 +402,7 @@ def test_the_release_config_on_the_real_qwen_vocabulary_gives_the_trained_prompt
     min = max = 224 * 224 * 2)."""
     from transformers import AutoProcessor
 
-    from vla0.encoder import SampleEncoder
+    from vla0.recipe.encoder import SampleEncoder
 
     opts = "IMAGE.crop_img:0.875:IMAGE.img_size:224:IMAGE.cam_list:('3p1','3p2')"  # the release's, verbatim
     cfg = yacs_config({"horizon": 8, "num_bins_actions": 1000, "rgb_img_size": "224,224"}, cfg_opts=opts)

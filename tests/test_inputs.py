@@ -12,7 +12,7 @@ from conftest import make_policy_config, random_sample
 from PIL import Image
 
 from vla0.errors import UserError
-from vla0.images import ImageConfig, _to_tensor, prepare_images
+from vla0.recipe.images import ImageConfig, _to_tensor, prepare_images
 
 # -- images ------------------------------------------------------------------------------
 GOOD_IMAGES = {
@@ -75,7 +75,7 @@ def gpt2_style_tokenizer():
     from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
     from transformers import PreTrainedTokenizerFast
 
-    from vla0.tiny import QWEN2_VL_CHAT_TEMPLATE, QWEN_SPECIAL_TOKENS
+    from vla0.testing.tiny import QWEN2_VL_CHAT_TEMPLATE, QWEN_SPECIAL_TOKENS
 
     bpe = Tokenizer(models.BPE())
     bpe.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
@@ -91,7 +91,7 @@ def gpt2_style_tokenizer():
 
 
 def test_tokenizer_that_merges_digits_is_refused_by_name():
-    from vla0.chat import ChatFormat
+    from vla0.recipe.chat import ChatFormat
 
     tok = gpt2_style_tokenizer()
     assert len(tok.encode(" 345", add_special_tokens=False)) < 4  # merged: the text constrained decoding cannot write
@@ -101,7 +101,7 @@ def test_tokenizer_that_merges_digits_is_refused_by_name():
 
 
 def test_qwen_tokenizer_passes_the_action_text_check(tokenizer):
-    from vla0.chat import ChatFormat
+    from vla0.recipe.chat import ChatFormat
 
     fmt = ChatFormat.from_processor(tokenizer)
     text = "0 12 345 1000 7"
@@ -171,7 +171,7 @@ BAD_CHECKPOINTS = [
 @pytest.mark.parametrize("breakage, message", [(b, m) for _, b, m in BAD_CHECKPOINTS],
                          ids=[n for n, _, _ in BAD_CHECKPOINTS])  # fmt: skip
 def test_broken_checkpoints_are_one_line(checkpoint, tmp_path, breakage, message):
-    from vla0.policy import Policy
+    from vla0.policy.local import Policy
 
     folder = tmp_path / "ckpt"
     shutil.copytree(checkpoint, folder)
@@ -182,7 +182,7 @@ def test_broken_checkpoints_are_one_line(checkpoint, tmp_path, breakage, message
 
 
 def test_the_intact_checkpoint_loads(checkpoint):
-    from vla0.policy import Policy
+    from vla0.policy.local import Policy
 
     assert Policy.from_pretrained(checkpoint, device="cpu").horizon == 4
 
@@ -206,7 +206,7 @@ def test_instruction_longer_than_the_model_positions_is_refused(tiny_model):
 
 
 def test_prompt_limit_is_capped_where_the_model_has_many_positions(tiny_model):
-    from vla0.encoder import MAX_SEQUENCE_TOKENS, SampleEncoder
+    from vla0.recipe.encoder import MAX_SEQUENCE_TOKENS, SampleEncoder
 
     assert tiny_model.encoder.max_tokens == 4096  # the tiny model's max_position_embeddings
     enc = SampleEncoder(tiny_model.processor, tiny_model.config, max_positions=128_000)  # Qwen2.5-VL-3B's
@@ -214,7 +214,7 @@ def test_prompt_limit_is_capped_where_the_model_has_many_positions(tiny_model):
 
 
 def test_state_of_the_wrong_size_names_the_state(tiny_model_dir):
-    from vla0.model import VLA0Model
+    from vla0.model.vlm import VLA0Model
 
     cfg = make_policy_config(tiny_model_dir)
     cfg.prompt.use_state, cfg.prompt.state_low, cfg.prompt.state_high = True, [-1.0] * 3, [1.0] * 3
@@ -226,8 +226,8 @@ def test_state_of_the_wrong_size_names_the_state(tiny_model_dir):
 
 
 def test_execute_steps_beyond_the_horizon_is_refused(tiny_model):
-    from vla0.ensemble import EnsembleConfig
-    from vla0.policy import Policy
+    from vla0.policy.ensemble import EnsembleConfig
+    from vla0.policy.local import Policy
 
     with pytest.raises(UserError, match=r"execute_steps 5 is more than the 4 actions a call predicts \(horizon\)"):
         Policy(tiny_model, EnsembleConfig(execute_steps=5))
@@ -245,7 +245,7 @@ def _own_copy(processor):
 
 def test_libero_prompt_labels_the_tiled_image_picture_1(processor):
     from vla0.config import libero_policy
-    from vla0.encoder import SampleEncoder
+    from vla0.recipe.encoder import SampleEncoder
 
     cfg = libero_policy()
     cfg.action.low, cfg.action.high = [-1.0] * 7, [1.0] * 7
@@ -255,7 +255,7 @@ def test_libero_prompt_labels_the_tiled_image_picture_1(processor):
 
 
 def test_image_size_rule_comes_from_the_processor(processor):
-    from vla0.encoder import SampleEncoder
+    from vla0.recipe.encoder import SampleEncoder
 
     cfg = make_policy_config("unused", size=100)
     with pytest.raises(UserError, match=r"image size 100x200 does not fit Qwen2_5_VLProcessor: sides must be "
@@ -265,7 +265,7 @@ def test_image_size_rule_comes_from_the_processor(processor):
 
 def test_pinning_sets_the_qwen_pixel_budget(processor):
     """transformers 5 keeps ``size`` as a SizeDict (not a dict): the budget must still be set."""
-    from vla0.encoder import SampleEncoder
+    from vla0.recipe.encoder import SampleEncoder
 
     p = _own_copy(processor)
     SampleEncoder(p, make_policy_config("unused", size=56))  # tiled: 56 x 112

@@ -156,7 +156,7 @@ def test_acting_saving_and_loading(trained_folder):
     # the overfit target comes back (one bin is 2 units of the 0..200 joint range)
     assert torch.allclose(chunk, target.expand(2, 4, 6), atol=4.0), chunk
     # the folder's vla0/ is a vla0 checkpoint: vla0's own Policy gives the same chunk
-    from vla0.policy import Policy
+    from vla0.policy.local import Policy
 
     local = Policy.from_pretrained(folder / CHECKPOINT_DIR, device="cpu")
     obs = {"images": {"front": batch["observation.images.front"][0], "wrist": batch["observation.images.wrist"][0]},
@@ -172,7 +172,7 @@ def test_acting_saving_and_loading(trained_folder):
 
 def test_select_action_ensembles_like_vla0(trained_folder):
     """Per sample, the plugin's actions are exactly vla0's Policy.act on the same observations."""
-    from vla0.policy import Policy
+    from vla0.policy.local import Policy
 
     folder, _, _ = trained_folder
     policy = VLA0Policy.from_pretrained(folder, config=VLA0Config.from_pretrained(folder, cli_overrides=[
@@ -190,7 +190,7 @@ def test_select_action_ensembles_like_vla0(trained_folder):
 
 def test_instruction_override(trained_folder):
     """--policy.instruction replaces the batch's task text (LeRobot's envs send their own wording)."""
-    from vla0.policy import Policy
+    from vla0.policy.local import Policy
 
     folder = trained_folder[0]
     policy = VLA0Policy.from_pretrained(folder, config=VLA0Config.from_pretrained(folder, cli_overrides=[
@@ -244,8 +244,8 @@ def test_export_lerobot(trained_folder, tmp_path, capsys):
 def test_acts_through_vla0_serve(trained_folder, tmp_path):
     """With server_url the plugin holds no model; its actions are the local plugin's."""
     from vla0.cli import main
-    from vla0.policy import Policy
-    from vla0.server import PolicyServer, ServerThread
+    from vla0.policy.local import Policy
+    from vla0.serve.server import PolicyServer, ServerThread
 
     folder = trained_folder[0]
     served = Policy.from_pretrained(folder / CHECKPOINT_DIR, device="cpu")
@@ -358,7 +358,7 @@ def test_lerobot_train_then_eval_in_metaworld(metaworld_demos, tiny_model_dir, t
     assert policy.config.cameras == ["observation.images.corner4"] and policy.model.codec.action_dim == 4
     from safetensors.torch import load_file
 
-    from vla0.policy import Policy
+    from vla0.policy.local import Policy
 
     saved = load_file(folder / CHECKPOINT_DIR / "model.safetensors")
     base = load_file(Path(tiny_model_dir) / "model.safetensors")
@@ -392,7 +392,7 @@ def test_lerobot_rollout_drives_a_simulated_so101(trained_folder, tmp_path):
     sys.path.insert(0, str(PLUGINS))
     from lerobot_robot_sim_so101 import SimSO101, SimSO101Config
 
-    from vla0.policy import Policy
+    from vla0.policy.local import Policy
 
     first = SimSO101(SimSO101Config()).get_observation()
     obs = {"images": {cam: first[cam] for cam in ("front", "wrist")}, "instruction": "pick up the cube"}

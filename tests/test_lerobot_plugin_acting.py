@@ -1,4 +1,4 @@
-"""The LeRobot plugin acts through vla0's one episode stream (``vla0.policy_base``): in a batch
+"""The LeRobot plugin acts through vla0's one episode stream (``vla0.policy.stream``): in a batch
 whose rows hold different observations, each row's actions are what a single-row vla0 ``Policy``
 gives on that row's observations; without ensembling only the executed timesteps are decoded;
 served rows reach the server together, so it batches them; a trained folder loads through
@@ -19,7 +19,7 @@ from conftest import random_sample
 from lerobot_policy_vla0 import VLA0Config
 from lerobot_policy_vla0.modeling_vla0 import CHECKPOINT_DIR, VLA0Policy
 
-from vla0.policy import Policy
+from vla0.policy.local import Policy
 
 CAMERAS = ("image", "wrist_image")
 ROWS = 3
@@ -104,8 +104,8 @@ def test_a_new_episode_or_batch_size_starts_fresh_streams(folder):
 
 def test_an_episode_stream_uses_each_chunk_once():
     """A stream given no new chunk refuses to act rather than replay its last one."""
-    from vla0.ensemble import EnsembleConfig
-    from vla0.policy_base import EpisodeStream
+    from vla0.policy.ensemble import EnsembleConfig
+    from vla0.policy.stream import EpisodeStream
 
     stream = EpisodeStream(EnsembleConfig(mode="none", execute_steps=1))
     stream.give(np.arange(6.0).reshape(2, 3), "0 1 2 3 4 5")
@@ -117,7 +117,7 @@ def test_an_episode_stream_uses_each_chunk_once():
 
 def test_served_rows_reach_the_server_together_and_act_as_the_local_rows(folder):
     """Each row is one connection; asked one after another, the server could only decode batches of one."""
-    from vla0.server import PolicyServer, ServerThread
+    from vla0.serve.server import PolicyServer, ServerThread
 
     class FirstCallWaits(Policy):
         """The first model call waits (up to 5 s) until every row's request has reached the server."""

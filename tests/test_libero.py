@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from vla0.errors import UserError
-from vla0.policy_base import ZeroPolicy
+from vla0.policy.stream import ZeroPolicy
 from vla0.sim import libero as L  # imports without libero installed
 from vla0.sim import libero_env as E
 from vla0.sim import libero_states as S
@@ -358,7 +358,7 @@ def test_missing_libero_package_says_how_to_install(monkeypatch):
 
 
 def _parse(argv):
-    from vla0.commands import eval_libero
+    from vla0.cli import eval_libero
 
     parser = argparse.ArgumentParser()
     sub = parser.add_subparsers(dest="command", required=True)
@@ -401,7 +401,7 @@ def test_cli_zero_policy_shards_and_merge(tmp_path, capsys, monkeypatch):
 
 def test_cli_runs_a_vla0_checkpoint(tiny_model, tmp_path, monkeypatch, capsys):
     """The checkpoint's own ensembling is used unless a flag overrides it (as in eval metaworld)."""
-    from vla0.ensemble import EnsembleConfig
+    from vla0.policy.ensemble import EnsembleConfig
 
     saved = tiny_model.config.ensemble
     tiny_model.config.ensemble = EnsembleConfig(mode="none", execute_steps=2, max_chunks=3)

@@ -13,7 +13,7 @@ import pytest
 from test_libero import CountingPolicy, FakeEnv, lines
 
 from vla0.errors import UserError
-from vla0.policy_base import ZeroPolicy
+from vla0.policy.stream import ZeroPolicy
 from vla0.sim import libero as L
 from vla0.sim import libero_env as E
 from vla0.sim import libero_pro as P
@@ -46,7 +46,7 @@ def test_pro_suites_resolve_with_their_base_suites_step_limits(tmp_path):
 
 
 def test_unknown_or_uninstalled_suite_is_one_line_listing_the_valid_ones(capsys):
-    from vla0.commands import eval_libero
+    from vla0.cli import eval_libero
 
     valid = ", ".join([*L.SUITES, *PERTURBED])
     for bad, why in (("libero_goal_lann", "unknown LIBERO suite 'libero_goal_lann'"),

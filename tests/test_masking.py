@@ -1,9 +1,9 @@
 import numpy as np
 from conftest import random_sample
 
-from vla0.chat import IGNORE
 from vla0.config import MaskingConfig
-from vla0.masking import mask_action_tokens
+from vla0.recipe.chat import IGNORE
+from vla0.recipe.masking import mask_action_tokens
 
 
 def test_masking_statistics_over_many_draws():

@@ -16,7 +16,7 @@ import pytest
 
 from vla0.cli import main
 from vla0.errors import UserError
-from vla0.policy_base import ZeroPolicy
+from vla0.policy.stream import ZeroPolicy
 from vla0.sim import metaworld as mw
 from vla0.sim import metaworld_env as mwe
 from vla0.sim.metaworld_demos import generate_demos
@@ -325,8 +325,8 @@ def test_a_tiny_vla0_policy_runs_in_the_runner(tiny_model_dir, tmp_path):
     """The real model stack behind the runner: camera names, 4-D actions, ensembling."""
     from conftest import make_policy_config
 
-    from vla0.model import VLA0Model
-    from vla0.policy import Policy
+    from vla0.model.vlm import VLA0Model
+    from vla0.policy.local import Policy
 
     config = make_policy_config(tiny_model_dir, cameras=("observation.images.corner", "gripperPOV"), dims=4)
     policy = Policy(VLA0Model.from_pretrained(str(tiny_model_dir), config))
@@ -356,7 +356,7 @@ def test_full_state_gives_the_policy_all_39_numbers_and_the_cli_checks_the_check
     """``--state full``: the privileged diagnostic (goal included) a state-prompted policy can be trained on."""
     from conftest import make_policy_config
 
-    from vla0.model import VLA0Model
+    from vla0.model.vlm import VLA0Model
 
     kwargs = {"max_steps": 2, "image_size": 32, "cameras": (), "progress": False}
     for full, dim in ((False, mwe.STATE_DIM), (True, mwe.FULL_STATE_DIM)):
@@ -429,9 +429,9 @@ def test_render_contexts_kept_per_task_draw_what_a_fresh_mujoco_renderer_draws()
 def test_a_rollout_renders_only_the_observations_a_model_call_reads():
     """Rendering is most of a step's time: between model calls (``execute_steps`` 2) the env is
     stepped without images, which changes nothing in the episode."""
-    from vla0.ensemble import EnsembleConfig
     from vla0.keys import IMAGES
-    from vla0.policy_base import ChunkPolicy
+    from vla0.policy.ensemble import EnsembleConfig
+    from vla0.policy.stream import ChunkPolicy
 
     class Circle(ChunkPolicy):  # the same actions whatever it sees; records what it was shown
         def __init__(self):

@@ -8,7 +8,7 @@ import pytest
 import torch
 from conftest import make_policy_config, overfit_model, random_sample
 
-from vla0.policy import Policy
+from vla0.policy.local import Policy
 
 STEPS = 90
 

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from conftest import make_policy_config, random_sample
 
-from vla0.chat import IGNORE, render
-from vla0.prompt import build_messages, system_prompt
+from vla0.recipe.chat import IGNORE, render
+from vla0.recipe.prompt import build_messages, system_prompt
 
 EXPECTED_PROMPT = (
     "Analyze the input image and predict robot actions for the next 8 timesteps. Each action has 7 dimensions. "
@@ -66,7 +66,7 @@ def test_chat_template_renders_system_images_instruction(processor):
 
 def reference_supervised(model, sample):
     """What the authors' approach computes: render prompt and full conversation, diff them."""
-    from vla0.images import prepare_images
+    from vla0.recipe.images import prepare_images
 
     images = prepare_images(sample["images"], model.config.images, train=False)
     action_text = model.codec.encode(sample["actions"])
@@ -90,7 +90,7 @@ def reference_supervised(model, sample):
     ids=["one-image", "two-images", "tiled"],
 )
 def test_label_mask_is_exactly_action_text_plus_end_of_turn(qwen_model_dir, qwen_vlm, cameras, tile, vision_tokens):
-    from vla0.model import VLA0Model
+    from vla0.model.vlm import VLA0Model
 
     cfg = make_policy_config(qwen_model_dir, tile=tile, cameras=cameras, size=56)
     model = VLA0Model(*qwen_vlm, cfg)  # the same size each time: the processor's pinning is unchanged
@@ -118,7 +118,7 @@ def test_label_mask_is_exactly_action_text_plus_end_of_turn(qwen_model_dir, qwen
 
 
 def test_pinned_image_size_gives_128_vision_tokens_for_the_paper_tile(tiny_model_dir):
-    from vla0.model import VLA0Model
+    from vla0.model.vlm import VLA0Model
 
     cfg = make_policy_config(tiny_model_dir, tile=True, size=224)
     model = VLA0Model.from_pretrained(str(tiny_model_dir), cfg)

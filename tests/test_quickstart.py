@@ -9,7 +9,7 @@ import json  # noqa: E402
 import pytest  # noqa: E402
 
 from vla0.errors import UserError  # noqa: E402
-from vla0.quickstart import QuickstartConfig, quickstart  # noqa: E402
+from vla0.experiments.quickstart import QuickstartConfig, quickstart  # noqa: E402
 
 
 @pytest.mark.slow
@@ -58,7 +58,7 @@ def test_shrunk_quickstart_writes_table_plot_and_videos(tmp_path, capsys):
     import shutil
     import sys
 
-    from vla0.quickstart import evaluate_all
+    from vla0.experiments.quickstart import evaluate_all
 
     shutil.rmtree(out / "eval" / "expert")
     dead = multiprocessing.get_context("spawn").Process(target=sys.exit, args=(3,))
@@ -70,7 +70,7 @@ def test_shrunk_quickstart_writes_table_plot_and_videos(tmp_path, capsys):
     assert "the baselines' process exited with 3" in printed and "2 episodes, 0 already done in " + str(out / "eval" / "expert") in printed
 
     # --demos-dataset reuses a recorded dataset, if it fits the run
-    from vla0.quickstart import make_demos
+    from vla0.experiments.quickstart import make_demos
 
     reuse = QuickstartConfig(out=str(tmp_path / "qs2"), tasks=cfg.tasks, demos_dataset=str(out / "demos"))
     assert make_demos(reuse, tmp_path / "qs2") == out / "demos" and not (tmp_path / "qs2" / "demos").exists()
@@ -110,7 +110,7 @@ def test_bad_quickstart_flags_are_one_line_before_any_work(flags, message, tmp_p
 
 def test_quickstart_execute_steps_flag_and_its_old_name():
     from vla0.cli import build_parser
-    from vla0.cliconfig import apply_flags
+    from vla0.cli.flags import apply_flags
 
     for flag in ("--execute-steps", "--action-horizon"):
         args = build_parser().parse_args(["quickstart", flag, "3", "--steps", "5"])
@@ -123,8 +123,8 @@ def test_quickstart_tile_flag_reaches_the_training(tmp_path):
     from pathlib import Path
 
     from vla0.cli import build_parser
-    from vla0.cliconfig import apply_flags
-    from vla0.quickstart import run_config
+    from vla0.cli.flags import apply_flags
+    from vla0.experiments.quickstart import run_config
 
     def tile(flags):
         cfg = apply_flags(QuickstartConfig(), build_parser().parse_args(["quickstart", *flags]))
@@ -135,7 +135,7 @@ def test_quickstart_tile_flag_reaches_the_training(tmp_path):
 
 
 def test_a_rerun_with_other_settings_is_refused_before_any_work(tmp_path):
-    from vla0.quickstart import claim_folder
+    from vla0.experiments.quickstart import claim_folder
 
     out = tmp_path / "qs"
     claim_folder(QuickstartConfig(out=str(out)), out)
@@ -153,7 +153,7 @@ def test_a_rerun_with_other_settings_is_refused_before_any_work(tmp_path):
 
 def test_untrained_episodes_0_leaves_that_row_out_of_the_table_and_plot(tmp_path):
     """--untrained-episodes 0 used to play everything, then fail in the table with a KeyError."""
-    from vla0.quickstart import baselines, plot, tables
+    from vla0.experiments.quickstart import baselines, plot, tables
     from vla0.sim.results import EpisodeLog, EpisodeResult, summarize
 
     cfg = QuickstartConfig(out=str(tmp_path), tasks=["button-press-topdown-v3"], untrained_episodes=0)

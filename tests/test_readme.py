@@ -2,7 +2,7 @@
 
 The snippet is taken out of README.md as it is and run in a folder where
 ``quickstart/train/checkpoints/last`` is a checkpoint of the quickstart's own policy config
-(``vla0.quickstart.run_config``: its cameras, image size, horizon, Meta-World's action size) on
+(``vla0.experiments.quickstart.run_config``: its cameras, image size, horizon, Meta-World's action size) on
 the tiny model, so a camera, a path or a shape the quickstart does not produce fails here.
 """
 
@@ -26,8 +26,8 @@ def policy_snippet() -> str:
 
 def quickstart_checkpoint(model_dir, out: Path) -> Path:
     """The checkpoint `make quickstart` (`vla0 quickstart --out quickstart`) writes, with untrained weights."""
-    from vla0.model import VLA0Model
-    from vla0.quickstart import QuickstartConfig, run_config
+    from vla0.experiments.quickstart import QuickstartConfig, run_config
+    from vla0.model.vlm import VLA0Model
     from vla0.sim.metaworld import ACTION_DIM
 
     cfg = QuickstartConfig()
@@ -39,7 +39,7 @@ def quickstart_checkpoint(model_dir, out: Path) -> Path:
 
 
 def test_readme_policy_snippet_runs_on_the_quickstart_checkpoint(tiny_model_dir, tmp_path, monkeypatch):
-    from vla0.quickstart import QuickstartConfig
+    from vla0.experiments.quickstart import QuickstartConfig
     from vla0.sim.metaworld import ACTION_DIM, INSTRUCTIONS
 
     snippet = policy_snippet()

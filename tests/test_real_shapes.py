@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 import torch
 
-from vla0.chat import IGNORE
 from vla0.config import libero_policy
-from vla0.shapes import (
+from vla0.recipe.chat import IGNORE
+from vla0.testing.shapes import (
     IMAGE_PROCESSOR,
     PUBLISHED_PARAMETERS,
     TEXT,
@@ -27,7 +27,7 @@ from vla0.shapes import (
     expected_parameters,
     qwen25_vl_3b_config,
 )
-from vla0.tiny import count_parameters
+from vla0.testing.tiny import count_parameters
 
 LAYERS = 2
 CAMERAS = ("image", "wrist_image")
@@ -65,7 +65,7 @@ def test_published_config_builds_the_published_architecture():
 def test_published_processor_settings_and_token_ids(tokenizer):
     from PIL import Image
 
-    from vla0.encoder import pin_image_size
+    from vla0.recipe.encoder import pin_image_size
 
     processor = build_qwen25_vl_3b_processor(tokenizer)
     ip = processor.image_processor
@@ -99,7 +99,7 @@ def _peak_rss_gib() -> float:
 def test_real_shapes_one_training_step_and_one_chunk(tokenizer, capsys):
     import time
 
-    from vla0.model import VLA0Model
+    from vla0.model.vlm import VLA0Model
 
     vlm = build_qwen25_vl_3b(LAYERS, dtype=cpu_dtype())  # bf16 (published) where the CPU has it natively
     processor = build_qwen25_vl_3b_processor(tokenizer)

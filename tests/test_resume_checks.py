@@ -26,14 +26,14 @@ def dataset(tmp_path_factory):
 @pytest.fixture
 def no_weights(monkeypatch):
     """Loading a model (or building the tiny base model) fails the test: every refusal here comes first."""
-    import vla0.tiny
-    from vla0.model import VLA0Model
+    import vla0.testing.tiny
+    from vla0.model.vlm import VLA0Model
 
     def refuse(*args, **kwargs):
         raise AssertionError("weights were loaded before the refusal")
 
     monkeypatch.setattr(VLA0Model, "from_pretrained", refuse)
-    monkeypatch.setattr(vla0.tiny, "make_tiny_model", refuse)
+    monkeypatch.setattr(vla0.testing.tiny, "make_tiny_model", refuse)
 
 
 def _train(argv, capsys):
@@ -92,7 +92,7 @@ def test_resume_on_a_folder_with_no_run_is_an_error(dataset, tiny_model_dir, tmp
 
 def test_resume_point_refuses_a_folder_without_a_run(tmp_path):
     """The Python API (`train(cfg, resume=True)`) takes the same check, in `_train`, before the dataset."""
-    from vla0.train import resume_point
+    from vla0.train.loop import resume_point
 
     with pytest.raises(UserError, match="holds no run to continue"):
         resume_point(tmp_path / "typo", resume=True, processes=1)
@@ -148,10 +148,10 @@ def test_a_two_process_run_is_not_resumed_by_one(dataset, tiny_model_dir, tmp_pa
 
 @pytest.mark.parametrize("case", ["file", "typo"])
 def test_the_python_api_refuses_before_the_lock_makes_a_folder(dataset, tiny_model_dir, tmp_path, no_weights, case):
-    """``vla0.train.train`` itself, not only the command: a file as the run folder, or ``resume=True`` on a
+    """``vla0.train.loop.train`` itself, not only the command: a file as the run folder, or ``resume=True`` on a
     mistyped folder, is one UserError, and the lock never creates the folder."""
-    from vla0.dataset import DataConfig
-    from vla0.train import RunConfig, TrainConfig, train
+    from vla0.train.dataset import DataConfig
+    from vla0.train.loop import RunConfig, TrainConfig, train
 
     out = tmp_path / ("afile" if case == "file" else "typo")
     if case == "file":

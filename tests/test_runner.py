@@ -7,15 +7,15 @@ import struct
 import numpy as np
 import pytest
 
-from vla0.ensemble import EnsembleConfig
 from vla0.errors import UserError
-from vla0.folders import identity_difference
-from vla0.lock import FolderLock
-from vla0.policy_base import ChunkPolicy
+from vla0.policy.ensemble import EnsembleConfig
+from vla0.policy.stream import ChunkPolicy
 from vla0.sim import runner
 from vla0.sim.identity import IDENTITY_FILE, checkpoint_identity, claim_folder
 from vla0.sim.results import EpisodeLog, EpisodeResult
 from vla0.sim.runner import WorkItem, run_episodes
+from vla0.storage.folders import identity_difference
+from vla0.storage.lock import FolderLock
 
 
 class FakeEnv:
@@ -104,7 +104,7 @@ def test_counters_outcomes_and_decode_rates_are_exact(tmp_path, capsys):
 
 
 def test_scripted_policies_print_no_decode_rates(tmp_path, capsys):
-    from vla0.policy_base import ZeroPolicy
+    from vla0.policy.stream import ZeroPolicy
 
     run(tmp_path, ZeroPolicy(2))
     assert runner.decode_rates(EpisodeLog(tmp_path).read()) is None
@@ -185,7 +185,7 @@ def test_an_output_folder_that_is_a_file_is_one_line(tmp_path, where):
     said = "is a file" if where == "afile" else f"is below {tmp_path / 'afile'}, which is a file"
     with pytest.raises(UserError, match=f"^{out} {said}, not a folder: choose another folder$"):
         run(out)
-    from vla0.ablate import MetaWorldAblation, ablate_metaworld
+    from vla0.experiments.ablate import MetaWorldAblation, ablate_metaworld
 
     with pytest.raises(UserError, match=f"^{out} {said}, not a folder"):
         ablate_metaworld(MetaWorldAblation(out=str(out)))
@@ -288,13 +288,13 @@ def test_a_torn_last_line_is_tolerated_and_dropped_by_the_next_append(tmp_path):
 
 
 def _claim_ablation(out):
-    from vla0.ablate import claim
+    from vla0.experiments.ablate import claim
 
     claim(out, {"benchmark": "metaworld"})
 
 
 def _claim_quickstart(out):
-    from vla0.quickstart import QuickstartConfig, claim_folder
+    from vla0.experiments.quickstart import QuickstartConfig, claim_folder
 
     claim_folder(QuickstartConfig(out=str(out)), out)
 
@@ -304,7 +304,7 @@ def _claim_quickstart(out):
                                          (_claim_quickstart, "quickstart_config.json")])  # fmt: skip
 @pytest.mark.parametrize("broken", ["{", "[1, 2]", "\xff"])
 def test_every_folder_record_that_is_broken_is_one_line(tmp_path, claim, name, broken):
-    """The three folder claims share vla0.records: a torn or hand-edited record is one line naming it."""
+    """The three folder claims share vla0.storage.records: a torn or hand-edited record is one line naming it."""
     out = tmp_path / "out"
     EpisodeLog(out).append(EpisodeResult("metaworld", "reach-v3", 0, 10_000, True, 5))  # the runner reads it then
     (out / name).write_bytes(broken.encode("latin-1"))

@@ -22,11 +22,11 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
 from vla0.cli import main
-from vla0.client import PolicyClient, ServerError, ServerUnavailable
 from vla0.errors import UserError
-from vla0.policy import Policy
-from vla0.server import MAX_IMAGE_SIDE, PolicyServer, ServerThread
-from vla0.wire import pack, unpack
+from vla0.policy.local import Policy
+from vla0.serve.client import PolicyClient, ServerError, ServerUnavailable
+from vla0.serve.server import MAX_IMAGE_SIDE, PolicyServer, ServerThread
+from vla0.serve.wire import pack, unpack
 
 
 @pytest.fixture(scope="module")
@@ -357,7 +357,7 @@ STATE_CASES = [  # LeRobot's flat form, checked against a state-prompted checkpo
 
 @pytest.mark.parametrize("change, message", [(c, m) for _, c, m in STATE_CASES], ids=[n for n, _, _ in STATE_CASES])
 def test_the_state_and_instruction_a_checkpoint_reads_are_checked(change, message):
-    from vla0.server import check_observation
+    from vla0.serve.server import check_observation
 
     obs = {"observation.images.front": np.zeros((8, 8, 3), np.uint8), "task": "pick", "observation.state": [1, 2, 3, 4]}
     good = check_observation(obs, STATE_META)

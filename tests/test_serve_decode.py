@@ -16,10 +16,10 @@ import pytest
 from conftest import TRAJECTORY
 
 from vla0.cli import main
-from vla0.client import PolicyClient
-from vla0.ensemble import EnsembleConfig
-from vla0.policy import Policy
-from vla0.server import PolicyServer, ServerThread
+from vla0.policy.ensemble import EnsembleConfig
+from vla0.policy.local import Policy
+from vla0.serve.client import PolicyClient
+from vla0.serve.server import PolicyServer, ServerThread
 
 H, D, BINS, EPISODE = TRAJECTORY  # of the trained fixture (conftest)
 ENSEMBLE = EnsembleConfig(mode="v1", execute_steps=1)
@@ -87,7 +87,7 @@ def test_served_speculative_is_greedy_per_connection_with_its_own_drafts(trained
 
 
 def test_the_rows_of_one_batch_each_draft_from_their_own_stream(trained, streams):
-    from vla0.policy_base import EpisodeStream
+    from vla0.policy.stream import EpisodeStream
 
     model, _ = trained
     streams, local, alone = streams

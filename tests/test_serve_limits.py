@@ -18,10 +18,10 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
 from vla0.cli import main
-from vla0.client import PolicyClient, RequestTooLarge, ServerUnavailable
-from vla0.policy import Policy
-from vla0.server import PolicyServer, ServerThread
-from vla0.wire import pack, unpack
+from vla0.policy.local import Policy
+from vla0.serve.client import PolicyClient, RequestTooLarge, ServerUnavailable
+from vla0.serve.server import PolicyServer, ServerThread
+from vla0.serve.wire import pack, unpack
 
 
 @pytest.fixture(scope="module")
@@ -107,7 +107,7 @@ def test_the_batch_queue_is_bounded_and_waiting_requests_are_served_in_the_end(c
 
 def test_a_pipelining_client_is_paused_after_one_buffered_message(checkpoint):
     """While a request waits for the model, a client that keeps sending 4 MiB messages gets few of
-    them off its hands: the server buffers one (``vla0.server.MAX_QUEUE``) beyond the one being answered, then
+    them off its hands: the server buffers one (``vla0.serve.server.MAX_QUEUE``) beyond the one being answered, then
     stops reading, and TCP's buffers hold about two more (websockets' default buffered 16)."""
     slow = gated(checkpoint)
     srv = PolicyServer(slow, max_batch=1)

@@ -13,9 +13,9 @@ from vla0.errors import UserError
 def test_small_vocabulary_model_keeps_qwen_tokenization_rules(tiny_model_dir):
     from transformers import AutoModelForImageTextToText, AutoProcessor
 
-    from vla0.chat import ChatFormat
-    from vla0.model import VLA0Model
-    from vla0.tiny import count_parameters
+    from vla0.model.vlm import VLA0Model
+    from vla0.recipe.chat import ChatFormat
+    from vla0.testing.tiny import count_parameters
 
     out = tiny_model_dir  # TinyModelConfig(vocab_size=512)
     proc = AutoProcessor.from_pretrained(out)
@@ -37,7 +37,7 @@ def test_small_vocabulary_model_keeps_qwen_tokenization_rules(tiny_model_dir):
 
 
 def test_tiny_config_rejects_bad_sizes():
-    from vla0.tiny import TinyModelConfig
+    from vla0.testing.tiny import TinyModelConfig
 
     with pytest.raises(UserError, match="head size"):
         TinyModelConfig(hidden_size=64, num_heads=3)
@@ -66,8 +66,8 @@ def test_make_tiny_model_cli(tmp_path, capsys):
 def test_config_flags_override_presets_and_validate():
     import argparse
 
-    from vla0.cliconfig import add_config_flags, apply_flags
-    from vla0.train_config import RunConfig, libero_run
+    from vla0.cli.flags import add_config_flags, apply_flags
+    from vla0.train.config import RunConfig, libero_run
 
     p = argparse.ArgumentParser()
     add_config_flags(p, RunConfig)

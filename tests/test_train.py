@@ -18,8 +18,8 @@ import pytest
 import torch
 from lerobot_utils import make_dataset
 
-from vla0.dataset import DataConfig, ShardedBatchSampler, frames_of, open_dataset, open_frames, to_sample
 from vla0.errors import UserError
+from vla0.train.dataset import DataConfig, ShardedBatchSampler, frames_of, open_dataset, open_frames, to_sample
 
 ENV = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "HF_HUB_OFFLINE": "1", "PYTHONUNBUFFERED": "1"}
 
@@ -92,7 +92,7 @@ def test_video_dataset_with_odd_keys(video_dataset):
 def test_future_actions_are_lerobots_delta_timestamps_query(tmp_path, video):
     """open_frames gathers the H future actions itself (lerobot's query decodes the images of every
     row it reads): every frame, episode ends included, must equal lerobot's own query, tensor for tensor."""
-    from vla0.dataset import load_lerobot
+    from vla0.train.dataset import load_lerobot
 
     root = make_dataset(tmp_path / "d", lengths=[5, 9, 3], dims=2, video=video)
     horizon = 4
@@ -245,7 +245,7 @@ def test_cli_trains_checkpoints_and_policy_acts(dataset, tiny_model_dir, tmp_pat
     weights = (last / "model.safetensors").stat().st_size
     state_bytes = sum(f.stat().st_size for f in state.rglob("*") if f.is_file())
     assert state_bytes < 3 * weights  # AdamW's two moments; no third copy of the weights
-    from vla0.policy import Policy
+    from vla0.policy.local import Policy
 
     policy = Policy.from_pretrained(last, device="cpu")
     frames = open_frames(open_dataset(DataConfig(dataset=str(dataset)), None, 4)[1], 4)
@@ -416,7 +416,7 @@ def test_lora_with_gradient_checkpointing_saves_a_merged_policy(dataset, tiny_mo
         assert not np.allclose(f.get_tensor(name).numpy(), g.get_tensor(name).numpy())  # the adapters are merged
         emb = next(k for k in keys if "embed_tokens" in k)
         assert np.array_equal(f.get_tensor(emb).numpy(), g.get_tensor(emb).numpy())  # frozen outside LoRA
-    from vla0.policy import Policy
+    from vla0.policy.local import Policy
 
     assert Policy.from_pretrained(last, device="cpu").action_dim == 4
 
@@ -424,7 +424,7 @@ def test_lora_with_gradient_checkpointing_saves_a_merged_policy(dataset, tiny_mo
 def test_resume_finds_a_checkpoint_published_just_before_a_kill(tmp_path):
     """Killed after a checkpoint was renamed into place but before ``last`` was repointed: the
     whole new checkpoint is the one to resume from; a half-written one (no trainer state) is not."""
-    from vla0.run_folder import STATE_DIR, TRAINER_STATE, last_checkpoint
+    from vla0.train.run_folder import STATE_DIR, TRAINER_STATE, last_checkpoint
 
     ckpts = tmp_path / "checkpoints"
     assert last_checkpoint(tmp_path) is None

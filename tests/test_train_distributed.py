@@ -63,13 +63,13 @@ class MetaAccelerator:
 
 
 def _fresh_model(model_dir):
-    from vla0.model import VLA0Model
+    from vla0.model.vlm import VLA0Model
 
     return VLA0Model.from_pretrained(str(model_dir), make_policy_config(model_dir))
 
 
 def test_checkpoint_collectives_carry_tensors_on_the_accelerator_device(tiny_model, tmp_path):
-    from vla0.run_folder import save_checkpoint
+    from vla0.train.run_folder import save_checkpoint
 
     acc = MetaAccelerator(tiny_model.loss_module.state_dict())
     save_checkpoint(acc, tiny_model.loss_module, tiny_model, tmp_path, 1, keep_last=0, lora=False)
@@ -79,7 +79,7 @@ def test_checkpoint_collectives_carry_tensors_on_the_accelerator_device(tiny_mod
 
 
 def test_start_up_check_gathers_a_tensor_on_the_accelerator_device(tmp_path):
-    from vla0.run_folder import SHARED_PROBE, check_shared_folder
+    from vla0.train.run_folder import SHARED_PROBE, check_shared_folder
 
     acc = MetaAccelerator()
     check_shared_folder(acc, tmp_path / "run")
@@ -95,8 +95,8 @@ def test_a_lora_checkpoint_merges_on_the_cpu_not_on_the_models_device(tiny_model
     must come from the gathered state dict, copied to the CPU, and equal peft's own merge."""
     from peft import LoraConfig, get_peft_model
 
-    from vla0.run_folder import ADAPTERS, STATE_DIR, save_checkpoint
-    from vla0.train_lora import lora_targets
+    from vla0.train.lora import lora_targets
+    from vla0.train.run_folder import ADAPTERS, STATE_DIR, save_checkpoint
 
     model = _fresh_model(tiny_model_dir)
     model.vlm = get_peft_model(model.vlm, LoraConfig(r=4, lora_alpha=8, target_modules=lora_targets(model.vlm)))
@@ -134,7 +134,7 @@ def test_an_fsdp_checkpoint_stores_the_weights_once(tiny_model_dir, tmp_path, mo
     from accelerate import Accelerator
     from accelerate.utils import DistributedType
 
-    from vla0.run_folder import STATE_DIR, save_checkpoint
+    from vla0.train.run_folder import STATE_DIR, save_checkpoint
 
     def save_model(plugin, acc, model, folder, i=0, **kw):
         torch.save(model.state_dict(), os.path.join(folder, "pytorch_model_fsdp.bin"))
@@ -174,7 +174,7 @@ def test_an_fsdp_checkpoint_stores_the_weights_once(tiny_model_dir, tmp_path, mo
     with torch.no_grad():
         for p in module.parameters():
             p.add_(1.0)  # resume loads the weights from the checkpoint's root, not from training_state
-    from vla0.run_folder import load_training_state
+    from vla0.train.run_folder import load_training_state
 
     load_training_state(acc, state_dir)
     restored = optimizer.optimizer.state_dict()["state"]
@@ -184,7 +184,7 @@ def test_an_fsdp_checkpoint_stores_the_weights_once(tiny_model_dir, tmp_path, mo
 
 @pytest.mark.parametrize("code", [errno.ENOLCK, errno.ENOSYS])
 def test_a_filesystem_without_locks_is_named_in_one_line_and_the_run_goes_on(tmp_path, monkeypatch, capsys, code):
-    import vla0.lock as lock_module
+    import vla0.storage.lock as lock_module
 
     def no_locks(fd, op):
         raise OSError(code, os.strerror(code))
@@ -219,9 +219,9 @@ from pathlib import Path
 from accelerate import Accelerator
 from vla0.config import ActionConfig, PolicyConfig
 from vla0.errors import UserError
-from vla0.images import ImageConfig
-from vla0.model import VLA0Model
-from vla0.run_folder import SHARED_PROBE, STATE_DIR, TRAINER_STATE, check_shared_folder, save_checkpoint
+from vla0.recipe.images import ImageConfig
+from vla0.model.vlm import VLA0Model
+from vla0.train.run_folder import SHARED_PROBE, STATE_DIR, TRAINER_STATE, check_shared_folder, save_checkpoint
 
 acc = Accelerator(cpu=True)
 rank, root = acc.process_index, Path(sys.argv[1])
@@ -278,9 +278,9 @@ import os
 import sys
 from pathlib import Path
 import torch
-from vla0.dataset import DataConfig
+from vla0.train.dataset import DataConfig
 from vla0.errors import UserError
-from vla0.train import RunConfig, TrainConfig, train
+from vla0.train.loop import RunConfig, TrainConfig, train
 
 root = Path(sys.argv[1])
 cfg = RunConfig(data=DataConfig(dataset=sys.argv[2]), train=TrainConfig(out=str(root / "run"), steps=1))

@@ -129,7 +129,7 @@ def test_bins_in_range_are_taken(bins, capsys):
 
 def test_run_config_round_trips():
     from vla0.config import from_dict
-    from vla0.train_config import RunConfig, libero_run
+    from vla0.train.config import RunConfig, libero_run
 
     cfg = libero_run()
     assert from_dict(RunConfig, json.loads(json.dumps(dataclasses.asdict(cfg)))) == cfg

@@ -4,13 +4,13 @@ never on the vision tower, never on the output head."""
 import pytest
 import torch
 
-from vla0.tiny import TinyModelConfig, make_tiny_model
-from vla0.train_lora import add_lora, lora_targets
+from vla0.testing.tiny import TinyModelConfig, make_tiny_model
+from vla0.train.lora import add_lora, lora_targets
 
 
 @pytest.mark.parametrize("family", ["qwen2_5_vl", "smolvlm", "qwen3_vl"])
 def test_lora_targets_are_the_language_models_linear_layers(family, tmp_path, tiny_model_dir):
-    from vla0.model import load_vlm
+    from vla0.model.vlm import load_vlm
 
     folder = tiny_model_dir if family == "qwen2_5_vl" else make_tiny_model(
         tmp_path / family, TinyModelConfig(family=family, vocab_size=512))  # fmt: skip

@@ -16,7 +16,7 @@ from conftest import make_policy_config
 
 from vla0.cli import main
 from vla0.errors import UserError
-from vla0.model import VLA0Model
+from vla0.model.vlm import VLA0Model
 from vla0.sim.shards import resolve_shard
 
 TIMING = ("seconds",)  # the only fields of an episode record that may differ between N = 1 and N > 1
@@ -83,8 +83,8 @@ def test_metaworld_four_envs_give_the_episodes_of_one(metaworld_checkpoint, tmp_
 
 @pytest.mark.slow
 def test_a_served_policy_gets_one_connection_per_env(metaworld_checkpoint, tmp_path):
-    from vla0.policy import Policy
-    from vla0.server import PolicyServer, ServerThread
+    from vla0.policy.local import Policy
+    from vla0.serve.server import PolicyServer, ServerThread
 
     server = PolicyServer(Policy.from_pretrained(metaworld_checkpoint, device="cpu", decode="speculative"))
     with ServerThread(server) as thread:

@@ -25,10 +25,9 @@ from vla_eval.api import serve_background
 from vla_eval.connection import Connection
 from vla_eval.rotation import quat_to_axisangle
 
-from vla0 import authors
 from vla0.cli import main
 from vla0.errors import UserError
-from vla0.images import prepare_images
+from vla0.importers import authors
 from vla0.integrations.vla_eval import (
     VLA0ModelServer,
     camera_sources,
@@ -36,6 +35,7 @@ from vla0.integrations.vla_eval import (
     parse_camera_map,
     robosuite_axis_angle,
 )
+from vla0.recipe.images import prepare_images
 
 LIBERO = "vla_eval.benchmarks.libero.benchmark:LIBEROBenchmark"
 STEPS = 3
@@ -59,7 +59,7 @@ def checkpoint(tiny_model_dir, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def policy(checkpoint):
-    from vla0.policy import Policy
+    from vla0.policy.local import Policy
 
     return Policy.from_pretrained(checkpoint, device="cpu")
 

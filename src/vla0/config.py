@@ -4,7 +4,7 @@
 beside the weights and the processor): the base model, the action codec (horizon, bins,
 per-dimension min/max), the images, the prompt options, the masked-action augmentation
 used in training, and the default ensembling. Training options live in
-``vla0.train_config.TrainConfig``.
+``vla0.train.config.TrainConfig``.
 """
 
 from __future__ import annotations
@@ -16,14 +16,14 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from vla0.codec import ActionCodec
-from vla0.ensemble import EnsembleConfig
 from vla0.errors import UserError
-from vla0.images import ImageConfig
-from vla0.records import read_json
+from vla0.policy.ensemble import EnsembleConfig
+from vla0.recipe.codec import ActionCodec
+from vla0.recipe.images import ImageConfig
+from vla0.storage.records import read_json
 
 DEFAULT_MODEL = "Qwen/Qwen2.5-VL-3B-Instruct"
-CONSTRAINTS = ("tokens", "grammar")  # PolicyConfig.constraint: what decoding may write (vla0.decode)
+CONSTRAINTS = ("tokens", "grammar")  # PolicyConfig.constraint: what decoding may write (vla0.model.decode)
 # B, the action bins: the paper uses 1000 and ablates 250 and 4000. Far outside that is a slip (B = 1 is a
 # 2-level codec, 10^6 writes 7 digits per number for no resolution a robot has): refused.
 BINS_RANGE = (10, 100_000)

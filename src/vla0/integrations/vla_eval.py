@@ -7,7 +7,7 @@
 or, from the shell, ``vla0 serve --policy CKPT --protocol vla-eval`` and then ``vla-eval run
 --config libero.yaml --no-docker`` (``docs/vla-eval.md``).
 
-What it does: each vla-eval episode is one vla0 episode stream (``vla0.policy_base.EpisodeStream``:
+What it does: each vla-eval episode is one vla0 episode stream (``vla0.policy.stream.EpisodeStream``:
 the checkpoint's ensembling and ``execute_steps``, its previous chunk drafting the next one),
 started at vla-eval's episode start and dropped at its end; the streams that need a chunk at
 once share one model call (``refill``; vla-eval's ``predict_batch``, up to ``max_batch_size``).
@@ -42,8 +42,8 @@ from vla_eval.specs import (
 
 from vla0.errors import UserError
 from vla0.keys import IMAGES, INSTRUCTION, STATE
-from vla0.observations import check_state
-from vla0.policy_base import EpisodeStream, refill
+from vla0.policy.observations import check_state
+from vla0.policy.stream import EpisodeStream, refill
 from vla0.sim.libero import ACTION_DIM as LIBERO_ACTION_DIM
 from vla0.sim.libero import snap_gripper
 
@@ -151,7 +151,7 @@ def camera_sources(cameras: list[str], camera_map: dict[str, tuple[str, ...]]) -
 
 
 class VLA0ModelServer(PredictModelServer):
-    """A vla0 policy (``vla0.policy.Policy``, or anything with its ``predict_chunks``, ``act_steps``,
+    """A vla0 policy (``vla0.policy.local.Policy``, or anything with its ``predict_chunks``, ``act_steps``,
     ``ensembler``, ``cameras``, ``metadata``) as a vla-eval model server.
 
     ``camera_map``: vla-eval image key -> checkpoint camera(s), a dict or ``"agentview=image,..."``
@@ -192,7 +192,7 @@ class VLA0ModelServer(PredictModelServer):
     def from_pretrained(cls, folder: str | Path, *, ensemble=None, device=None, dtype=None, decode: str = "greedy",
                         constraint: str | None = None, **kwargs) -> VLA0ModelServer:  # fmt: skip
         """A checkpoint folder (``Policy.from_pretrained``'s arguments) as a model server (``__init__``'s)."""
-        from vla0.policy import Policy  # the model stack
+        from vla0.policy.local import Policy  # the model stack
 
         policy = Policy.from_pretrained(folder, ensemble=ensemble, device=device, dtype=dtype, decode=decode,
                                         constraint=constraint)  # fmt: skip

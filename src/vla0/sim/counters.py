@@ -1,6 +1,6 @@
 """The policy's decode counters: their names, an episode's deltas, and the rates over results.
 
-A model policy (``vla0.policy.Policy``) keeps ``POLICY_COUNTERS``; each episode logs how much
+A model policy (``vla0.policy.local.Policy``) keeps ``POLICY_COUNTERS``; each episode logs how much
 they grew during it, and the run's summary line says how many model outputs were repaired or
 failed to decode (with a warning past ``WARN_FAILED``). Scripted policies keep none.
 """
@@ -11,7 +11,7 @@ from collections.abc import Sequence
 
 from vla0.sim.results import EpisodeResult
 
-# kept by vla0.policy.Policy: chunks and their repairs, then the decode statistics (vla0.decode.DecodeStats)
+# kept by vla0.policy.local.Policy: chunks and their repairs, then the decode statistics (vla0.model.decode.DecodeStats)
 POLICY_COUNTERS = ("calls", "repaired_calls", "failed_calls",
                    "model_calls", "generated_tokens", "forward_passes", "accepted_draft_tokens")  # fmt: skip
 WARN_FAILED = 0.10  # more failed decodes than this and the summary warns

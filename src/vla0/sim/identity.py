@@ -14,8 +14,8 @@ import json
 import struct
 from pathlib import Path
 
-from vla0.folders import claim, identity_difference
 from vla0.sim.results import EpisodeLog
+from vla0.storage.folders import claim, identity_difference
 
 IDENTITY_FILE = "run.json"
 DIGEST_SAMPLE = 1 << 16  # bytes of weights read at three places per file: different training steps differ
@@ -57,7 +57,7 @@ def policy_identity(policy) -> dict:
 
 def model_placement(policy) -> dict:
     """``{"device": "cuda", "dtype": "bfloat16"}`` of a model policy, local or served (its
-    ``metadata``, as ``vla0.policy.Policy.metadata`` and ``vla0 serve`` give it); {} for a scripted
+    ``metadata``, as ``vla0.policy.local.Policy.metadata`` and ``vla0 serve`` give it); {} for a scripted
     one. bf16 on a GPU and fp32 on a CPU decode different actions, so their episodes never share a
     folder. The device's type only: under torchrun every rank has its own cuda:N, and the shards must merge."""
     meta = getattr(policy, "metadata", None)

@@ -22,11 +22,11 @@ from pathlib import Path
 from typing import Any
 
 from vla0.errors import UserError
-from vla0.folders import identity_difference
-from vla0.lock import FolderLock
-from vla0.records import read_record, write_record
 from vla0.sim.identity import IDENTITY_FILE
 from vla0.sim.results import EPISODES_FILE, RESULTS_FILE, TABLE_FILE, EpisodeLog, EpisodeResult
+from vla0.storage.folders import identity_difference
+from vla0.storage.lock import FolderLock
+from vla0.storage.records import read_record, write_record
 
 RESULT_FILES = (IDENTITY_FILE, EPISODES_FILE, RESULTS_FILE, TABLE_FILE)  # a folder with any of them holds results
 

@@ -28,11 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
-from vla0.ensemble import EnsembleConfig
 from vla0.errors import UserError
 from vla0.keys import IMAGES
-from vla0.policy_base import ChunkPolicy
-from vla0.records import read_record
+from vla0.policy.ensemble import EnsembleConfig
+from vla0.policy.stream import ChunkPolicy
 from vla0.sim.counters import decode_rates
 from vla0.sim.episode import WorkItem
 from vla0.sim.identity import policy_identity
@@ -51,6 +50,7 @@ from vla0.sim.metaworld_env import (
 from vla0.sim.results import write_results
 from vla0.sim.runner import run_episodes
 from vla0.sim.shards import check_shard
+from vla0.storage.records import read_record
 
 SUITE = "metaworld"
 DEFAULT_MAX_STEPS = 300  # env limit is 500; the experts need 30-150 steps

@@ -23,10 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from vla0.errors import UserError
-from vla0.folders import claim, identity_difference
 from vla0.keys import IMAGES, INSTRUCTION, STATE
-from vla0.lock import FolderLock
-from vla0.records import read_record, write_record
 from vla0.sim import metaworld as mw
 from vla0.sim.metaworld import (
     DEFAULT_MAX_STEPS,
@@ -50,6 +47,9 @@ from vla0.sim.metaworld_env import (
     camera_names,
     check_tasks,
 )
+from vla0.storage.folders import claim, identity_difference
+from vla0.storage.lock import FolderLock
+from vla0.storage.records import read_record, write_record
 
 WRITER_THREADS = 2  # PNG encoding overlaps rendering: ~1.6x faster demos on 2 cores
 

@@ -2,7 +2,7 @@
 
 A runner is ``run(policy, tasks, episodes, seeds, out_dir=...) -> Results``. It knows the
 simulator, not the method: ``policy`` is anything with ``reset()`` and ``act(obs) -> [D]``
-(see ``vla0.policy``). Every finished episode is appended at once, as one JSON line, to
+(see ``vla0.policy.local``). Every finished episode is appended at once, as one JSON line, to
 ``episodes.jsonl`` in the output folder, so that a killed run started again skips what is
 done (``EpisodeLog.done``) and shards can be merged by concatenating their logs.
 

@@ -27,7 +27,7 @@ digest, its model's device type and dtype, and every setting that changes result
 ``vla0.sim.identity``) is written to ``run.json`` on the first run, and a later run whose
 identity differs is refused with the first field that differs, so that episodes of two
 policies are never counted together. One writer at a time: the folder is locked
-(``vla0.lock.FolderLock``) for the whole run.
+(``vla0.storage.lock.FolderLock``) for the whole run.
 """
 
 from __future__ import annotations
@@ -38,12 +38,12 @@ from pathlib import Path
 from typing import Any
 
 from vla0.errors import UserError
-from vla0.lock import FolderLock
 from vla0.sim.counters import decode_rates, rates_line
 from vla0.sim.episode import Simulator, VideoRequest, WorkItem, play_item
 from vla0.sim.identity import claim_folder
 from vla0.sim.results import EPISODES_FILE, EpisodeLog, EpisodeResult
 from vla0.sim.vectorised import play_vectorised
+from vla0.storage.lock import FolderLock
 
 # ---------------------------------------------------------------- the loop
 

@@ -4,7 +4,7 @@ The processes are spawned, so that MuJoCo's EGL contexts and torch's threads are
 forked. A model policy (one with ``predict_chunks``) stays in this process: at every step the
 observations of the N envs go into one batched decode call over the envs that need a new
 chunk, and each env keeps its own ensembler, action queue and previous chunk
-(``vla0.policy_base.EpisodeStream``), so every episode gets the actions, and the decode
+(``vla0.policy.stream.EpisodeStream``), so every episode gets the actions, and the decode
 counters, it gets with N = 1. Scripted policies are sent to the workers and run there; so is a
 copy of a model policy with ``policy_per_env``. Episodes that share an environment in sequence
 stay together in one worker, in order (``work_units``); independent ones are spread over the
@@ -24,13 +24,13 @@ from multiprocessing.connection import wait
 from typing import Any
 
 from vla0.errors import UserError
-from vla0.policy_base import EpisodeStream, refill
+from vla0.policy.stream import EpisodeStream, refill
 from vla0.sim.counters import POLICY_COUNTERS
 from vla0.sim.episode import Simulator, VideoRequest, WorkItem, play_item
 
 
 def is_model_policy(policy) -> bool:
-    """A policy whose chunks can be batched over envs here (``vla0.policy.Policy``)."""
+    """A policy whose chunks can be batched over envs here (``vla0.policy.local.Policy``)."""
     return hasattr(policy, "predict_chunks") and hasattr(policy, "ensembler") and hasattr(policy, "act")
 
 

@@ -21,9 +21,9 @@ from lerobot.optim import AdamWConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from vla0.config import ActionConfig, MaskingConfig, PolicyConfig, PromptConfig, check_bins, libero_policy
-from vla0.ensemble import EnsembleConfig
 from vla0.errors import UserError
-from vla0.images import ImageConfig
+from vla0.policy.ensemble import EnsembleConfig
+from vla0.recipe.images import ImageConfig
 
 _RECIPE = libero_policy()  # the defaults below come from vla0's preset, not from a copy of it
 OBS_IMAGES_PREFIX = "observation.images."

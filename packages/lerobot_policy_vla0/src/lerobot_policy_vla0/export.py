@@ -3,7 +3,7 @@
 The folder is LeRobot's layout with the checkpoint inside (see ``modeling_vla0``):
 ``config.json`` (``VLA0Config``: features, recipe, ensembling), the processor pipelines, and
 ``vla0/`` holding copies of the checkpoint's files (reflinks where the file system can, see
-``vla0.filecopy``; ``training_state/`` is left out), so that LeRobot's ``save_pretrained`` into
+``vla0.storage.filecopy``; ``training_state/`` is left out), so that LeRobot's ``save_pretrained`` into
 the folder cannot rewrite the checkpoint; ``link=True`` hard-links them and makes them read-only. With ``server_url`` the folder holds no weights:
 the policy then acts through that ``vla0 serve`` server. Written into a partial folder and
 renamed when complete (``.OUT.partial-PID``, one per process), so a failed or concurrent export
@@ -20,8 +20,8 @@ from lerobot_policy_vla0.modeling_vla0 import CHECKPOINT_DIR
 from lerobot_policy_vla0.processor_vla0 import make_vla0_pre_post_processors
 from vla0.config import PolicyConfig
 from vla0.errors import UserError
-from vla0.filecopy import place
-from vla0.lock import partial_path, remove_stale_partials
+from vla0.storage.filecopy import place
+from vla0.storage.lock import partial_path, remove_stale_partials
 
 
 def export_checkpoint(checkpoint: str | Path, out: str | Path, *, server_url: str | None = None,

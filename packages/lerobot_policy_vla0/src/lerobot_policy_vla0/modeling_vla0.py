@@ -2,7 +2,7 @@
 
   forward(batch) -> (loss, info)       vla0's cross-entropy on the action text (lerobot-train)
   predict_action_chunk(batch) -> [B, H, D]   one constrained greedy decode per sample
-  select_action(batch) -> [B, D]       one vla0 episode stream per sample (``vla0.policy_base``)
+  select_action(batch) -> [B, D]       one vla0 episode stream per sample (``vla0.policy.stream``)
   reset()                              a new episode: clears the ensembling of every sample
 
 Acting is vla0's own episode stream, the one ``Policy.act``, ``vla0 serve`` and ``vla0 eval
@@ -19,7 +19,7 @@ A policy folder is LeRobot's layout with the vla0 checkpoint inside it:
                                    `vla0 serve --policy DIR/vla0` and `vla0 eval ... --policy DIR/vla0` use it
 
 With ``server_url`` set the policy holds no model: each sample of the batch is one
-connection to a ``vla0 serve`` server (``vla0.client.PolicyClient``), which ensembles
+connection to a ``vla0 serve`` server (``vla0.serve.client.PolicyClient``), which ensembles
 server-side, per connection. The connections are asked at once (one thread each), so the
 server batches them into one model call as it does any concurrent clients.
 """
@@ -38,9 +38,9 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 from lerobot_policy_vla0.configuration_vla0 import VLA0Config
 from lerobot_policy_vla0.observations_vla0 import target_actions, to_observations, to_wire
 from vla0.keys import INSTRUCTION
-from vla0.model import VLA0Model
-from vla0.policy import Policy
-from vla0.policy_base import EpisodeStream, refill
+from vla0.model.vlm import VLA0Model
+from vla0.policy.local import Policy
+from vla0.policy.stream import EpisodeStream, refill
 
 CHECKPOINT_DIR = "vla0"  # the vla0 checkpoint inside a LeRobot policy folder
 logger = logging.getLogger(__name__)
@@ -54,7 +54,7 @@ def _stat(stats: dict | None, key: str, which: str):
 def action_range(stats: dict | None, allow_constant_dims: bool) -> tuple[np.ndarray, np.ndarray]:
     """Per-dimension min/max of the dataset's actions (LeRobot's meta/stats.json), as the codec wants them.
 
-    A constant dimension is refused, or widened by 1 on each side: the rule of ``vla0.dataset.open_dataset``."""
+    A constant dimension is refused, or widened by 1 on each side: the rule of ``vla0.train.dataset.open_dataset``."""
     low, high = _stat(stats, ACTION, "min"), _stat(stats, ACTION, "max")
     if low is None or high is None:
         raise ValueError("vla0 needs the dataset's action statistics (min/max of 'action') to build its codec")
@@ -178,7 +178,7 @@ class VLA0Policy(PreTrainedPolicy):
         return observations
 
     def _clients_for(self, n: int) -> list:
-        from vla0.client import PolicyClient
+        from vla0.serve.client import PolicyClient
 
         while len(self._streams) < n:
             self._streams.append(PolicyClient(self.config.server_url, token=self.config.server_token))

@@ -4,7 +4,7 @@ A LeRobot batch holds ``observation.image`` / ``observation.images.<cam>`` as fl
 tensors in [0, 1] (``[B, 3, H, W]``), ``observation.state`` (``[B, S]``), ``action``
 (``[B, H, D]`` in training) and ``task`` (a list of B strings, or one string). Each sample
 is cut out of the batch in LeRobot's flat form and handed to vla0's own converter
-(``vla0.observations.as_observation``), which names the cameras (``observation.images.x``
+(``vla0.policy.observations.as_observation``), which names the cameras (``observation.images.x``
 -> ``x``) and checks the state; vla0's image code takes float CHW frames in [0, 1] as they are.
 """
 
@@ -15,7 +15,7 @@ import torch
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from vla0.keys import IMAGES, INSTRUCTION, STATE
-from vla0.observations import LEROBOT_TASK, as_observation
+from vla0.policy.observations import LEROBOT_TASK, as_observation
 
 
 def batch_size(batch: dict, camera_keys: list[str]) -> int:
@@ -57,7 +57,7 @@ def target_actions(batch: dict) -> np.ndarray:
 
 
 def to_wire(obs: dict) -> dict:
-    """An observation for ``vla0.client.PolicyClient``: numpy only, images HWC uint8 (as vla0 rounds them)."""
+    """An observation for ``vla0.serve.client.PolicyClient``: numpy only, images HWC uint8 (as vla0 rounds them)."""
     images = {}
     for cam, frame in obs[IMAGES].items():
         t = frame if isinstance(frame, torch.Tensor) else torch.as_tensor(np.asarray(frame))

@@ -1,0 +1,1 @@
+"""Experiments built from the parts: the CPU quickstart and the ablation driver."""

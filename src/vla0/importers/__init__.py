@@ -1,0 +1,1 @@
+"""Checkpoints made elsewhere, turned into vla0 checkpoints (the authors' release)."""

@@ -1,0 +1,156 @@
+"""A VLA-0 checkpoint as a policy: numpy observations in, numpy actions out.
+
+    policy = Policy.from_pretrained("runs/x/checkpoints/last")
+    policy.reset()
+    action = policy.act(obs)            # [D], ensembled, model called every execute_steps steps
+    chunk = policy.predict_chunk(obs)   # [H, D], one model call
+    first = policy.predict_chunk(obs, steps=1)  # [1, D]: only the first timestep is generated
+
+The checkpoint folder holds the weights, the processor and ``vla0_config.json`` (codec
+statistics, horizon, cameras, image crop, prompt options, decoding constraint): nothing else is needed.
+``decode="speculative"`` drafts each chunk from the previous one of the same episode (kept here,
+cleared by ``reset``); its actions are those of ``greedy`` (``docs/decoding.md``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vla0.config import PolicyConfig
+from vla0.errors import UserError
+from vla0.model.decode import DECODES, DecodeStats, check_choice
+from vla0.model.devices import as_device, auto_dtype
+from vla0.model.vlm import VLA0Model
+from vla0.policy.ensemble import EnsembleConfig, check_execute_steps
+from vla0.policy.observations import as_observation
+from vla0.policy.stream import ChunkPolicy, ZeroPolicy  # noqa: F401  (re-exported)
+from vla0.recipe.codec import DecodeResult
+from vla0.serve.wire import SCHEMA_VERSION
+
+DECODE_COUNTERS = tuple(f.name for f in dataclasses.fields(DecodeStats))  # model_calls, generated_tokens, ...
+
+
+def placement(model: VLA0Model) -> dict:
+    """``{"device": "cuda", "dtype": "bfloat16"}``: where the weights live (the device's type: every
+    torchrun rank has its own cuda:N) and in what precision. bf16 on a GPU and fp32 on a CPU decode
+    different actions, so an evaluation folder records it (``vla0.sim.identity.model_placement``)."""
+    parameter = next(model.vlm.parameters())
+    return {"device": parameter.device.type, "dtype": str(parameter.dtype).removeprefix("torch.")}
+
+
+class Policy(ChunkPolicy):
+    def __init__(self, model: VLA0Model, ensemble: EnsembleConfig | None = None, decode: str = "greedy"):
+        ensemble = ensemble or model.config.ensemble
+        horizon = model.config.action.horizon
+        check_execute_steps(ensemble.execute_steps, horizon)
+        super().__init__(ensemble)
+        self.model = model
+        self.last_decode: DecodeResult | None = None
+        self.last_text: str | None = None
+        self.last_results: list[DecodeResult] = []
+        self.last_texts: list[str] = []  # of the last predict_chunks call, one per observation
+        self.last_stats: list[DecodeStats] = []  # what each row of that call cost
+        self.calls = 0
+        self.repaired_calls = 0
+        self.failed_calls = 0
+        self.decode = check_choice("decode", decode, DECODES)
+        for name in DECODE_COUNTERS:
+            setattr(self, name, 0)
+
+    @classmethod
+    def from_pretrained(
+        cls,
+        folder: str | Path,
+        ensemble: EnsembleConfig | None = None,
+        device: str | torch.device | None = None,
+        dtype=None,
+        decode: str = "greedy",
+        constraint: str | None = None,
+    ) -> Policy:
+        """``device`` (a string or ``torch.device``; default the GPU if there is one) and ``dtype`` (default
+        bf16 on GPUs that have it natively, fp16 on older GPUs, float32 on the CPU: ``vla0.model.devices``);
+        ``constraint`` (tokens, grammar) replaces the checkpoint's; ``decode`` is greedy or speculative."""
+        folder = Path(folder).expanduser()
+        if not folder.is_dir():
+            raise UserError(f"checkpoint folder {folder} does not exist")
+        config = PolicyConfig.load(folder)
+        check_choice("decode", decode, DECODES)
+        if constraint is not None:
+            config = dataclasses.replace(config, constraint=constraint)
+        device = as_device(device)
+        dtype = auto_dtype(device) if dtype is None else dtype
+        model = VLA0Model.from_pretrained(str(folder), config, dtype=dtype, device=device)
+        return cls(model, ensemble, decode=decode)
+
+    @property
+    def config(self) -> PolicyConfig:
+        return self.model.config
+
+    @property
+    def horizon(self) -> int:
+        return self.config.action.horizon
+
+    @property
+    def action_dim(self) -> int:
+        return self.model.codec.action_dim
+
+    @property
+    def cameras(self) -> list[str]:
+        return list(self.config.images.cameras)
+
+    @property
+    def metadata(self) -> dict:
+        """What a caller needs to drive this policy; ``vla0 serve`` sends it on connect (``docs/serving.md``)."""
+        c = self.config
+        return {"schema": SCHEMA_VERSION, "model": c.model, "horizon": self.horizon, "action_dim": self.action_dim,
+                "cameras": self.cameras, "image_size": c.images.size, "tile": c.images.tile,
+                "camera_shape": list(c.images.camera_shape) if c.images.camera_shape else None,
+                "use_instruction": True, "use_state": c.prompt.use_state,
+                "state_dim": len(c.prompt.state_low) if c.prompt.use_state and c.prompt.state_low else None,
+                "ensemble": dataclasses.asdict(self.ensembler.config),
+                "decode": self.decode, "constraint": c.constraint, **placement(self.model)}  # fmt: skip
+
+    def with_ensemble(self, **changes) -> Policy:
+        """The same model with other ensembling settings (shares the weights)."""
+        try:
+            ensemble = dataclasses.replace(self.ensembler.config, **changes)
+        except (TypeError, ValueError) as e:
+            raise UserError(f"ensemble settings {changes}: {e}") from e
+        return Policy(self.model, ensemble, decode=self.decode)
+
+    def predict_chunks(self, observations: list[dict], steps: int | None = None,
+                       previous: list[tuple[str | None, int]] | None = None) -> list[np.ndarray]:  # fmt: skip
+        """Batched: one ``[steps, D]`` chunk per observation (default ``[H, D]``; one decode call). An
+        observation is vla0's dict or LeRobot's flat form (``vla0.policy.observations``). ``previous[i]``
+        (observation i's previous chunk text, timesteps executed since) drafts speculative decoding;
+        ``last_texts`` holds this call's texts for the next one."""
+        preds = self.model.predict_chunks([as_observation(o) for o in observations], steps=steps,
+                                          decode=self.decode, previous=previous)  # fmt: skip
+        self.last_results = [p.decoded for p in preds]  # per observation: what was repaired (the server reports it)
+        self.last_texts = [p.text for p in preds]
+        self.last_stats = [p.stats for p in preds]
+        for p in preds:
+            self.calls += 1
+            self.repaired_calls += p.decoded.repaired
+            self.failed_calls += p.decoded.failed
+            for name in DECODE_COUNTERS:
+                setattr(self, name, getattr(self, name) + getattr(p.stats, name))
+        self.last_decode, self.last_text = preds[-1].decoded, preds[-1].text
+        return [p.decoded.actions for p in preds]
+
+    def predict_chunk(self, obs: dict, steps: int | None = None) -> np.ndarray:
+        """One model call: ``[H, D]``, or only the first ``steps`` timesteps ``[steps, D]`` (fewer tokens).
+        Drafted from this episode's previous chunk, shifted by the actions executed since (the
+        ensembling's ``execute_steps`` when ``act`` was not used)."""
+        chunk = self.predict_chunks([obs], steps=steps, previous=[self.previous()])[0]
+        self.took(self.last_text)
+        return chunk
+
+    def act_steps(self) -> int | None:
+        """Without ensembling, a call needs only the timesteps it will execute (one-step decoding)."""
+        e = self.ensembler.config
+        return e.execute_steps if e.mode == "none" and e.execute_steps < self.horizon else None

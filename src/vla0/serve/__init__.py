@@ -1,0 +1,1 @@
+"""Serving a policy over a websocket: the wire format, the batching server, the client."""

@@ -1,0 +1,1 @@
+"""Output folders: the lock, JSON records, file copies, the folder claim."""

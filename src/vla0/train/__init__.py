@@ -1,0 +1,1 @@
+"""Training: the loop, the LeRobot dataset, the run folder and its checkpoints, FSDP."""
