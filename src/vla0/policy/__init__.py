@@ -9,9 +9,7 @@ one episode stream (``stream``), ensembling (``ensemble``) and observations (``o
 __all__ = ["Policy"]
 
 
-def __getattr__(name: str):
-    if name == "Policy":
-        from vla0.policy.local import Policy
+def __getattr__(name: str):  # Policy, and the other names of vla0 0.1's vla0.policy module (vla0.moved)
+    from vla0.moved import package_attribute
 
-        return Policy
-    raise AttributeError(f"module 'vla0.policy' has no attribute {name!r}")
+    return package_attribute(__name__, name)
