@@ -252,6 +252,8 @@ cfg = PolicyConfig(model=sys.argv[2], action=ActionConfig(horizon=2, bins=10, lo
 model = VLA0Model.from_pretrained(sys.argv[2], cfg)
 module = acc.prepare(model.loss_module)
 attempt("save", lambda: save_checkpoint(acc, module, model, root / f"ckpt{rank}", 1, keep_last=0, lora=False))
+acc.wait_for_everyone()
+acc.end_training()  # the process group down before exit: gloo's threads left running abort a rank at exit
 """
 
 
