@@ -153,6 +153,20 @@ def served_checkpoint(tiny_model_dir, tmp_path_factory):
     return built_once_per_run(tmp_path_factory, "served", build) / "ckpt"
 
 
+@pytest.fixture(scope="module")
+def checkpoint(served_checkpoint):
+    """``served_checkpoint`` by the name the serving and client tests use (a module may define its own)."""
+    return served_checkpoint
+
+
+@pytest.fixture(scope="module")
+def local(checkpoint):
+    """That checkpoint as a local Policy on the CPU: what a served one must answer like."""
+    from vla0.policy.local import Policy
+
+    return Policy.from_pretrained(checkpoint, device="cpu")
+
+
 def trajectory_episode(horizon: int, length: int):
     """One smooth 3-D trajectory and ``length`` observations of random images -> (episode, trajectory)."""
     rng = np.random.default_rng(0)

@@ -29,16 +29,6 @@ from vla0.sim.identity import checkpoint_identity
 REPO = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="module")
-def checkpoint(served_checkpoint):
-    return served_checkpoint  # conftest: trained once per run
-
-
-@pytest.fixture(scope="module")
-def local(checkpoint):
-    return Policy.from_pretrained(checkpoint, device="cpu")
-
-
 def obs_stream(n, seed=0):
     rng = np.random.default_rng(seed)
     obs = [random_sample(rng, with_actions=False) for _ in range(n)]

@@ -29,16 +29,6 @@ from vla0.serve.server import PolicyServer, ServerThread
 
 
 @pytest.fixture(scope="module")
-def checkpoint(served_checkpoint):
-    return served_checkpoint  # conftest: trained once per run
-
-
-@pytest.fixture(scope="module")
-def local(checkpoint):
-    return Policy.from_pretrained(checkpoint, device="cpu")
-
-
-@pytest.fixture(scope="module")
 def policy(checkpoint):
     return Policy.from_pretrained(checkpoint, device="cpu")  # shared by the servers of a test
 

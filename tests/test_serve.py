@@ -30,16 +30,6 @@ from vla0.serve.wire import pack, unpack
 
 
 @pytest.fixture(scope="module")
-def checkpoint(served_checkpoint):
-    return served_checkpoint  # conftest: trained once per run
-
-
-@pytest.fixture(scope="module")
-def local(checkpoint):
-    return Policy.from_pretrained(checkpoint, device="cpu")
-
-
-@pytest.fixture(scope="module")
 def server(checkpoint):
     srv = PolicyServer(Policy.from_pretrained(checkpoint, device="cpu"), max_batch=16, extra={"policy_digest": "d1"})
     with ServerThread(srv) as thread:

@@ -24,16 +24,6 @@ from vla0.serve.server import PolicyServer, ServerThread
 from vla0.serve.wire import pack, unpack
 
 
-@pytest.fixture(scope="module")
-def checkpoint(served_checkpoint):
-    return served_checkpoint  # conftest: trained once per run
-
-
-@pytest.fixture(scope="module")
-def local(checkpoint):
-    return Policy.from_pretrained(checkpoint, device="cpu")
-
-
 def observations(n, seed=0, side=64):
     rng = np.random.default_rng(seed)
     return [random_sample(rng, with_actions=False, side=side) for _ in range(n)]
