@@ -164,6 +164,17 @@ async def episode(url: str, observations: list, results: list, started=None, go=
     await conn.close()
 
 
+async def concurrent_episodes(url: str, observations: list, results: list) -> None:
+    """One episode per list of observations, all connected before any sends its first one."""
+    started, go = anyio.Semaphore(0), anyio.Event()
+    async with anyio.create_task_group() as tg:
+        for obs, out in zip(observations, results):
+            tg.start_soon(episode, url, obs, out, started, go)
+        for _ in observations:
+            await started.acquire()
+        go.set()
+
+
 def test_episodes_are_streams_batched_across_connections(policy):
     """Two concurrent episodes share model calls (batch 2) and each gets the actions it gets alone."""
     rng = np.random.default_rng(0)
@@ -178,22 +189,28 @@ def test_episodes_are_streams_batched_across_connections(policy):
         assert server.batch_sizes == {1: 2} and not server.streams  # one call per step; the stream dropped at the end
     server = VLA0ModelServer(policy, max_batch_size=2, max_wait_time=0.5)
     together = [[], []]
-
-    async def both():
-        started, go = anyio.Semaphore(0), anyio.Event()
-        async with anyio.create_task_group() as tg:
-            for i in range(2):
-                tg.start_soon(episode, handle.url, obs[i], together[i], started, go)
-            for _ in range(2):
-                await started.acquire()
-            go.set()
-
     with serve_background(server) as handle:
-        anyio.run(both)
+        anyio.run(concurrent_episodes, handle.url, obs, together)
     assert server.batch_sizes.get(2, 0) >= 1, server.batch_sizes
     for a, b in zip(alone, together):
         assert all(x.shape == (7,) and x[-1] in (-1.0, 1.0) for x in b)  # LIBERO's action, the gripper snapped
         np.testing.assert_allclose(np.stack(a), np.stack(b), atol=1e-5)
+
+
+def test_the_server_logs_its_batch_sizes(policy, caplog):
+    """Every log_every model calls one INFO line counts the calls so far by batch size (here: every call)."""
+    rng = np.random.default_rng(2)
+    obs = [[fake_obs(rng) for _ in range(2)] for _ in range(2)]
+    server = VLA0ModelServer(policy, max_batch_size=2, max_wait_time=0.5, log_every=1)
+    with caplog.at_level(logging.INFO, logger="vla0.vla_eval"), serve_background(server) as handle:
+        anyio.run(concurrent_episodes, handle.url, obs, [[], []])
+    lines = [r.getMessage() for r in caplog.records if "model calls by batch size" in r.getMessage()]
+    calls = sum(server.batch_sizes.values())
+    assert server.batch_sizes.get(2, 0) >= 1 and len(lines) == calls, (server.batch_sizes, lines)
+    sizes = ", ".join(f"{k}={v}" for k, v in sorted(server.batch_sizes.items()))
+    assert lines[-1] == f"{calls} model calls by batch size: {sizes} (max batch 2)"
+    with pytest.raises(UserError, match="log_every must be a number of model calls >= 0"):
+        VLA0ModelServer(policy, log_every=-1)
 
 
 def test_a_camera_the_benchmark_does_not_send_is_one_line(policy, caplog):

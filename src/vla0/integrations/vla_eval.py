@@ -160,14 +160,22 @@ class VLA0ModelServer(PredictModelServer):
     checkpoint's actions are, for vla-eval's cross-check ({component: ``vla_eval.specs.DimSpec``};
     default LIBERO's for a 7-D checkpoint, none otherwise); a binary gripper (the last dimension) is
     sent snapped to -1 / +1 by its sign, as ``vla0 eval libero`` steps it. ``max_batch_size``: the
-    observations of concurrent episodes (vla-eval shards) decoded in one model call."""
+    observations of concurrent episodes (vla-eval shards) decoded in one model call. ``log_every``: every
+    that many model calls, one INFO line on the ``vla0.vla_eval`` logger counts the calls so far by their
+    batch size (``100 model calls by batch size: 1=12, 2=88 (max batch 8)``); 0: never.
+
+    vla-eval's own ``chunk_size`` / ``action_ensemble`` (``PredictModelServer``'s) are left unset: every
+    observation reaches ``predict_batch``, which returns one action (``[D]``, so vla-eval buffers no
+    chunk), and the checkpoint's ensembling and ``execute_steps`` run in the episode's stream."""
 
     def __init__(self, policy, *, camera_map=None, state_form: str = "robosuite", action_spec: dict | None = None,
-                 max_batch_size: int = 8, max_wait_time: float = 0.01):  # fmt: skip
+                 max_batch_size: int = 8, max_wait_time: float = 0.01, log_every: int = 100):  # fmt: skip
         if state_form not in STATE_FORMS:
             raise UserError(f"state_form must be one of {', '.join(STATE_FORMS)}, got {state_form!r}")
         if isinstance(max_batch_size, bool) or not isinstance(max_batch_size, int) or max_batch_size < 1:
             raise UserError(f"max_batch_size must be >= 1, got {max_batch_size!r}")
+        if isinstance(log_every, bool) or not isinstance(log_every, int) or log_every < 0:
+            raise UserError(f"log_every must be a number of model calls >= 0 (0: never), got {log_every!r}")
         super().__init__(max_batch_size=max_batch_size, max_wait_time=max_wait_time)
         self.policy, self.state_form = policy, state_form
         self.camera_map = parse_camera_map(camera_map)
@@ -186,6 +194,7 @@ class VLA0ModelServer(PredictModelServer):
         self.ensemble = policy.ensembler.config
         self.streams: dict[tuple[str, str], EpisodeStream] = {}  # (session, episode) -> its stream
         self.batch_sizes: dict[int, int] = {}  # model calls by their batch size
+        self.log_every = log_every
         _one_line_user_errors()
 
     @classmethod
@@ -261,6 +270,10 @@ class VLA0ModelServer(PredictModelServer):
         refilled = refill(self.policy, streams, obs_batch)
         if refilled:
             self.batch_sizes[len(refilled)] = self.batch_sizes.get(len(refilled), 0) + 1
+            calls = sum(self.batch_sizes.values())
+            if self.log_every and calls % self.log_every == 0:
+                log.info("%d model calls by batch size: %s (max batch %d)", calls,
+                         ", ".join(f"{k}={v}" for k, v in sorted(self.batch_sizes.items())), self.max_batch_size)  # fmt: skip
         return [{"actions": self.action(stream.act(obs))} for stream, obs in zip(streams, obs_batch)]
 
     def action(self, action) -> np.ndarray:
