@@ -29,6 +29,7 @@ package itself (suites, tasks, init states, the environment) is ``vla0.sim.liber
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import numpy as np
@@ -169,9 +170,11 @@ def _axis_angle(quat: np.ndarray) -> np.ndarray:  # robosuite quaternion (x, y, 
 def observation(raw: dict, instruction: str) -> dict:
     """LIBERO's raw observation -> the policy's dict (images upright, 8-D state as in the
     LeRobot LIBERO data: eef position, eef axis-angle, two gripper joints)."""
+    state = np.concatenate([raw["robot0_eef_pos"], _axis_angle(raw["robot0_eef_quat"]), raw["robot0_gripper_qpos"]])
+    if "agentview_image" not in raw:  # an env without cameras (``make_env(task, cameras=False)``)
+        return {IMAGES: {}, INSTRUCTION: instruction, STATE: state}
     agent = np.ascontiguousarray(raw["agentview_image"][::-1, ::-1])
     wrist = np.ascontiguousarray(raw["robot0_eye_in_hand_image"][::-1, ::-1])
-    state = np.concatenate([raw["robot0_eef_pos"], _axis_angle(raw["robot0_eef_quat"]), raw["robot0_gripper_qpos"]])
     return {IMAGES: {"image": agent, "wrist_image": wrist, "image2": wrist}, INSTRUCTION: instruction, STATE: state}
 
 
@@ -201,6 +204,8 @@ def run_episode(env, policy, task: LiberoTask, state: np.ndarray, limit: int, fa
     raw = env.set_init_state(state)
     for _ in range(SETTLE_STEPS):
         raw, _, _, _ = env.step(NOOP)
+    if hasattr(policy, "bind_env"):  # a policy that reads the simulator itself (the scripted expert)
+        policy.bind_env(env)
     policy.reset()
     for step in range(1, limit + 1):
         obs = observation(raw, task.instruction)
@@ -223,9 +228,9 @@ class LiberoSim:
 
     fps = FPS
 
-    def __init__(self, fast: bool, seed_every_episode: bool, env_factory=None):
+    def __init__(self, fast: bool, seed_every_episode: bool, env_factory=None, cameras: bool = True):
         self.fast, self.seed_every_episode = fast, seed_every_episode
-        self.env_factory = env_factory or make_env
+        self.env_factory = env_factory or functools.partial(make_env, cameras=cameras)
         self._states: dict[tuple[str, int], np.ndarray] = {}
         # seeded once per task, an episode follows from those before it in its env: a task's
         # episodes then stay in one worker, in order, under num_envs > 1
@@ -251,10 +256,14 @@ class LiberoSim:
         return f"{task.suite}/{task.index:02d}_{item.episode:02d}_{'ok' if success else 'fail'}.mp4"
 
 
-def _settings(fast: bool, max_steps: int | None, seed_every_episode: bool, meta: dict | None) -> dict:
+def _settings(fast: bool, max_steps: int | None, seed_every_episode: bool, meta: dict | None,
+              cameras: bool = True) -> dict:  # fmt: skip
     """The folder identity: the policy (``meta``) first, then the protocol settings."""
-    return {**(meta or {}), "seed": SEED, "seed_every_episode": seed_every_episode, "settle_steps": SETTLE_STEPS,
-            "fast_render": fast, "max_steps": max_steps, "shard_layout": shard_layout(seed_every_episode)}  # fmt: skip
+    settings = {**(meta or {}), "seed": SEED, "seed_every_episode": seed_every_episode, "settle_steps": SETTLE_STEPS,
+                "fast_render": fast, "max_steps": max_steps, "shard_layout": shard_layout(seed_every_episode)}  # fmt: skip
+    if not cameras:  # recorded only when off: folders from before the option keep their identity
+        settings["cameras"] = False
+    return settings
 
 
 def run(
@@ -273,6 +282,7 @@ def run(
     progress: bool = True,
     num_envs: int = 1,
     policy_per_env: bool = False,
+    cameras: bool = True,
 ) -> dict:
     """Run (or continue) the protocol into ``out_dir``; return ``summarize`` of its log.
     ``max_steps`` replaces the per-suite step limit (not the protocol: for tests, timing).
@@ -282,7 +292,9 @@ def run(
     tests pass a fake). ``num_envs`` > 1 plays that many episodes at once in simulator processes
     (``vla0.sim.runner``; the same episode results): with the env seeded once per task, whole
     tasks go to the workers, with ``seed_every_episode`` single episodes. ``policy_per_env``: a
-    model policy is copied into each simulator process and decodes there (``vla0.sim.runner``)."""
+    model policy is copied into each simulator process and decodes there (``vla0.sim.runner``).
+    ``cameras=False``: the simulation without a renderer, for a policy that reads no image (the
+    scripted expert, a blind replay): the same episodes, faster, and no videos."""
     check_policy(policy)
     if max_steps is not None and not 1 <= max_steps <= ENV_HORIZON - SETTLE_STEPS:
         raise UserError(f"max_steps must be in 1..{ENV_HORIZON - SETTLE_STEPS}, got {max_steps}")
@@ -293,10 +305,13 @@ def run(
               f"there are {len(chosen)}", flush=True)  # fmt: skip
     items = [WorkItem(t.suite, t.name, e, SEED, max_steps or step_limit(t.suite), (t.suite, t.index), t)
              for t, e in pairs]  # fmt: skip
-    settings = _settings(fast_render, max_steps, seed_every_episode, {**policy_identity(policy), **(meta or {})})
+    if not cameras and (video or getattr(policy, "cameras", None)):
+        raise UserError("this run needs the cameras (videos, or a policy that reads images): give cameras=True")
+    settings = _settings(fast_render, max_steps, seed_every_episode, {**policy_identity(policy), **(meta or {})},
+                         cameras)  # fmt: skip
     out = Path(out_dir)
     what = f"vla0 eval libero (shard {shard[0]}/{shard[1]})"
-    sim = LiberoSim(fast_render, seed_every_episode, env_factory)
+    sim = LiberoSim(fast_render, seed_every_episode, env_factory, cameras)
     return run_episodes(sim, policy, items, out, settings, what=what, video=video, progress=progress,
                         write=lambda results: write_libero_results(out, results, settings), num_envs=num_envs,
                         policy_per_env=policy_per_env)  # fmt: skip

@@ -55,15 +55,6 @@ def _axis_angle(m: np.ndarray) -> np.ndarray:
     return axis / norm * angle
 
 
-def _quat_to_mat(q: np.ndarray) -> np.ndarray:  # robosuite's (x, y, z, w)
-    x, y, z, w = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-
-
 class Scene:
     """Read-only views of the simulation: a body's box in the world, a site's pose."""
 
@@ -283,12 +274,16 @@ class LiberoExpert:
         self.primitives = [PickPlace(self.scene, p[1], p[2], p[0].lower()) for p in goal]
 
     def act(self, raw: dict) -> np.ndarray:
-        eef = np.asarray(raw["robot0_eef_pos"], float)
+        """The action for LIBERO's raw observation (``robot0_eef_pos``, ``robot0_gripper_qpos``)."""
+        return self.step(raw["robot0_eef_pos"], raw["robot0_gripper_qpos"])
+
+    def step(self, eef_pos, gripper_qpos) -> np.ndarray:  # [7]
+        eef = np.asarray(eef_pos, float)
         rot = self.scene.eef_rotation()  # the grip site's (the controller's frame; robot0_eef_quat is the hand's)
         while len(self.primitives) > 1 and self.primitives[0].done:
             self.primitives.pop(0)
         prim = self.primitives[0]
-        goal, yaw, grip = prim.step(eef, rot, raw["robot0_gripper_qpos"])
+        goal, yaw, grip = prim.step(eef, rot, np.asarray(gripper_qpos, float))
         cap = SPEED.get(getattr(prim, "phase", ""), 1.0)
         pos = np.clip((goal - eef) / POS_UNIT * self.gain, -cap, cap)
         turn = _axis_angle(_rot_z(yaw) @ DOWN @ rot.T)

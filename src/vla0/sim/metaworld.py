@@ -36,6 +36,7 @@ from vla0.sim.counters import decode_rates
 from vla0.sim.episode import WorkItem
 from vla0.sim.identity import policy_identity
 from vla0.sim.merge import merge_folders
+from vla0.sim.replay import ReplayPolicy, episode_actions
 from vla0.sim.metaworld_env import (
     ACTION_DIM,
     DEFAULT_CAMERAS,
@@ -82,30 +83,6 @@ class ExpertPolicy(ChunkPolicy):
         return np.clip(action, -1.0, 1.0)[None].astype(np.float64)
 
 
-class ReplayPolicy(ChunkPolicy):
-    """Plays a fixed action sequence open-loop, then holds still with the last gripper command."""
-
-    action_dim, horizon, cameras = ACTION_DIM, 1, ()
-
-    def __init__(self, actions: np.ndarray):
-        super().__init__(EnsembleConfig(mode="none"))
-        self.actions = np.asarray(actions, dtype=np.float64)  # [T, 4]
-        self.t = 0
-
-    def reset(self) -> None:
-        super().reset()
-        self.t = 0
-
-    def predict_chunk(self, obs: dict) -> np.ndarray:
-        if self.t < len(self.actions):
-            action = self.actions[self.t]
-        else:
-            action = np.zeros(ACTION_DIM)
-            action[-1] = self.actions[-1, -1]
-        self.t += 1
-        return action[None].copy()
-
-
 def partial_folder(out: str | Path) -> Path:
     """Where ``vla0.sim.metaworld_demos.generate_demos`` builds ``out`` (the dataset itself is its ``dataset/``)."""
     return Path(f"{Path(out)}{PARTIAL_SUFFIX}")
@@ -136,17 +113,11 @@ def goal_blind_policy(demos: str | Path, task: str, demo: int = 0) -> ReplayPoli
 
     Evaluation seeds differ from demo seeds, so this shows how much of a task is solved
     without looking at where the goal is."""
-    import pyarrow.parquet as pq
-
     check_tasks([task])
     tasks = load_demos_meta(demos)["tasks"]
     if task not in tasks or not tasks[task]["episode_index"]:
         raise UserError(f"the demo dataset {demos} has no episode of {task}; it has {', '.join(tasks)}")
-    episode = tasks[task]["episode_index"][demo]
-    files = sorted((Path(demos) / "data").glob("**/*.parquet"))
-    table = pq.read_table(files, columns=["episode_index", "frame_index", "action"]).to_pandas()
-    rows = table[table.episode_index == episode].sort_values("frame_index")
-    return ReplayPolicy(np.stack(rows.action.to_numpy()))
+    return ReplayPolicy(episode_actions(demos, tasks[task]["episode_index"][demo]))
 
 
 def check_max_steps(max_steps: int) -> None:
