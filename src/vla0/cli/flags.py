@@ -56,8 +56,9 @@ def _parser_for(hint):
     return parse
 
 
-def add_config_flags(parser: argparse.ArgumentParser, cls, group_title: str = "config fields") -> list[str]:
-    """Add ``--path.to.field`` for every leaf of ``cls``; return the dotted paths.
+def add_config_flags(parser: argparse.ArgumentParser, cls, group_title: str = "config fields",
+                     skip: set[str] = frozenset()) -> list[str]:  # fmt: skip
+    """Add ``--path.to.field`` for every leaf of ``cls`` not in ``skip``; return the dotted paths.
 
     Each flag's help is the field's type, its default in ``cls`` and the comment written
     after the field in the dataclass source."""
@@ -67,6 +68,8 @@ def add_config_flags(parser: argparse.ArgumentParser, cls, group_title: str = "c
     group = parser.add_argument_group(group_title, note)
     paths = []
     for path, hint, default, comment in _leaf_docs(cls):
+        if path in skip:
+            continue
         names = [f"--{path}"]
         if "_" in path:
             names.append(f"--{path.replace('_', '-')}")

@@ -79,7 +79,7 @@ class QuickstartConfig:
         check_choice("--decode", self.decode, DECODES)
 
 
-def _log(msg: str) -> None:
+def log(msg: str) -> None:
     print(f"[quickstart {time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
 
@@ -91,7 +91,7 @@ def build_model(cfg: QuickstartConfig, out: Path) -> str:
     folder = out / "base-model"
     if not (folder / "model.safetensors").is_file():
         make_tiny_model(folder, TinyModelConfig(**TINY))
-    _log(f"tiny Qwen2.5-VL: {count_parameters(folder) / 1e6:.2f}M parameters ({folder})")
+    log(f"tiny Qwen2.5-VL: {count_parameters(folder) / 1e6:.2f}M parameters ({folder})")
     return str(folder)
 
 
@@ -105,7 +105,7 @@ def make_demos(cfg: QuickstartConfig, out: Path) -> Path:
     if (folder / mw.DEMOS_META_FILE).is_file() and "settings" not in mw.load_demos_meta(folder):
         return folder  # recorded by an older vla0, which kept no settings to compare: reused as it did
     if not (folder / mw.DEMOS_META_FILE).is_file():
-        _log(f"recording {cfg.demos} expert demonstrations per task: {', '.join(cfg.tasks)}")
+        log(f"recording {cfg.demos} expert demonstrations per task: {', '.join(cfg.tasks)}")
     # a finished dataset of these settings is reused, an unfinished one restarted, other settings refused
     generate_demos(cfg.tasks, cfg.demos, folder, image_size=cfg.image_size, cameras=cfg.cameras,
                    num_envs=cfg.num_envs)
@@ -128,7 +128,7 @@ def check_demos_dataset(cfg: QuickstartConfig) -> Path:
     cams = [c for c in cfg.cameras if c not in meta["cameras"]]
     if cams:
         raise UserError(f"--demos-dataset {folder} has no camera {', '.join(cams)} (it has {', '.join(meta['cameras'])})")
-    _log(f"using the demonstrations in {folder}")
+    log(f"using the demonstrations in {folder}")
     return folder
 
 
@@ -174,7 +174,7 @@ def train_policy(cfg: QuickstartConfig, model: str, demos: Path, out: Path) -> P
     if done is not None:
         return done
     run = run_config(cfg, model, demos, out)
-    _log(f"training {cfg.steps} steps at batch {cfg.batch_size} (lr {cfg.lr}, H={cfg.horizon}, B={cfg.bins})")
+    log(f"training {cfg.steps} steps at batch {cfg.batch_size} (lr {cfg.lr}, H={cfg.horizon}, B={cfg.bins})")
     return train(run, resume=last_checkpoint(out / "train") is not None)
 
 
@@ -205,7 +205,7 @@ def evaluate(cfg: QuickstartConfig, name: str, policy, identity: dict, demos: Pa
     from vla0.sim import metaworld as mw
 
     n = min(cfg.episodes, cfg.untrained_episodes) if name == "untrained" else cfg.episodes
-    _log(f"evaluating {name} on {n} held-out seeds per task")
+    log(f"evaluating {name} on {n} held-out seeds per task")
     cams = cfg.cameras if isinstance(policy, Policy) else ()  # the baselines need no images
     videos = name == "trained" and cfg.videos > 0  # of its first episodes, recorded as they are played
     return mw.run(policy, tasks=cfg.tasks, episodes=n, max_steps=cfg.max_steps, image_size=cfg.image_size,
@@ -220,13 +220,13 @@ def play_baselines(cfg: QuickstartConfig, model: str, demos: Path, out: Path, po
     (one thread, one simulator; the same episodes as --num-envs N). Output goes to ``log``."""
     import torch
 
-    _quiet_child(log)
+    quiet_child(log)
     torch.set_num_threads(cfg.threads)
     for name, (policy, identity) in baselines(cfg, model, demos, PolicyConfig.from_dict(policy_config)).items():
         evaluate(cfg, name, policy, identity, demos, out, num_envs=1, progress=False)
 
 
-def _quiet_child(log: Path) -> None:
+def quiet_child(log: Path) -> None:
     """This process writes to ``log``, runs at the lowest priority, and ends with its parent."""
     import os
     import signal
@@ -257,7 +257,7 @@ def start_baselines(cfg: QuickstartConfig, model: str, demos: Path, out: Path):
     log = out / "eval" / "baselines.log"
     log.parent.mkdir(parents=True, exist_ok=True)
     names = ("untrained, " if cfg.untrained_episodes else "") + "goal-blind, expert"
-    _log(f"evaluating the baselines ({names}) beside the training; their output: {log}")
+    log(f"evaluating the baselines ({names}) beside the training; their output: {log}")
     process = multiprocessing.get_context("spawn").Process(
         target=play_baselines, args=(cfg, model, demos, out, policy_config, log), daemon=True)
     process.start()
@@ -273,10 +273,10 @@ def evaluate_all(cfg: QuickstartConfig, ckpt: Path, model: str, demos: Path, out
     trained = Policy.from_pretrained(ckpt, device="cpu", decode=cfg.decode)
     if helper is not None:
         if helper.is_alive():
-            _log("waiting for the baselines' process to finish")
+            log("waiting for the baselines' process to finish")
         helper.join()
         if helper.exitcode != 0:
-            _log(f"the baselines' process exited with {helper.exitcode} (see {out / 'eval' / 'baselines.log'}); "
+            log(f"the baselines' process exited with {helper.exitcode} (see {out / 'eval' / 'baselines.log'}); "
                  "playing what it left here")  # fmt: skip
     rows = {"trained": (trained, checkpoint_identity(ckpt))}
     rows.update(baselines(cfg, model, demos, PolicyConfig.from_dict(trained.config.to_dict())))
@@ -344,7 +344,7 @@ def plot(cfg: QuickstartConfig, summaries: dict[str, dict], run_dir: Path, path:
 SPEED_ONLY = ("out", "num_workers", "num_envs", "baselines_beside_training", "videos")  # change no number
 
 
-def claim_folder(cfg: QuickstartConfig, out: Path) -> None:
+def claim_folder(cfg, out: Path, speed_only: tuple[str, ...] = SPEED_ONLY) -> None:
     """Record OUT's settings in OUT/quickstart_config.json; refuse a rerun with other settings.
 
     A rerun reuses the finished demos, training and evaluations, so one with another setting
@@ -357,7 +357,7 @@ def claim_folder(cfg: QuickstartConfig, out: Path) -> None:
         diffs = ", ".join(f"--{k.replace('_', '-')} {saved[k]} -> {mine[k]}" for k in changed)
         return f"--out {out} holds a quickstart made with other settings ({diffs}): give another --out, or its settings to resume it"
 
-    claim(out, mine, "quickstart_config.json", refuse=refuse, rewrite=True, ignore=SPEED_ONLY, missing_ok=True,
+    claim(out, mine, "quickstart_config.json", refuse=refuse, rewrite=True, ignore=speed_only, missing_ok=True,
           fix="give another --out")  # fmt: skip
 
 

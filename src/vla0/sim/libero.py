@@ -283,6 +283,8 @@ def run(
     num_envs: int = 1,
     policy_per_env: bool = False,
     cameras: bool = True,
+    video_dir: str | Path | None = None,
+    video_episodes: int | None = None,
 ) -> dict:
     """Run (or continue) the protocol into ``out_dir``; return ``summarize`` of its log.
     ``max_steps`` replaces the per-suite step limit (not the protocol: for tests, timing).
@@ -294,7 +296,9 @@ def run(
     tasks go to the workers, with ``seed_every_episode`` single episodes. ``policy_per_env``: a
     model policy is copied into each simulator process and decodes there (``vla0.sim.runner``).
     ``cameras=False``: the simulation without a renderer, for a policy that reads no image (the
-    scripted expert, a blind replay): the same episodes, faster, and no videos."""
+    scripted expert, a blind replay): the same episodes, faster, and no videos. Videos go to
+    ``video_dir`` (default ``out_dir/videos``), of the first ``video_episodes`` episodes of each task
+    (default all)."""
     check_policy(policy)
     if max_steps is not None and not 1 <= max_steps <= ENV_HORIZON - SETTLE_STEPS:
         raise UserError(f"max_steps must be in 1..{ENV_HORIZON - SETTLE_STEPS}, got {max_steps}")
@@ -314,7 +318,7 @@ def run(
     sim = LiberoSim(fast_render, seed_every_episode, env_factory, cameras)
     return run_episodes(sim, policy, items, out, settings, what=what, video=video, progress=progress,
                         write=lambda results: write_libero_results(out, results, settings), num_envs=num_envs,
-                        policy_per_env=policy_per_env)  # fmt: skip
+                        policy_per_env=policy_per_env, video_dir=video_dir, video_episodes=video_episodes)  # fmt: skip
 
 
 # ---------------------------------------------------------------- results
