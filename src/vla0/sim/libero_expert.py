@@ -23,11 +23,11 @@ POS_UNIT, ROT_UNIT = 0.05, 0.5  # metres / radians of target change per unit of 
 OPEN, CLOSE = -1.0, 1.0
 # eef orientation pointing down, fingers closing along world y (the Panda's rest pose in LIBERO)
 DOWN = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
-MAX_GRIP_WIDTH = 0.075
+MAX_GRIP_WIDTH = 0.075  # wider than this along both horizontal axes: grasped by its rim (bowls)
 RIM_DEPTH = 0.015  # how far below a rim the fingers close
 RIM_IN = 0.005  # the rim wall this far inside the outer edge
 DROP = 0.025  # the object's bottom this high above its target when released
-SPEED = {"above": 1.0, "descend": 0.6, "lift": 0.6, "carry": 0.7, "lower": 0.4}  # action caps per phase  # how far below a rim the fingers close  # wider than this along both horizontal axes: grasped by its rim (bowls)
+SPEED = {"above": 1.0, "descend": 0.8, "lift": 1.0, "carry": 1.0, "lower": 0.5}  # action caps per phase
 PRIMITIVES = ("on", "in")
 
 
@@ -261,7 +261,7 @@ class PickPlace:
 class LiberoExpert:
     """The scripted expert of one LIBERO task (its env's BDDL goal)."""
 
-    def __init__(self, env, gain: float = 1.0):
+    def __init__(self, env, gain: float = 2.0):
         self.env, self.gain = env, gain
         self.scene = Scene(env)
         self.reset()
