@@ -9,13 +9,13 @@ never leaves a half-made ``OUT``; the same call again starts an unfinished one o
 ``num_envs=N`` plays N seeds at once in spawned simulator processes and keeps their episodes
 in seed order: the same dataset as one process, in about 1/N of the time on N cores (the
 single process keeps one core busy; PNG encoding and the renderer's threads take little).
+The folder, its lock and claim, and the pool are ``vla0.sim.demos``', shared with LIBERO's recorder.
 """
 
 from __future__ import annotations
 
-import multiprocessing
+import contextlib
 import shutil
-from collections import deque
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -25,6 +25,15 @@ import numpy as np
 from vla0.errors import UserError
 from vla0.keys import IMAGES, INSTRUCTION, STATE
 from vla0.sim import metaworld as mw
+from vla0.sim.demos import (
+    WRITER_THREADS,
+    build_demos,
+    check_counts,
+    played_in_order,
+    quiet_dataset_bars,
+    simulator_pool,
+    unfinished_record,
+)
 from vla0.sim.metaworld import (
     DEFAULT_MAX_STEPS,
     DEMO_SEED_START,
@@ -33,7 +42,6 @@ from vla0.sim.metaworld import (
     SUITE,
     ExpertPolicy,
     check_max_steps,
-    partial_folder,
 )
 from vla0.sim.metaworld_env import (
     ACTION_DIM,
@@ -47,11 +55,7 @@ from vla0.sim.metaworld_env import (
     camera_names,
     check_tasks,
 )
-from vla0.storage.folders import claim, identity_difference
-from vla0.storage.lock import FolderLock
-from vla0.storage.records import read_record, write_record
-
-WRITER_THREADS = 2  # PNG encoding overlaps rendering: ~1.6x faster demos on 2 cores
+from vla0.storage.records import write_record
 
 
 def _features(cameras: Sequence[str], image_size: int, video: bool) -> dict:
@@ -84,44 +88,17 @@ def generate_demos(tasks: str | Sequence[str], episodes: int, out_dir: str | Pat
     dataset from scratch, or returns at once when ``out_dir`` is complete; other settings
     are refused, naming the first that differs."""
     tasks, cameras = check_tasks(tasks), camera_names(cameras)
-    if episodes < 1:
-        raise UserError(f"--episodes must be >= 1, got {episodes}")
+    check_counts(episodes, num_envs)
     if not cameras:
         raise UserError("at least one camera is needed")
-    if num_envs < 1:
-        raise UserError(f"--num-envs must be >= 1, got {num_envs}")
     check_max_steps(max_steps)
     max_tries = max_tries or 2 * episodes + 10
     out = Path(out_dir)
     settings = {"tasks": tasks, "episodes": episodes, "seed_start": seed_start, "image_size": image_size,
                 "cameras": list(cameras), "video": video, "max_steps": max_steps, "max_tries": max_tries,
                 "repo_id": repo_id}  # fmt: skip
-    if _finished_demos(out, settings) is not None:  # before the lock: a finished folder needs none
-        return _finished_demos(out, settings)
-    work = partial_folder(out)
-    with FolderLock(work, "vla0 demos metaworld"):
-        record = _finished_demos(out, settings)  # another process may have finished it meanwhile
-        if record is None:
-            record = _record_demos(tasks, episodes, work / "dataset", settings, progress, num_envs)
-            if out.exists():
-                out.rmdir()  # empty (checked): the finished dataset takes its place
-            (work / "dataset").rename(out)
-    shutil.rmtree(work, ignore_errors=True)
-    return record
-
-
-def _finished_demos(out: Path, settings: dict) -> dict | None:
-    """The record of a complete dataset made with ``settings`` in ``out``; None if ``out``
-    is missing or empty; UserError for anything else there."""
-    if not out.exists() or (out.is_dir() and not any(out.iterdir())):
-        return None
-    fix = "choose a new output folder"
-
-    def refuse(old: dict, changed: list[str]) -> str:
-        return f"{out} holds demos recorded with other settings: {identity_difference(old, settings, changed)}; {fix}"
-
-    return claim(out, settings, DEMOS_META_FILE, refuse=refuse, section="settings", fix=fix,
-                 missing=f"{out} already exists and is not empty (and is no dataset of this vla0 version); {fix}")
+    return build_demos(out, settings, "vla0 demos metaworld",
+                       lambda staging: _record_demos(tasks, episodes, staging, settings, progress, num_envs))
 
 
 def _play(task: str, seed: int, image_size: int, cameras: Sequence[str], max_steps: int) -> tuple:
@@ -135,41 +112,21 @@ def _episodes(pool: ProcessPoolExecutor | None, ahead_n: int, task: str, seeds: 
     """(seed, success, steps, frames) for ``seeds`` in order. With a pool, ``ahead_n`` seeds
     are played at once; seeds played but not consumed are dropped."""
     args = (settings["image_size"], settings["cameras"], settings["max_steps"])
-    if pool is None:
-        for seed in seeds:
-            yield (seed, *_play(task, seed, *args))
-        return
-    todo, ahead = iter(seeds), deque()
+    played = played_in_order(pool, ahead_n, _play, ((task, seed, *args) for seed in seeds))
     try:
-        for seed in todo:
-            ahead.append((seed, pool.submit(_play, task, seed, *args)))
-            if len(ahead) > ahead_n:  # ahead_n playing while this process writes the one before
-                seed, future = ahead.popleft()
-                yield (seed, *future.result())
-        while ahead:
-            seed, future = ahead.popleft()
-            yield (seed, *future.result())
+        for (_, seed, *_), result in played:
+            yield (seed, *result)
     finally:
-        for _, future in ahead:
-            future.cancel()
+        played.close()
 
 
 def _record_demos(tasks: list[str], episodes: int, staging: Path, settings: dict, progress: bool,
                   num_envs: int = 1) -> dict:
-    import datasets
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm import tqdm
 
-    if staging.exists():  # an unfinished run: the same settings start over, others are refused
-        found = read_record(staging / DEMOS_META_FILE, fix=f"delete {staging.parent} to start over")
-        old = None if found is None else found.get("settings", {})
-        difference = old is not None and identity_difference(old, settings)
-        if difference:
-            raise UserError(f"{staging.parent} holds an unfinished demo dataset recorded with other settings: "
-                            f"{difference}; rerun with its settings, or delete "
-                            f"{staging.parent} to start over")  # fmt: skip
-        if old is None and not (staging / "meta" / "info.json").is_file():
-            raise UserError(f"{staging} is not an unfinished vla0 demo dataset; delete it or choose another --out")
+    unfinished_record(staging, settings)  # an unfinished run: the same settings start over, others are refused
+    if staging.exists():
         shutil.rmtree(staging)
     s = settings
     image_size, cameras, max_steps, max_tries = s["image_size"], s["cameras"], s["max_steps"], s["max_tries"]
@@ -182,10 +139,9 @@ def _record_demos(tasks: list[str], episodes: int, staging: Path, settings: dict
     write_record(staging / DEMOS_META_FILE, record)
     bar = tqdm(total=len(tasks) * episodes, desc="demos", unit="ep", disable=not progress)
     seed_start = s["seed_start"]
-    bars_were_on = not datasets.are_progress_bars_disabled()
-    datasets.disable_progress_bars()  # save_episode's `Map` bar, once per episode, under ours
-    # spawned, not forked: MuJoCo's GL contexts and torch's threads do not survive a fork
-    pool = ProcessPoolExecutor(num_envs, mp_context=multiprocessing.get_context("spawn")) if num_envs > 1 else None
+    bars = contextlib.ExitStack()
+    bars.enter_context(quiet_dataset_bars())  # save_episode's `Map` bar, once per episode, under ours
+    pool = simulator_pool(num_envs)
     try:
         for task in tasks:
             entry = record["tasks"][task] = {"instruction": INSTRUCTIONS[task], "seeds": [], "episode_index": [],
@@ -225,8 +181,7 @@ def _record_demos(tasks: list[str], episodes: int, staging: Path, settings: dict
         if pool is not None:
             pool.shutdown(cancel_futures=True)
         bar.close()
-        if bars_were_on:
-            datasets.enable_progress_bars()
+        bars.close()
         dataset.finalize()
         write_record(staging / DEMOS_META_FILE, record)
     record["complete"] = True
