@@ -93,10 +93,12 @@ def test_a_placement_within_1_mm_of_an_init_state_is_that_init_state():
 def test_a_seed_gives_the_same_placement_in_the_same_and_a_new_env():
     task = _task()
     states = E.init_states(task)
-    a, b = E.make_env(task), E.make_env(task)
+    a, b = E.make_env(task, hard_reset=False), E.make_env(task)  # the recorder's resets, and the protocol's
     try:
         ld.place(a, 0)
         first = a.get_sim_state()
+        for _ in range(5):  # an episode moved things: the next reset must not remember it
+            a.step([0.5, 0.5, -0.5, 0, 0, 0.3, 1.0])
         columns = ld.object_columns(a.sim.model)
         assert len(columns) >= 15  # 5 objects' x, y, z, and the cabinet's and stove's joints
         ld.place(a, 1)

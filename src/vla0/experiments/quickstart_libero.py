@@ -38,7 +38,7 @@ class LiberoQuickstartConfig:
     model: str = ""  # "" = a tiny model built here; or a hub id / folder (e.g. Qwen/Qwen2.5-VL-3B-Instruct)
     suite: str = "libero_object"
     tasks: list[str] = field(default_factory=lambda: ["0", "3"])  # task indices (or names) of the suite
-    demos: int = 40  # expert demonstrations per task
+    demos: int = 30  # expert demonstrations per task
     episodes: int = 20  # evaluation episodes per task and policy: the benchmark's init states 0..N-1
     untrained_episodes: int = 5  # the untrained model plays every episode to the step limit: the slowest row
     image_size: int = 112  # each camera as the model sees it (and as the demos store it)
@@ -47,7 +47,7 @@ class LiberoQuickstartConfig:
     tile: bool = True
     horizon: int = 4
     bins: int = 1000
-    steps: int = 1000
+    steps: int = 800
     batch_size: int = 32
     lr: float = 1e-3
     warmup_steps: int = 100

@@ -241,7 +241,8 @@ def play_seed(env, task: LiberoTask, seed: int, states: np.ndarray, s: dict) -> 
 
 
 class Player:
-    """Plays seeds, keeping the last task's env (built in ~10 s; each reset rebuilds the simulation)."""
+    """Plays seeds, keeping the last task's env (built in seconds); its resets keep the loaded model
+    (``hard_reset=False``: a seed's placement is the same, the reset seconds faster)."""
 
     def __init__(self):
         self.task, self.env, self.states = None, None, None
@@ -249,7 +250,7 @@ class Player:
     def play(self, task: LiberoTask, seed: int, s: dict) -> tuple:
         if task != self.task:
             self.close()
-            self.env, self.states, self.task = make_env(task), init_states(task), task
+            self.env, self.states, self.task = make_env(task, hard_reset=False), init_states(task), task
         return play_seed(self.env, task, seed, self.states, s)
 
     def close(self) -> None:

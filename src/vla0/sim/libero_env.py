@@ -200,17 +200,21 @@ def init_states(task: LiberoTask) -> np.ndarray:  # [50, state size]
     return np.asarray(_benchmark(task.suite).get_task_init_states(task.index))
 
 
-def make_env(task: LiberoTask, cameras: bool = True):
+def make_env(task: LiberoTask, cameras: bool = True, hard_reset: bool = True):
     """The environment as every published LIBERO evaluation builds it (one per task). ``cameras=False``:
     the same simulation without a renderer (no images in its observations), for policies that look
-    at none: the physics, and so the episodes, are the same, at about a fifth of the step time."""
+    at none: the physics, and so the episodes, are the same, at about a fifth of the step time.
+    ``hard_reset=False``: ``reset()`` keeps the loaded model and only resets its state and places the
+    objects (seconds faster; what the demos use, not the protocol)."""
     import_libero()
     from libero.libero.envs import OffScreenRenderEnv
     from libero.libero.envs.env_wrapper import ControlEnv
 
     if not cameras:
-        return ControlEnv(bddl_file_name=task.bddl_file, has_offscreen_renderer=False, use_camera_obs=False)
-    return OffScreenRenderEnv(bddl_file_name=task.bddl_file, camera_heights=RESOLUTION, camera_widths=RESOLUTION)
+        return ControlEnv(bddl_file_name=task.bddl_file, has_offscreen_renderer=False, use_camera_obs=False,
+                          hard_reset=hard_reset)  # fmt: skip
+    return OffScreenRenderEnv(bddl_file_name=task.bddl_file, camera_heights=RESOLUTION, camera_widths=RESOLUTION,
+                              hard_reset=hard_reset)  # fmt: skip
 
 
 def fast_render(env) -> None:
