@@ -26,6 +26,7 @@ from vla0.config import ActionConfig, MaskingConfig, PolicyConfig, check_bins
 from vla0.errors import UserError, check_flags
 from vla0.policy.ensemble import EnsembleConfig, check_execute_steps
 from vla0.recipe.images import ImageConfig
+from vla0.sim.demos import end_with_parent
 from vla0.storage.folders import claim
 
 TINY = {"vocab_size": 512, "hidden_size": 128, "num_layers": 3, "num_heads": 4, "num_kv_heads": 2,
@@ -229,7 +230,6 @@ def play_baselines(cfg: QuickstartConfig, model: str, demos: Path, out: Path, po
 def quiet_child(log: Path) -> None:
     """This process writes to ``log``, runs at the lowest priority, and ends with its parent."""
     import os
-    import signal
     import sys
 
     fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
@@ -237,10 +237,7 @@ def quiet_child(log: Path) -> None:
         stream.flush()
         os.dup2(fd, target)
     os.nice(19)
-    if sys.platform.startswith("linux"):  # a parent killed with SIGKILL takes its helper with it
-        import ctypes
-
-        ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    end_with_parent()
 
 
 def start_baselines(cfg: QuickstartConfig, model: str, demos: Path, out: Path):

@@ -62,7 +62,7 @@ class LiberoQuickstartConfig:
     baselines_beside_training: bool = True  # untrained, goal-blind and expert rows in a low-priority process during training
     use_state: bool = False
     perturbations: list[str] = field(default_factory=lambda: list(PERTURBATIONS))  # LIBERO-PRO's; none = no robustness table
-    robustness_episodes: int = 10  # per task and perturbation
+    robustness_episodes: int = 5  # init states per task in each column of the robustness table
     threads: int = 1
     seed: int = 0
 

@@ -117,7 +117,19 @@ def simulator_pool(num_envs: int) -> ProcessPoolExecutor | None:
     forked: MuJoCo's GL contexts and torch's threads do not survive a fork."""
     if num_envs <= 1:
         return None
-    return ProcessPoolExecutor(num_envs, mp_context=multiprocessing.get_context("spawn"))
+    return ProcessPoolExecutor(num_envs, mp_context=multiprocessing.get_context("spawn"), initializer=end_with_parent)
+
+
+def end_with_parent() -> None:
+    """On Linux, this process gets SIGTERM when its parent dies: a recorder or quickstart killed with
+    SIGKILL takes its simulator processes with it instead of leaving them playing."""
+    import signal
+    import sys
+
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
 def played_in_order(pool: ProcessPoolExecutor | None, ahead_n: int, play: Callable,
