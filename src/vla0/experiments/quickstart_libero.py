@@ -47,7 +47,7 @@ class LiberoQuickstartConfig:
     tile: bool = True
     horizon: int = 4
     bins: int = 1000
-    steps: int = 800
+    steps: int = 1000
     batch_size: int = 32
     lr: float = 1e-3
     warmup_steps: int = 100

@@ -24,6 +24,7 @@ OPEN, CLOSE = -1.0, 1.0
 # eef orientation pointing down, fingers closing along world y (the Panda's rest pose in LIBERO)
 DOWN = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 MAX_GRIP_WIDTH = 0.075  # wider than this along both horizontal axes: grasped by its rim (bowls)
+NO_TURN_WIDTH = 0.066  # an object at most this wide along the fingers' axis is grasped without turning
 RIM_DEPTH = 0.015  # how far below a rim the fingers close
 RIM_IN = 0.005  # the rim wall this far inside the outer edge
 DROP = 0.025  # the object's bottom this high above its target when released
@@ -163,7 +164,11 @@ class PickPlace:
         top, bottom = box["hi"][2], box["lo"][2]
         centre = box["centre"].copy()
         if min(w0, w1) <= MAX_GRIP_WIDTH:
-            axis = a0 if w0 <= w1 else a1
+            # no turn of the wrist where the object fits across the fingers as they are (cans, bottles):
+            # closing along world y, else x, else across the object's narrow side
+            across = lambda d: abs(a0 @ d) * w0 + abs(a1 @ d) * w1  # noqa: E731
+            axis = next((d for d in (np.array([0.0, 1.0]), np.array([1.0, 0.0])) if across(d) <= NO_TURN_WIDTH),
+                        a0 if w0 <= w1 else a1)  # fmt: skip
             height = top - bottom
             z = top - min(0.03, height / 2) if height > 0.06 else max(centre[2], bottom + 0.015)
             point = np.array([centre[0], centre[1], z])
