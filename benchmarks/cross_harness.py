@@ -7,9 +7,12 @@
 Both harnesses build one ``OffScreenRenderEnv`` per task seeded once with 7, play init state i as
 episode i after 10 settle steps, stop at the suite's step limit or at ``done``, and show the policy
 the same upright 256x256 pixels (docs/vla-eval.md, "Where the two harnesses' LIBERO protocols
-differ"); decoding is greedy, so every episode must end the same way in both. vla0's side renders
-as the protocol does (no ``--fast-render``), as vla-eval's does. Prints one markdown row per
-episode and the totals; exits 1 when an episode differs.
+differ"); decoding is greedy, so every episode must end the same way in both. Both render as the
+protocol does, or with ``--fast-render`` both without MSAA, shadows and reflections (for a policy
+trained on such frames, as the LIBERO quickstart's is): vla0's runner by its own flag, vla-eval's
+benchmark, which runs in this process, by LIBERO's ``OffScreenRenderEnv.reset`` wrapped to call
+``vla0.sim.libero_env.fast_render`` after every reset. Prints one markdown row per episode and the
+totals; exits 1 when an episode differs.
 """
 
 from __future__ import annotations
@@ -31,12 +34,29 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 LIBERO = "vla_eval.benchmarks.libero.benchmark:LIBEROBenchmark"
 
 
-def vla0_side(policy: str, suite: str, tasks: list[int], episodes: int, out: Path, decode: str) -> dict:
+def fast_render_everywhere() -> None:
+    """Every LIBERO env of this process renders fast after each reset (vla-eval's benchmark's too)."""
+    from vla0.sim.libero_env import fast_render, import_libero
+
+    import_libero()
+    from libero.libero.envs import OffScreenRenderEnv
+
+    reset = OffScreenRenderEnv.reset
+
+    def fast_reset(self):
+        obs = reset(self)
+        fast_render(self)
+        return obs
+
+    OffScreenRenderEnv.reset = fast_reset
+
+
+def vla0_side(policy: str, suite: str, tasks: list[int], episodes: int, out: Path, decode: str, fast: bool) -> dict:
     from vla0.policy.local import Policy
     from vla0.sim import libero
 
     libero.run(Policy.from_pretrained(policy, device="cpu", decode=decode), [suite], tasks=tasks, episodes=episodes,
-               out_dir=out, progress=False)  # fmt: skip
+               out_dir=out, progress=False, fast_render=fast)  # fmt: skip
     by_name = {t.name: t.index for t in libero.resolve_tasks([suite], tasks)}
     rows = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
     return {(by_name[r["task"]], r["episode"]): (bool(r["success"]), int(r["steps"])) for r in rows}
@@ -79,11 +99,15 @@ def main() -> int:
     p.add_argument("--tasks", default="0,3")
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--decode", default="greedy")
+    p.add_argument("--fast-render", action="store_true", help="both harnesses render without MSAA, shadows, reflections")
     args = p.parse_args()
+    if args.fast_render:
+        fast_render_everywhere()
     tasks = [int(t) for t in args.tasks.split(",")]
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.time()
-        ours = vla0_side(args.policy, args.suite, tasks, args.episodes, Path(tmp) / "vla0", args.decode)
+        ours = vla0_side(args.policy, args.suite, tasks, args.episodes, Path(tmp) / "vla0", args.decode,
+                         args.fast_render)  # fmt: skip
         t1 = time.time()
         theirs = vla_eval_side(args.policy, args.suite, tasks, args.episodes, args.decode)
         t2 = time.time()

@@ -220,14 +220,15 @@ def evaluate_all(cfg: LiberoQuickstartConfig, ckpt: Path, model: str, demos: Pat
     from vla0.sim.identity import checkpoint_identity
 
     trained = Policy.from_pretrained(ckpt, device="cpu", decode=cfg.decode)
+    # the trained row first, at full priority, while the helper (lowest priority) finishes the baselines
+    summaries = {"trained": evaluate(cfg, "trained", trained, checkpoint_identity(ckpt), out, num_envs=cfg.num_envs)}
     if helper is not None:
         if helper.is_alive():
             log("waiting for the baselines' process to finish")
         helper.join()
-    rows = {"trained": (trained, checkpoint_identity(ckpt))}
-    rows.update(baselines(cfg, model, demos, PolicyConfig.from_dict(trained.config.to_dict())))
-    return {name: evaluate(cfg, name, policy, identity, out, num_envs=cfg.num_envs)
-            for name, (policy, identity) in rows.items()}  # fmt: skip
+    for name, (policy, identity) in baselines(cfg, model, demos, PolicyConfig.from_dict(trained.config.to_dict())).items():
+        summaries[name] = evaluate(cfg, name, policy, identity, out, num_envs=cfg.num_envs)
+    return summaries
 
 
 def evaluate_robustness(cfg: LiberoQuickstartConfig, ckpt: Path, out: Path) -> dict:

@@ -36,7 +36,6 @@ from vla0.sim.counters import decode_rates
 from vla0.sim.episode import WorkItem
 from vla0.sim.identity import policy_identity
 from vla0.sim.merge import merge_folders
-from vla0.sim.replay import ReplayPolicy, episode_actions
 from vla0.sim.metaworld_env import (
     ACTION_DIM,
     DEFAULT_CAMERAS,
@@ -48,6 +47,7 @@ from vla0.sim.metaworld_env import (
     camera_names,
     check_tasks,
 )
+from vla0.sim.replay import ReplayPolicy, episode_actions
 from vla0.sim.results import write_results
 from vla0.sim.runner import run_episodes
 from vla0.sim.shards import check_shard

@@ -6,9 +6,9 @@
 
 from __future__ import annotations
 
-import numpy as np
-
 from pathlib import Path
+
+import numpy as np
 
 from vla0.policy.ensemble import EnsembleConfig
 from vla0.policy.stream import ChunkPolicy
