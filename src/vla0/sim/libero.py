@@ -230,7 +230,7 @@ class LiberoSim:
 
     def __init__(self, fast: bool, seed_every_episode: bool, env_factory=None, cameras: bool = True):
         self.fast, self.seed_every_episode = fast, seed_every_episode
-        self.env_factory = env_factory or functools.partial(make_env, cameras=cameras)
+        self.env_factory = env_factory or (make_env if cameras else functools.partial(make_env, cameras=False))
         self._states: dict[tuple[str, int], np.ndarray] = {}
         # seeded once per task, an episode follows from those before it in its env: a task's
         # episodes then stay in one worker, in order, under num_envs > 1
