@@ -215,24 +215,25 @@ def evaluate(cfg: QuickstartConfig, name: str, policy, identity: dict, demos: Pa
                   policy_per_env=not cfg.model)  # fmt: skip
 
 
-def play_baselines(cfg: QuickstartConfig, model: str, demos: Path, out: Path, policy_config: dict, log: Path) -> None:
+def play_baselines(cfg: QuickstartConfig, model: str, demos: Path, out: Path, policy_config: dict,
+                   log_file: Path) -> None:  # fmt: skip
     """The baseline rows, in a process of their own beside the training (``start_baselines``):
     lowest CPU priority, so that training keeps its core and they take what it leaves idle
     (one thread, one simulator; the same episodes as --num-envs N). Output goes to ``log``."""
     import torch
 
-    quiet_child(log)
+    quiet_child(log_file)
     torch.set_num_threads(cfg.threads)
     for name, (policy, identity) in baselines(cfg, model, demos, PolicyConfig.from_dict(policy_config)).items():
         evaluate(cfg, name, policy, identity, demos, out, num_envs=1, progress=False)
 
 
-def quiet_child(log: Path) -> None:
-    """This process writes to ``log``, runs at the lowest priority, and ends with its parent."""
+def quiet_child(log_file: Path) -> None:
+    """This process writes to ``log_file``, runs at the lowest priority, and ends with its parent."""
     import os
     import sys
 
-    fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    fd = os.open(log_file, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
     for stream, target in ((sys.stdout, 1), (sys.stderr, 2)):
         stream.flush()
         os.dup2(fd, target)
@@ -251,12 +252,12 @@ def start_baselines(cfg: QuickstartConfig, model: str, demos: Path, out: Path):
     if finished_training(cfg, out) is not None:
         return None  # no training to sit beside: they are played (or read back) after it, at full speed
     policy_config = policy_from_dataset(run_config(cfg, model, demos, out)).to_dict()
-    log = out / "eval" / "baselines.log"
-    log.parent.mkdir(parents=True, exist_ok=True)
+    log_file = out / "eval" / "baselines.log"
+    log_file.parent.mkdir(parents=True, exist_ok=True)
     names = ("untrained, " if cfg.untrained_episodes else "") + "goal-blind, expert"
-    log(f"evaluating the baselines ({names}) beside the training; their output: {log}")
+    log(f"evaluating the baselines ({names}) beside the training; their output: {log_file}")
     process = multiprocessing.get_context("spawn").Process(
-        target=play_baselines, args=(cfg, model, demos, out, policy_config, log), daemon=True)
+        target=play_baselines, args=(cfg, model, demos, out, policy_config, log_file), daemon=True)
     process.start()
     return process
 
