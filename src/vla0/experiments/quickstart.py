@@ -160,7 +160,7 @@ def run_config(cfg: QuickstartConfig, model: str, demos: Path, out: Path):
     )
 
 
-def finished_training(cfg: QuickstartConfig, out: Path) -> Path | None:
+def finished_training(cfg, out: Path) -> Path | None:
     """The final checkpoint of OUT/train if its training is complete."""
     from vla0.train.loop import last_checkpoint
 
@@ -168,13 +168,15 @@ def finished_training(cfg: QuickstartConfig, out: Path) -> Path | None:
     return done if done is not None and done.name == f"step_{cfg.steps:06d}" else None
 
 
-def train_policy(cfg: QuickstartConfig, model: str, demos: Path, out: Path) -> Path:
+def train_policy(cfg, model: str, demos: Path, out: Path, make_run_config=None) -> Path:
+    """Train OUT/train to ``cfg.steps`` (or resume it); ``make_run_config`` (default ``run_config``)
+    gives the run's configuration: the LIBERO quickstart passes its own."""
     from vla0.train.loop import last_checkpoint, train
 
     done = finished_training(cfg, out)
     if done is not None:
         return done
-    run = run_config(cfg, model, demos, out)
+    run = (make_run_config or run_config)(cfg, model, demos, out)
     log(f"training {cfg.steps} steps at batch {cfg.batch_size} (lr {cfg.lr}, H={cfg.horizon}, B={cfg.bins})")
     return train(run, resume=last_checkpoint(out / "train") is not None)
 

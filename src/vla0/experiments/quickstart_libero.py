@@ -24,7 +24,15 @@ from pathlib import Path
 
 from vla0.config import ActionConfig, MaskingConfig, PolicyConfig, check_bins
 from vla0.errors import UserError, check_flags
-from vla0.experiments.quickstart import build_model, claim_folder, log, quiet_child, validation_metrics
+from vla0.experiments.quickstart import (
+    build_model,
+    claim_folder,
+    finished_training,
+    log,
+    quiet_child,
+    validation_metrics,
+)
+from vla0.experiments.quickstart import train_policy as train_run
 from vla0.policy.ensemble import EnsembleConfig, check_execute_steps
 from vla0.recipe.images import ImageConfig
 
@@ -135,21 +143,8 @@ def run_config(cfg: LiberoQuickstartConfig, model: str, demos: Path, out: Path):
     )
 
 
-def finished_training(cfg: LiberoQuickstartConfig, out: Path) -> Path | None:
-    from vla0.train.loop import last_checkpoint
-
-    done = last_checkpoint(out / "train")
-    return done if done is not None and done.name == f"step_{cfg.steps:06d}" else None
-
-
 def train_policy(cfg: LiberoQuickstartConfig, model: str, demos: Path, out: Path) -> Path:
-    from vla0.train.loop import last_checkpoint, train
-
-    done = finished_training(cfg, out)
-    if done is not None:
-        return done
-    log(f"training {cfg.steps} steps at batch {cfg.batch_size} (lr {cfg.lr}, H={cfg.horizon}, B={cfg.bins})")
-    return train(run_config(cfg, model, demos, out), resume=last_checkpoint(out / "train") is not None)
+    return train_run(cfg, model, demos, out, make_run_config=run_config)
 
 
 def baselines(cfg: LiberoQuickstartConfig, model: str, demos: Path, policy_config: PolicyConfig) -> dict[str, tuple]:
