@@ -97,6 +97,9 @@ def add_libero_parser(simulators) -> None:
     p.add_argument("--num-envs", type=int, default=1,
                    help="simulator processes playing seeds at once; the same dataset as 1, about N times "
                         "faster on N free cores (default %(default)s)")
+    p.add_argument("--noise", type=float, default=0.0,
+                   help="std of a Gaussian push on each executed action's translation, the expert's own action "
+                        "recorded (DART: demos of coming back to the path; default %(default)s, none)")  # fmt: skip
     p.add_argument("--repo-id", default=ld.REPO_ID, help="dataset name recorded in its metadata (default %(default)s)")
     p.set_defaults(func=run_libero)
 
@@ -111,7 +114,7 @@ def run_libero(args) -> int:
     record = generate_demos(args.suite, args.tasks, args.episodes, args.out, seed_start=args.seed_start,
                             image_size=args.image_size, video=args.video, max_steps=args.max_steps,
                             max_tries=args.max_tries, fast_render=args.fast_render, repo_id=args.repo_id,
-                            num_envs=args.num_envs)  # fmt: skip
+                            num_envs=args.num_envs, noise=args.noise)  # fmt: skip
     for name, entry in record["tasks"].items():
         seeds = entry["seeds"]
         print(f"{entry['suite']}[{entry['task_index']}] {name}: {len(seeds)} episodes (seeds {seeds[0]}..{seeds[-1]}), "

@@ -44,9 +44,10 @@ PERTURBATIONS = ["swap", "object", "lan", "task"]  # LIBERO-PRO's, as the instal
 class LiberoQuickstartConfig:
     out: str = "quickstart-libero"
     model: str = ""  # "" = a tiny model built here; or a hub id / folder (e.g. Qwen/Qwen2.5-VL-3B-Instruct)
-    suite: str = "libero_object"
-    tasks: list[str] = field(default_factory=lambda: ["0", "3"])  # task indices (or names) of the suite
+    suite: str = "libero_goal"
+    tasks: list[str] = field(default_factory=lambda: ["6", "9"])  # task indices (or names) of the suite
     demos: int = 30  # expert demonstrations per task
+    noise: float = 0.3  # the demos' pushes off the expert's path (`vla0 demos libero --noise`): recoveries to learn
     episodes: int = 20  # evaluation episodes per task and policy: the benchmark's init states 0..N-1
     untrained_episodes: int = 5  # the untrained model plays every episode to the step limit: the slowest row
     image_size: int = 112  # each camera as the model sees it (and as the demos store it)
@@ -82,6 +83,8 @@ class LiberoQuickstartConfig:
                                     0: ("untrained_episodes", "videos", "warmup_steps", "num_workers", "max_steps",
                                         "robustness_episodes")},
                     positive=("lr",))  # fmt: skip
+        if not 0 <= self.noise <= 1:
+            raise UserError(f"--noise must be in 0..1 (a fraction of the action's range), got {self.noise}")
         check_execute_steps(self.execute_steps, self.horizon, ("--execute-steps", "--horizon"))
         check_bins(self.bins, "--bins")
         from vla0.model.decode import DECODES, check_choice
@@ -114,7 +117,7 @@ def make_demos(cfg: LiberoQuickstartConfig, out: Path) -> Path:
     if not (folder / "meta" / "info.json").is_file():
         log(f"recording {cfg.demos} expert demonstrations per task of {cfg.suite}: {', '.join(cfg.tasks)}")
     generate_demos(cfg.suite, [t.index for t in chosen_tasks(cfg)], cfg.demos, folder, image_size=cfg.image_size,
-                   fast_render=cfg.fast_render, num_envs=cfg.num_envs)  # fmt: skip
+                   fast_render=cfg.fast_render, num_envs=cfg.num_envs, noise=cfg.noise)  # fmt: skip
     return folder
 
 

@@ -101,6 +101,7 @@ REPO_ID = "vla0/libero-demos"
 ROBOT_TYPE = "panda"
 ROBOT_JOINTS = ("robot0_", "gripper0_")  # robosuite's prefixes of the arm's and the gripper's joints
 CHECKPOINTS = "checkpoint"  # OUT.partial/checkpoint
+NOISE_DIMS = slice(0, 3)  # --noise pushes the executed action's translation; rotation and gripper as the expert's
 STATE_NAMES = ["x", "y", "z", "axis_angle1", "axis_angle2", "axis_angle3", "gripper", "gripper"]
 ACTION_NAMES = ["x", "y", "z", "axis_angle1", "axis_angle2", "axis_angle3", "gripper"]
 CAMERAS = {"observation.images.image": "image", "observation.images.image2": "wrist_image"}
@@ -119,14 +120,19 @@ def features(image_size: int, video: bool) -> dict:
 def generate_demos(suite: str, tasks: str | Sequence | None, episodes: int, out_dir: str | Path, *,
                    seed_start: int = DEMO_SEED_START, image_size: int = DEFAULT_IMAGE_SIZE, video: bool = False,
                    max_steps: int | None = None, max_tries: int | None = None, fast_render: bool = False,
-                   repo_id: str = REPO_ID, progress: bool = True, num_envs: int = 1) -> dict:
+                   repo_id: str = REPO_ID, progress: bool = True, num_envs: int = 1, noise: float = 0.0) -> dict:
     """Record ``episodes`` successful expert episodes of each task of ``suite`` (``tasks``: indices
     or names as ``vla0 eval libero --tasks`` takes them; None: all) as a LeRobot v3.0 dataset in
     ``out_dir``; return the record also written to ``meta/vla0_demos.json``. ``max_steps``: the
     suite's step limit by default. ``fast_render``: no MSAA, shadows, reflections (faster; the
     images differ slightly from the protocol's). The same call after a kill resumes; on a
-    finished ``out_dir`` it returns at once; other settings are refused, naming the first."""
+    finished ``out_dir`` it returns at once; other settings are refused, naming the first.
+    ``noise``: the standard deviation of a Gaussian added to the translation of each executed action
+    (``NOISE_DIMS``; the recorded action is the expert's own, from the state reached): the demos then
+    show how the expert comes back from being pushed off its path (DART, Laskey et al. 2017)."""
     check_counts(episodes, num_envs)
+    if not 0 <= noise <= 1:
+        raise UserError(f"--noise must be in 0..1 (a fraction of the action's range), got {noise}")
     if not MIN_IMAGE_SIZE <= image_size <= RESOLUTION:
         raise UserError(f"--image-size must be in {MIN_IMAGE_SIZE}..{RESOLUTION} (LIBERO renders "
                         f"{RESOLUTION}x{RESOLUTION}; smaller frames are resized from it), got {image_size}")  # fmt: skip
@@ -144,6 +150,8 @@ def generate_demos(suite: str, tasks: str | Sequence | None, episodes: int, out_
     settings = {"suite": suite, "tasks": [t.index for t in chosen], "episodes": episodes, "seed_start": seed_start,
                 "image_size": image_size, "video": video, "max_steps": limit, "max_tries": max_tries,
                 "fast_render": fast_render, "repo_id": repo_id}  # fmt: skip
+    if noise:  # absent when off: the folders recorded before it stay the same settings
+        settings["noise"] = noise
     return build_demos(Path(out_dir), settings, "vla0 demos libero",
                        lambda staging: _record(chosen, staging, settings, progress, num_envs))
 
@@ -229,11 +237,15 @@ def play_seed(env, task: LiberoTask, seed: int, states: np.ndarray, s: dict) -> 
     expert = libero_expert.LiberoExpert(env)  # looked up here: tests replace it
     expert.reset()
     frames, size = [], s["image_size"]
+    noise, rng = s.get("noise", 0.0), np.random.default_rng(seed)  # the seed's own pushes: reproducible
     for step in range(1, s["max_steps"] + 1):
         obs = observation(raw, task.instruction)
         action = env_action(expert.act(raw))
         frames.append((resize(obs[IMAGES]["image"], size), resize(obs[IMAGES]["wrist_image"], size),
                        obs[STATE].astype(np.float32), np.asarray(action, dtype=np.float32)))  # fmt: skip
+        if noise:
+            action = np.array(action, dtype=np.float64)
+            action[NOISE_DIMS] = np.clip(action[NOISE_DIMS] + rng.normal(0.0, noise, 3), -1.0, 1.0)
         raw, _, done, _ = env.step(action)
         if done or env.check_success():
             return OK, step, frames, None
