@@ -58,6 +58,9 @@ def _files(folder: Path) -> dict:
     (["--suite", SUITE, "--num-envs", "0"], "--num-envs must be >= 1, got 0"),
     (["--suite", SUITE, "--max-steps", "0"], "--max-steps must be in 1..990, got 0"),
     (["--suite", "libero_goal", "--tasks", "0"], "the scripted LIBERO expert has no primitive for the goal of libero_goal[0]"),
+    (["--suite", SUITE, "--noise", "1.5"], "--noise must be in 0..1"),
+    (["--suite", SUITE, "--noise", "-0.1"], "--noise must be in 0..1"),
+    (["--suite", SUITE, "--noise", "nan"], "--noise must be in 0..1"),
 ])  # fmt: skip
 def test_bad_input_is_one_line(argv, message, tmp_path, capsys):
     flags = {"--episodes": "1", "--out": str(tmp_path / "d"), **dict(zip(argv[::2], argv[1::2]))}
@@ -115,6 +118,31 @@ def test_a_seed_gives_the_same_placement_in_the_same_and_a_new_env():
     finally:
         a.close()
         b.close()
+
+
+@pytest.mark.slow
+def test_noise_pushes_the_executed_translation_and_records_the_experts_action(monkeypatch):
+    """DART: the env steps the expert's action plus a push on x, y, z; the dataset keeps the
+    expert's action at the state the push led to; a seed's pushes are the same every time."""
+    task = _task()
+    env, executed = E.make_env(task, hard_reset=False), []
+    step = env.step
+    monkeypatch.setattr(env, "step", lambda a: executed.append(np.array(a, dtype=np.float64)) or step(a))
+    settings = {"max_steps": 300, "image_size": 16, "fast_render": True}  # frames only of a success
+    try:
+        runs = []
+        for noise in (0.0, 0.3, 0.3):
+            executed.clear()
+            _, _, frames, _ = ld.play_seed(env, task, 0, np.zeros((0, 1)), {**settings, "noise": noise})
+            runs.append((np.stack([f[2] for f in frames]), np.stack([f[3] for f in frames]),
+                         np.stack(executed[-len(frames):])))  # fmt: skip
+    finally:
+        env.close()
+    (s0, a0, x0), (s1, a1, x1), (s2, a2, x2) = runs
+    assert np.allclose(a0, x0)  # no noise: the recorded action is the executed one
+    assert np.allclose(a1[:, 3:], x1[:, 3:]) and not np.allclose(a1[:, :3], x1[:, :3])  # rotation, gripper: the expert's
+    assert np.abs(s1[-1, :3] - s0[-1, :3]).max() > 1e-3  # the pushes moved the arm off the unpushed path
+    assert np.array_equal(s1, s2) and np.array_equal(a1, a2)  # reproducible per seed
 
 
 @pytest.mark.slow
