@@ -164,8 +164,8 @@ def part_a(args) -> str:
 
 def part_b(args) -> str:
     from vla0.keys import IMAGES, INSTRUCTION
-    from vla0.policy.ensemble import EnsembleConfig
     from vla0.policy.local import Policy
+    from vla0.recipe.ensemble import EnsembleConfig
     from vla0.sim import metaworld as mw
 
     ensemble = EnsembleConfig(mode="v1", execute_steps=1, max_chunks=8)

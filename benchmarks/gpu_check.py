@@ -113,7 +113,7 @@ def real_shapes(layers: int, device: str):
 
 def policy_config(s: Setup, model: str):
     from vla0.config import ActionConfig, PolicyConfig
-    from vla0.policy.ensemble import EnsembleConfig
+    from vla0.recipe.ensemble import EnsembleConfig
     from vla0.recipe.images import ImageConfig
 
     return PolicyConfig(model=model, action=ActionConfig(s.horizon, s.bins, [-1.0] * DIMS, [1.0] * DIMS),

@@ -14,7 +14,7 @@ import pytest  # noqa: E402
 import vla_eval  # noqa: E402
 
 from vla0.integrations.vla_eval import VLA0ModelServer  # noqa: E402
-from vla0.policy.ensemble import EnsembleConfig  # noqa: E402
+from vla0.recipe.ensemble import EnsembleConfig  # noqa: E402
 from vla0.sim import libero  # noqa: E402
 from vla0.sim.libero_policies import ExpertPolicy  # noqa: E402
 from vla0.sim.replay import ReplayPolicy  # noqa: E402

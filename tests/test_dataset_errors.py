@@ -115,8 +115,8 @@ def test_lerobot_refusing_old_data_gives_the_conversion_message(good, tmp_path, 
 BAD_FIELDS = [
     ({"num_workers": -1}, r"--data\.num-workers must be >= 0, got -1"),
     ({"val_episodes": -2}, r"--data\.val-episodes must be >= 0, got -2"),
-    ({"video_backend": "ffmpeg"}, r"--data\.video-backend must be one of pyav, torchcodec, got 'ffmpeg'"),
-    ({"keys": "physical-intelligence/libero"}, r"--data\.keys must be one of auto, lerobot, lerobot/libero, got"),
+    ({"video_backend": "ffmpeg"}, r"--data\.video-backend must be one of pyav, torchcodec; got 'ffmpeg'"),
+    ({"keys": "physical-intelligence/libero"}, r"--data\.keys must be one of auto, lerobot, lerobot/libero; got"),
 ]
 
 

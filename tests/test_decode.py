@@ -22,8 +22,8 @@ from vla0.model.decode import (
     shifted_draft,
 )
 from vla0.model.vlm import AllowedTokens, VLA0Model
-from vla0.policy.ensemble import EnsembleConfig
 from vla0.policy.local import Policy
+from vla0.recipe.ensemble import EnsembleConfig
 
 H, D, BINS, EPISODE = TRAJECTORY  # the trained policy's chunk: 12 numbers; 8 observations
 
@@ -240,7 +240,7 @@ def test_constraint_is_saved_with_the_checkpoint_and_old_ones_load_as_tokens(tra
         make_constraint("x", ActionTokens.from_chat(model.chat), 4, 10)
     from argparse import Namespace
 
-    from vla0.policy.loading import load_checkpoint
+    from vla0.cli.loading import load_checkpoint
 
     flags = Namespace(ensemble=None, execute_steps=None, max_chunks=None, decode="speculative", constraint=None)
     policy, identity = load_checkpoint(tmp_path / "ckpt", flags, device="cpu")

@@ -69,7 +69,7 @@ def test_serve_refuses_bad_input_in_one_line_before_loading_weights(folders, fla
     def no_loading(*args, **kwargs):
         raise AssertionError("vla0 serve loaded the weights before refusing a bad flag")
 
-    monkeypatch.setattr("vla0.policy.loading.load_checkpoint", no_loading)
+    monkeypatch.setattr("vla0.cli.loading.load_checkpoint", no_loading)
     with _taken_port() as taken:
         fill = {"d": str(folders), "port": str(taken.getsockname()[1])}
         flags = [f.format(**fill) for f in flags]

@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from vla0.policy.ensemble import ActionEnsembler, EnsembleConfig
+from vla0.errors import UserError
+from vla0.recipe.ensemble import ActionEnsembler, EnsembleConfig
 
 
 def chunk(values):
@@ -73,7 +74,7 @@ def test_none_mode_and_reset():
 
 
 def test_bad_config_rejected():
-    with pytest.raises(ValueError, match="mode"):
+    with pytest.raises(UserError, match="^ensemble mode must be one of none, v1, v2, act; got 'mean'$"):
         EnsembleConfig(mode="mean")
     with pytest.raises(ValueError):
         EnsembleConfig(execute_steps=0)

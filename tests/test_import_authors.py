@@ -402,7 +402,7 @@ def test_the_release_config_on_the_real_qwen_vocabulary_gives_the_trained_prompt
     min = max = 224 * 224 * 2)."""
     from transformers import AutoProcessor
 
-    from vla0.recipe.encoder import SampleEncoder
+    from vla0.model.encoder import SampleEncoder
 
     opts = "IMAGE.crop_img:0.875:IMAGE.img_size:224:IMAGE.cam_list:('3p1','3p2')"  # the release's, verbatim
     cfg = yacs_config({"horizon": 8, "num_bins_actions": 1000, "rgb_img_size": "224,224"}, cfg_opts=opts)

@@ -158,7 +158,7 @@ BAD_CHECKPOINTS = [
     ("tile a number", _set("images", "tile", 1), r"PolicyConfig.images.tile must be true or false, got 1"),
     ("low a string", _set("action", "low", "0"), r"action.low must be a list of a number or null"),
     ("cameras with a number", _set("images", "cameras", ["image", 3]), r"images.cameras must be a list of a string"),
-    ("ensemble mode unknown", _set("ensemble", "mode", "avg"), r"PolicyConfig.ensemble: ensemble mode must be one of"),
+    ("ensemble mode unknown", _set("ensemble", "mode", "avg"), r"vla0_config.json: ensemble mode must be one of none, v1, v2, act; got 'avg'"),
     ("action not a mapping", _edit_json("vla0_config.json", lambda d: d.__setitem__("action", [8])), "PolicyConfig.action must be a mapping"),
     ("truncated tokenizer.json", lambda f: (f / "tokenizer.json").write_text('{"model": {"vocab'), r"ckpt/tokenizer.json is not valid JSON"),
     ("binary preprocessor_config", lambda f: (f / "preprocessor_config.json").write_bytes(b"\xff\xfe"),
@@ -206,7 +206,7 @@ def test_instruction_longer_than_the_model_positions_is_refused(tiny_model):
 
 
 def test_prompt_limit_is_capped_where_the_model_has_many_positions(tiny_model):
-    from vla0.recipe.encoder import MAX_SEQUENCE_TOKENS, SampleEncoder
+    from vla0.model.encoder import MAX_SEQUENCE_TOKENS, SampleEncoder
 
     assert tiny_model.encoder.max_tokens == 4096  # the tiny model's max_position_embeddings
     enc = SampleEncoder(tiny_model.processor, tiny_model.config, max_positions=128_000)  # Qwen2.5-VL-3B's
@@ -226,8 +226,8 @@ def test_state_of_the_wrong_size_names_the_state(tiny_model_dir):
 
 
 def test_execute_steps_beyond_the_horizon_is_refused(tiny_model):
-    from vla0.policy.ensemble import EnsembleConfig
     from vla0.policy.local import Policy
+    from vla0.recipe.ensemble import EnsembleConfig
 
     with pytest.raises(UserError, match=r"execute_steps 5 is more than the 4 actions a call predicts \(horizon\)"):
         Policy(tiny_model, EnsembleConfig(execute_steps=5))
@@ -245,7 +245,7 @@ def _own_copy(processor):
 
 def test_libero_prompt_labels_the_tiled_image_picture_1(processor):
     from vla0.config import libero_policy
-    from vla0.recipe.encoder import SampleEncoder
+    from vla0.model.encoder import SampleEncoder
 
     cfg = libero_policy()
     cfg.action.low, cfg.action.high = [-1.0] * 7, [1.0] * 7
@@ -255,7 +255,7 @@ def test_libero_prompt_labels_the_tiled_image_picture_1(processor):
 
 
 def test_image_size_rule_comes_from_the_processor(processor):
-    from vla0.recipe.encoder import SampleEncoder
+    from vla0.model.encoder import SampleEncoder
 
     cfg = make_policy_config("unused", size=100)
     with pytest.raises(UserError, match=r"image size 100x200 does not fit Qwen2_5_VLProcessor: sides must be "
@@ -265,7 +265,7 @@ def test_image_size_rule_comes_from_the_processor(processor):
 
 def test_pinning_sets_the_qwen_pixel_budget(processor):
     """transformers 5 keeps ``size`` as a SizeDict (not a dict): the budget must still be set."""
-    from vla0.recipe.encoder import SampleEncoder
+    from vla0.model.encoder import SampleEncoder
 
     p = _own_copy(processor)
     SampleEncoder(p, make_policy_config("unused", size=56))  # tiled: 56 x 112

@@ -104,8 +104,8 @@ def test_a_new_episode_or_batch_size_starts_fresh_streams(folder):
 
 def test_an_episode_stream_uses_each_chunk_once():
     """A stream given no new chunk refuses to act rather than replay its last one."""
-    from vla0.policy.ensemble import EnsembleConfig
     from vla0.policy.stream import EpisodeStream
+    from vla0.recipe.ensemble import EnsembleConfig
 
     stream = EpisodeStream(EnsembleConfig(mode="none", execute_steps=1))
     stream.give(np.arange(6.0).reshape(2, 3), "0 1 2 3 4 5")

@@ -401,7 +401,7 @@ def test_cli_zero_policy_shards_and_merge(tmp_path, capsys, monkeypatch):
 
 def test_cli_runs_a_vla0_checkpoint(tiny_model, tmp_path, monkeypatch, capsys):
     """The checkpoint's own ensembling is used unless a flag overrides it (as in eval metaworld)."""
-    from vla0.policy.ensemble import EnsembleConfig
+    from vla0.recipe.ensemble import EnsembleConfig
 
     saved = tiny_model.config.ensemble
     tiny_model.config.ensemble = EnsembleConfig(mode="none", execute_steps=2, max_chunks=3)

@@ -430,8 +430,8 @@ def test_a_rollout_renders_only_the_observations_a_model_call_reads():
     """Rendering is most of a step's time: between model calls (``execute_steps`` 2) the env is
     stepped without images, which changes nothing in the episode."""
     from vla0.keys import IMAGES
-    from vla0.policy.ensemble import EnsembleConfig
     from vla0.policy.stream import ChunkPolicy
+    from vla0.recipe.ensemble import EnsembleConfig
 
     class Circle(ChunkPolicy):  # the same actions whatever it sees; records what it was shown
         def __init__(self):

@@ -1,5 +1,6 @@
-"""vla0 0.1's module names (the flat layout) still import for a release, give the objects of the
-modules they moved to, and say where with a DeprecationWarning; the public names warn nothing."""
+"""vla0 0.1's module names (the flat layout, and the modules moved since) still import for a release,
+give the objects of the modules they moved to, and say where with a DeprecationWarning; the public
+names warn nothing."""
 
 import subprocess
 import sys
@@ -15,6 +16,11 @@ OLD = [  # (the import a 0.1 script has, the module its name now lives in)
     ("from vla0.model import VLA0Model", "vla0.model.vlm"),
     ("from vla0.train import RunConfig", "vla0.train.loop"),
     ("from vla0.policy import ZeroPolicy", "vla0.policy.local"),
+    # moved since, to keep the folders in layers (docs/extending.md)
+    ("from vla0.policy.ensemble import EnsembleConfig", "vla0.recipe.ensemble"),
+    ("from vla0.recipe.encoder import SampleEncoder", "vla0.model.encoder"),
+    ("from vla0.policy.loading import load_checkpoint", "vla0.cli.loading"),
+    ("from vla0.ensemble import ActionEnsembler", "vla0.recipe.ensemble"),
 ]
 
 

@@ -65,7 +65,7 @@ def test_published_config_builds_the_published_architecture():
 def test_published_processor_settings_and_token_ids(tokenizer):
     from PIL import Image
 
-    from vla0.recipe.encoder import pin_image_size
+    from vla0.model.encoder import pin_image_size
 
     processor = build_qwen25_vl_3b_processor(tokenizer)
     ip = processor.image_processor

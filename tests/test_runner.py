@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from vla0.errors import UserError
-from vla0.policy.ensemble import EnsembleConfig
 from vla0.policy.stream import ChunkPolicy
+from vla0.recipe.ensemble import EnsembleConfig
 from vla0.sim import runner
 from vla0.sim.identity import IDENTITY_FILE, checkpoint_identity, claim_folder
 from vla0.sim.results import EpisodeLog, EpisodeResult

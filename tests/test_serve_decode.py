@@ -16,8 +16,8 @@ import pytest
 from conftest import TRAJECTORY
 
 from vla0.cli import main
-from vla0.policy.ensemble import EnsembleConfig
 from vla0.policy.local import Policy
+from vla0.recipe.ensemble import EnsembleConfig
 from vla0.serve.client import PolicyClient
 from vla0.serve.server import PolicyServer, ServerThread
 

@@ -16,11 +16,12 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from vla0.errors import UserError
-from vla0.policy.ensemble import EnsembleConfig
+from vla0.errors import UserError, check_choice
 from vla0.recipe.codec import ActionCodec
+from vla0.recipe.ensemble import EnsembleConfig, check_execute_steps
 from vla0.recipe.images import ImageConfig
-from vla0.storage.records import read_json
+from vla0.recipe.masking import MaskingConfig
+from vla0.storage.records import read_json, write_atomic
 
 DEFAULT_MODEL = "Qwen/Qwen2.5-VL-3B-Instruct"
 CONSTRAINTS = ("tokens", "grammar")  # PolicyConfig.constraint: what decoding may write (vla0.model.decode)
@@ -73,21 +74,6 @@ class PromptConfig:
 
 
 @dataclass
-class MaskingConfig:
-    """Masked action augmentation (training only)."""
-
-    enabled: bool = True
-    p_unmasked: float = 0.1  # share of samples left untouched
-    max_fraction: float = 0.4  # masked share of the action characters ~ Uniform(0, max_fraction)
-
-    def __post_init__(self):
-        if not 0 <= self.p_unmasked <= 1:
-            raise UserError(f"p_unmasked must be in [0, 1], got {self.p_unmasked}")
-        if not 0 <= self.max_fraction < 1:
-            raise UserError(f"max_fraction must be in [0, 1), got {self.max_fraction}")
-
-
-@dataclass
 class PolicyConfig:
     model: str = DEFAULT_MODEL  # hub id or local folder of the base VLM
     action: ActionConfig = field(default_factory=ActionConfig)
@@ -100,8 +86,10 @@ class PolicyConfig:
     constraint: str = "tokens"
 
     def __post_init__(self):
-        if self.constraint not in CONSTRAINTS:
-            raise UserError(f"constraint must be one of {', '.join(CONSTRAINTS)}; got {self.constraint!r}")
+        check_choice("constraint", self.constraint, CONSTRAINTS)
+        # a checkpoint whose default ensembling cannot run would fail at every use: refused where it is built
+        names = ("ensemble.execute_steps", "action.horizon")
+        check_execute_steps(self.ensemble.execute_steps, self.action.horizon, names)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -113,10 +101,7 @@ class PolicyConfig:
     def save(self, folder: str | Path) -> None:
         from vla0.keys import CONFIG_FILE
 
-        path = Path(folder) / CONFIG_FILE
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(self.to_dict(), indent=2))
-        tmp.replace(path)
+        write_atomic(Path(folder) / CONFIG_FILE, json.dumps(self.to_dict(), indent=2))
 
     @classmethod
     def load(cls, folder: str | Path) -> PolicyConfig:

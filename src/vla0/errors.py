@@ -3,6 +3,8 @@
 exception a UserError was raised from."""
 
 import argparse
+import dataclasses
+import math
 
 
 class UserError(Exception):
@@ -24,9 +26,20 @@ def one_line(e: BaseException, limit: int = 300) -> str:
     return " ".join(str(e).split())[:limit] or "(no message)"
 
 
+def check_choice(what: str, value, choices: tuple[str, ...]):
+    """``value`` if it is one of ``choices``, else a UserError:
+    ``WHAT must be one of A, B, C; got 'x'``."""
+    if value not in choices:
+        raise UserError(f"{what} must be one of {', '.join(map(str, choices))}; got {value!r}")
+    return value
+
+
 def check_flags(cfg, at_least: dict[int, tuple[str, ...]] = None, positive: tuple[str, ...] = ()) -> None:
     """Refuse, as one line naming the flag, a field of ``cfg`` below its minimum
-    (``at_least={1: ("steps",), 0: ("videos",)}``) or a ``positive`` one that is not > 0."""
+    (``at_least={1: ("steps",), 0: ("videos",)}``) or a ``positive`` one that is not > 0; and any float
+    field of ``cfg`` that is NaN or infinite (``check_finite``)."""
+    if dataclasses.is_dataclass(cfg):
+        check_finite(cfg, "--")
     for minimum, names in (at_least or {}).items():
         for name in names:
             if getattr(cfg, name) < minimum:
@@ -34,3 +47,14 @@ def check_flags(cfg, at_least: dict[int, tuple[str, ...]] = None, positive: tupl
     for name in positive:
         if not getattr(cfg, name) > 0:
             raise UserError(f"--{name.replace('_', '-')} must be > 0, got {getattr(cfg, name)}")
+
+
+def check_finite(cfg, prefix: str = "") -> None:
+    """Refuse, as one line naming the field (``prefix`` + its name, e.g. ``--train.lr``), a float field of
+    the dataclass ``cfg``, or a float in a list field, that is NaN or infinite: no config value that must
+    be a number reaches torch as one that is not."""
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        items = value if isinstance(value, (list, tuple)) else [value]
+        if any(isinstance(v, float) and not math.isfinite(v) for v in items):
+            raise UserError(f"{prefix}{f.name.replace('_', '-')} must be a finite number, got {value}")

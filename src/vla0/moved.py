@@ -2,7 +2,8 @@
 
 ``import vla0.codec`` (now ``vla0.recipe.codec``) still works and gives the new module's names,
 with a ``DeprecationWarning`` naming the new module; so do the old modules that are packages
-now (``from vla0.model import VLA0Model``: ``vla0.model.vlm``). ``from vla0.policy import Policy``
+now (``from vla0.model import VLA0Model``: ``vla0.model.vlm``), and the modules moved since to keep
+the folders in layers (``vla0.policy.ensemble``: ``vla0.recipe.ensemble``). ``from vla0.policy import Policy``
 and ``from vla0.client import PolicyClient`` are the public names and warn about nothing.
 Nothing here is imported until an old name is asked for.
 """
@@ -27,8 +28,8 @@ MOVED = {  # old module -> where its names are now
     "vla0.decode": "vla0.model.decode",
     "vla0.decode_device": "vla0.model.decode_device",
     "vla0.devices": "vla0.model.devices",
-    "vla0.encoder": "vla0.recipe.encoder",
-    "vla0.ensemble": "vla0.policy.ensemble",
+    "vla0.encoder": "vla0.model.encoder",
+    "vla0.ensemble": "vla0.recipe.ensemble",
     "vla0.filecopy": "vla0.storage.filecopy",
     "vla0.fsdp": "vla0.train.fsdp",
     "vla0.images": "vla0.recipe.images",
@@ -48,6 +49,10 @@ MOVED = {  # old module -> where its names are now
     "vla0.tiny_qwen3_vl": "vla0.testing.tiny_qwen3_vl",
     "vla0.tiny_smolvlm": "vla0.testing.tiny_smolvlm",
     "vla0.wire": "vla0.serve.wire",
+    # moved since, to keep the folders in layers (docs/extending.md)
+    "vla0.policy.ensemble": "vla0.recipe.ensemble",
+    "vla0.policy.loading": "vla0.cli.loading",
+    "vla0.recipe.encoder": "vla0.model.encoder",
 } | {
     f"vla0.commands.{name}": f"vla0.cli.{name}"
     for name in ("ablate", "demos", "eval_libero", "evaluate", "export", "import_authors", "quickstart", "serve",
@@ -67,7 +72,7 @@ class MovedModules(importlib.abc.MetaPathFinder, importlib.abc.Loader):
     """Finds the old names (last on ``sys.meta_path``: a real module always wins)."""
 
     def find_spec(self, name, path=None, target=None):
-        if name not in MOVED:
+        if _new_name(name) is None:
             return None
         is_package = any(other.startswith(name + ".") for other in MOVED)
         return importlib.machinery.ModuleSpec(name, self, is_package=is_package)
@@ -76,11 +81,33 @@ class MovedModules(importlib.abc.MetaPathFinder, importlib.abc.Loader):
         return None  # a plain module, filled in by exec_module
 
     def exec_module(self, module) -> None:
-        new = MOVED[module.__name__]
+        new = _new_name(module.__name__)
         warn(module.__name__, new)
         real = importlib.import_module(new)
         module.__dict__.update({k: v for k, v in vars(real).items() if not k.startswith("__")})
         module.__doc__ = f"Moved: {new}. " + (real.__doc__ or "")
+
+
+    def get_code(self, name):
+        """``python -m OLD`` (runpy asks the loader for the module's code): run the new module as the main
+        one, after one line on stderr naming it."""
+        new = _new_name(name)
+        run = new.removesuffix(".__main__")
+        old = name.removesuffix(".__main__")
+        note = f"python -m {old}: now python -m {run}; the old name goes in a later vla0 release"
+        source = (f"import runpy, sys\nprint({note!r}, file=sys.stderr)\n"
+                  f"runpy.run_module({run!r}, run_name='__main__', alter_sys=True)\n")  # fmt: skip
+        return compile(source, f"<{name}, moved to {new}>", "exec")
+
+
+def _new_name(name: str) -> str | None:
+    """Where the old module ``name`` is now (an old package's ``__main__``: the new package's); None: not moved."""
+    if name in MOVED:
+        return MOVED[name]
+    package = name.removesuffix(".__main__")
+    if package != name and package in MOVED:
+        return f"{MOVED[package]}.__main__"
+    return None
 
 
 def install() -> None:

@@ -11,8 +11,6 @@ checkpoint, every few episodes); a finished ``OUT`` is left as it is.
 
 from __future__ import annotations
 
-from vla0.errors import UserError
-
 
 def add_parser(subparsers) -> None:
     parser = subparsers.add_parser("demos", help="record expert demonstrations as a LeRobot dataset",
@@ -50,12 +48,10 @@ def add_metaworld_parser(simulators) -> None:
 
 
 def run_metaworld(args) -> int:
+    from pathlib import Path
+
     from vla0.sim import metaworld as mw
     from vla0.sim.metaworld_demos import generate_demos
-
-    if args.image_size < 16:
-        raise UserError(f"--image-size must be >= 16, got {args.image_size}")
-    from pathlib import Path
 
     already = (Path(args.out) / mw.DEMOS_META_FILE).is_file()
     record = generate_demos(mw.check_tasks(args.tasks), args.episodes, args.out, seed_start=args.seed_start,
@@ -107,9 +103,11 @@ def add_libero_parser(simulators) -> None:
 def run_libero(args) -> int:
     from pathlib import Path
 
+    from vla0.cli.eval_flags import check_named_tasks
     from vla0.sim import metaworld as mw
-    from vla0.sim.libero_demos import generate_demos
+    from vla0.sim.libero_demos import demo_tasks, generate_demos
 
+    check_named_tasks(args.tasks, demo_tasks(args.suite, args.tasks))
     already = (Path(args.out) / mw.DEMOS_META_FILE).is_file()
     record = generate_demos(args.suite, args.tasks, args.episodes, args.out, seed_start=args.seed_start,
                             image_size=args.image_size, video=args.video, max_steps=args.max_steps,

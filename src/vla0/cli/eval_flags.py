@@ -11,7 +11,7 @@ BASELINES = ("expert", "zero", "blind")
 
 def add_ensemble_flags(p) -> None:
     """One rule for every runner: the checkpoint's ensembling, unless a flag overrides it."""
-    from vla0.policy.ensemble import MODES
+    from vla0.recipe.ensemble import MODES
 
     p.add_argument("--ensemble", choices=MODES, default=None,
                    help="temporal ensembling: none, v1 (the paper's), v2, act (default: the checkpoint's)")
@@ -41,7 +41,7 @@ def add_parallel_flags(p) -> None:
 def parallel_settings(args) -> tuple[tuple[int, int], int]:
     """(shard, num_envs) from the flags and the launcher's environment; prints the shard's source.
     Refuses --policy-per-env where there is nothing to copy (a baseline, a served policy) or one env."""
-    from vla0.policy.loading import is_served
+    from vla0.cli.loading import is_served
     from vla0.sim.shards import resolve_shard, shard_line
 
     if args.num_envs < 1:
@@ -70,3 +70,12 @@ def add_decode_flags(p) -> None:
     p.add_argument("--constraint", choices=("tokens", "grammar"), default=None,  # vla0.config.CONSTRAINTS
                    help="what decoding may write: tokens (digits, space, end of turn anywhere: the paper's) or "
                         "grammar (exactly H*D integers in 0..B: nothing left to repair) (default: the checkpoint's)")
+
+
+def check_named_tasks(given: str | None, chosen: list) -> list:
+    """``chosen``, the tasks ``--tasks given`` resolved to; a UserError where the flag was given but
+    names none (``--tasks ,``: otherwise nothing is played and the command succeeds)."""
+    if given is not None and not chosen:
+        raise UserError(f"--tasks {given!r} names no task: give task indices or names, comma-separated, "
+                        "or leave --tasks out for all of them")  # fmt: skip
+    return chosen

@@ -19,15 +19,16 @@ import argparse
 import sys
 from pathlib import Path
 
+from vla0.cli import loading  # looked up at each call (tests replace load_checkpoint)
 from vla0.cli.eval_flags import (
     add_decode_flags,
     add_ensemble_flags,
     add_parallel_flags,
     add_token_flag,
+    check_named_tasks,
     parallel_settings,
 )
 from vla0.errors import OneLineParser, UserError
-from vla0.policy import loading  # looked up at each call (tests replace load_checkpoint)
 
 FOUR_SUITES = "libero_spatial,libero_object,libero_goal,libero_10"
 
@@ -100,10 +101,12 @@ def load_policy(args: argparse.Namespace):
 
 
 def run_libero(args: argparse.Namespace) -> int:
+    from vla0.model.devices import check_device
     from vla0.sim import libero
 
     shard, num_envs = parallel_settings(args)
-    libero.resolve_tasks(args.suites, args.tasks)  # bad suites/tasks fail before the model loads
+    check_device(args.device)  # before the weights load: a missing GPU is not a broken checkpoint
+    check_named_tasks(args.tasks, libero.resolve_tasks(args.suites, args.tasks))  # before the model loads
     policy, meta = load_policy(args)
     summary = libero.run(
         loading.served_for(policy, args.policy, num_envs),

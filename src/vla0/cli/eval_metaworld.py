@@ -17,6 +17,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from vla0.cli import loading  # looked up at each call (tests replace load_checkpoint)
 from vla0.cli.eval_flags import (
     BASELINES,
     add_decode_flags,
@@ -26,7 +27,6 @@ from vla0.cli.eval_flags import (
     parallel_settings,
 )
 from vla0.errors import UserError
-from vla0.policy import loading  # looked up at each call (tests replace load_checkpoint)
 
 
 def add_metaworld_parser(simulators) -> None:
@@ -102,8 +102,10 @@ def run_metaworld(args) -> int:
     tasks = mw.check_tasks(args.tasks)
     if args.episodes < 1:
         raise UserError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.image_size is not None:  # 0 is a size, not "not given"
+        mwe.check_image_size(args.image_size)
     shard, num_envs = parallel_settings(args)
-    seeds = mw.eval_seeds(args.episodes, args.seed_start)
+    seeds = mw.eval_seeds(args.episodes, args.seed_start)  # before anything is created
     demos_size = None
     if args.demos:  # checked before a model is loaded
         mw.check_disjoint(tasks, seeds, args.demos)
@@ -114,8 +116,8 @@ def run_metaworld(args) -> int:
     meta = getattr(policy, "metadata", None)  # a checkpoint, local or served; the baselines render only for videos
     checkpoint = meta is not None
     trained = (loading.trained_image_size(policy) or demos_size) if checkpoint else None
-    image_size = args.image_size or trained or demos_size or mw.DEFAULT_IMAGE_SIZE
-    if args.image_size and trained and args.image_size != trained:
+    image_size = args.image_size if args.image_size is not None else trained or demos_size or mw.DEFAULT_IMAGE_SIZE
+    if args.image_size is not None and trained and args.image_size != trained:
         print(f"warning: rendering at {args.image_size} px, but {args.policy} was trained on {trained} px frames",
               file=sys.stderr, flush=True)  # fmt: skip
     cameras = mw.camera_names(args.cameras) if args.cameras else None

@@ -49,7 +49,7 @@ def check_out(out: Path, checkpoint: Path) -> None:
 
 
 def run(args) -> int:
-    from vla0.policy.loading import checkpoint_folder
+    from vla0.cli.loading import checkpoint_folder
 
     if args.server_token and not args.server_url:
         raise UserError("--server-token needs --server-url")
@@ -71,6 +71,10 @@ def run(args) -> int:
     checkpoint = checkpoint_folder(args.checkpoint, "the checkpoint")
     out = Path(args.out).expanduser()
     check_out(out, checkpoint)  # all before the seconds of importing LeRobot
+    if args.server_url is None:  # its weights are copied: a truncated file would make a folder that cannot act
+        from vla0.model.vlm import check_folder_files
+
+        check_folder_files(checkpoint)
     try:
         from lerobot_policy_vla0.export import export_checkpoint
     except ImportError as e:

@@ -103,8 +103,8 @@ def run(args) -> int:
     import asyncio
     import logging
 
+    from vla0.cli.loading import checkpoint_folder, load_checkpoint
     from vla0.model.devices import check_device
-    from vla0.policy.loading import checkpoint_folder, load_checkpoint
     from vla0.serve.server import PolicyServer, check_bind, check_listen, host_port, listen_host
 
     args.host = listen_host(args.host)  # --host [::1] as in a URL
@@ -146,8 +146,8 @@ def run_vla_eval(args) -> int:
     """``--protocol vla-eval``: the checkpoint as a ``vla0.integrations.vla_eval.VLA0ModelServer``."""
     import logging
 
+    from vla0.cli.loading import checkpoint_folder, load_checkpoint
     from vla0.model.devices import check_device
-    from vla0.policy.loading import checkpoint_folder, load_checkpoint
     from vla0.serve.server import check_listen, host_port, is_loopback
 
     given = [f"--{f.replace('_', '-')}" for f in VLA0_ONLY if getattr(args, f) is not None]

@@ -140,16 +140,13 @@ def _resume_config(args: argparse.Namespace, flags: dict[str, str], run_file: Pa
 
 def build_config(args: argparse.Namespace):
     from vla0.train.config import RUN_PRESETS
-    from vla0.train.run_folder import RUN_CONFIG, check_out_folder
+    from vla0.train.run_folder import RUN_CONFIG, check_run_folder
 
     flags = _with_budget(given_flags(args))
     preset = RUN_PRESETS[args.preset or DEFAULT_PRESET]
     if getattr(args, "resume", False):
         out = Path(flags.get("train.out") or preset().train.out)
-        check_out_folder(out)
-        if not (out / RUN_CONFIG).is_file():  # a mistyped --out: not a new run in a new folder
-            raise UserError(f"--resume: {out} holds no run to continue ({out / RUN_CONFIG} does not exist); "
-                            "check --out, or drop --resume to start a new run there")  # fmt: skip
+        check_run_folder(out, resume=True, config_needed=True)  # a mistyped --out: not a new run in a new folder
         return _resume_config(args, flags, out / RUN_CONFIG)
     cfg = apply_flags(preset(), argparse.Namespace(), flags)
     family, changes = fit_to_model(cfg.policy, cfg.policy.model, set(flags))

@@ -33,11 +33,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from vla0.config import check_bins
-from vla0.errors import UserError, check_flags
+from vla0.errors import UserError, check_choice, check_flags
 from vla0.experiments.ablate_jobs import Job, log_line, plan, run_command, run_jobs, vla0_command
 from vla0.experiments.ablate_report import write_report
 from vla0.experiments.ablate_variants import GOAL_BLIND, VARIANTS, Variant, parse_variants
-from vla0.policy.ensemble import check_execute_steps
+from vla0.recipe.ensemble import check_execute_steps
 from vla0.storage import folders
 
 SETTINGS_FILE = "ablate.json"
@@ -101,7 +101,7 @@ class MetaWorldAblation:
                     positive=("lr",))  # checked before the demos are recorded or anything trains
         check_execute_steps(self.execute_steps, self.horizon, ("--execute-steps", "--horizon"))
         check_bins(self.bins, "--bins")
-        from vla0.model.decode import DECODES, check_choice
+        from vla0.model.decode import DECODES
 
         check_choice("decode", self.decode, DECODES)
 

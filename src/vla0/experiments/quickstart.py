@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from vla0.config import ActionConfig, MaskingConfig, PolicyConfig, check_bins
-from vla0.errors import UserError, check_flags
-from vla0.policy.ensemble import EnsembleConfig, check_execute_steps
+from vla0.errors import UserError, check_choice, check_flags
+from vla0.recipe.ensemble import EnsembleConfig, check_execute_steps
 from vla0.recipe.images import ImageConfig
 from vla0.sim.demos import end_with_parent
 from vla0.storage.folders import claim
@@ -75,7 +75,7 @@ class QuickstartConfig:
                     positive=("lr",))  # checked before anything is recorded or trained
         check_execute_steps(self.execute_steps, self.horizon, ("--execute-steps", "--horizon"))
         check_bins(self.bins, "--bins")
-        from vla0.model.decode import DECODES, check_choice
+        from vla0.model.decode import DECODES
 
         check_choice("--decode", self.decode, DECODES)
 

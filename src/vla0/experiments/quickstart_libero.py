@@ -33,7 +33,7 @@ from vla0.experiments.quickstart import (
     validation_metrics,
 )
 from vla0.experiments.quickstart import train_policy as train_run
-from vla0.policy.ensemble import EnsembleConfig, check_execute_steps
+from vla0.recipe.ensemble import EnsembleConfig, check_execute_steps
 from vla0.recipe.images import ImageConfig
 
 CAMERAS = ["observation.images.image", "observation.images.image2"]  # agentview, wrist: lerobot/libero's keys

@@ -274,7 +274,7 @@ def _check_processor(folder: Path, config: PolicyConfig, shown: Path) -> None:
     """The processor builds the prompt this config asks for (vision ids, pixel budget) before anything is published."""
     from transformers import AutoProcessor
 
-    from vla0.recipe.encoder import SampleEncoder
+    from vla0.model.encoder import SampleEncoder
 
     try:
         processor = AutoProcessor.from_pretrained(str(folder))

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from vla0.config import ActionConfig, MaskingConfig, PolicyConfig, PromptConfig
 from vla0.errors import UserError, one_line
-from vla0.policy.ensemble import EnsembleConfig
+from vla0.recipe.ensemble import EnsembleConfig
 from vla0.recipe.images import ImageConfig
 
 # the release's parts (``vla0.importers.authors.find_release``)

@@ -40,8 +40,8 @@ from vla_eval.specs import (
     DimSpec,
 )
 
-from vla0.errors import UserError
-from vla0.keys import IMAGES, INSTRUCTION, STATE
+from vla0.errors import UserError, check_choice
+from vla0.keys import IMAGES, INSTRUCTION, STATE, camera_key
 from vla0.policy.observations import check_state
 from vla0.policy.stream import EpisodeStream, refill
 from vla0.sim.libero import ACTION_DIM as LIBERO_ACTION_DIM
@@ -134,8 +134,7 @@ def camera_sources(cameras: list[str], camera_map: dict[str, tuple[str, ...]]) -
     is one line (a checkpoint camera named ``observation.images.x`` matches ``x``)."""
     sources, missing = {}, []
     for camera in cameras:
-        short = camera.rsplit(".", 1)[-1]
-        keys = [k for k, cams in camera_map.items() if camera in cams or short in cams]
+        keys = [k for k, cams in camera_map.items() if camera_key(camera, cams) is not None]
         if keys:
             sources[camera] = keys[0]
         else:
@@ -170,8 +169,7 @@ class VLA0ModelServer(PredictModelServer):
 
     def __init__(self, policy, *, camera_map=None, state_form: str = "robosuite", action_spec: dict | None = None,
                  max_batch_size: int = 8, max_wait_time: float = 0.01, log_every: int = 100):  # fmt: skip
-        if state_form not in STATE_FORMS:
-            raise UserError(f"state_form must be one of {', '.join(STATE_FORMS)}, got {state_form!r}")
+        check_choice("state_form", state_form, STATE_FORMS)
         if isinstance(max_batch_size, bool) or not isinstance(max_batch_size, int) or max_batch_size < 1:
             raise UserError(f"max_batch_size must be >= 1, got {max_batch_size!r}")
         if isinstance(log_every, bool) or not isinstance(log_every, int) or log_every < 0:

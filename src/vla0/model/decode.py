@@ -26,16 +26,10 @@ from typing import NamedTuple
 import torch
 
 from vla0.config import CONSTRAINTS
-from vla0.errors import UserError
+from vla0.errors import UserError, check_choice  # noqa: F401  (check_choice: also imported from here)
 from vla0.model.decode_device import DeviceBatch
 
 DECODES = ("greedy", "speculative")  # speculative: drafts from the previous chunk, the same tokens as greedy
-
-
-def check_choice(what: str, value: str, choices: tuple[str, ...]) -> str:
-    if value not in choices:
-        raise UserError(f"{what} must be one of {', '.join(choices)}; got {value!r}")
-    return value
 
 
 @dataclass(frozen=True)

@@ -18,14 +18,25 @@ PRECISION_DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16, "no": torch.f
 _said: set[str] = set()  # messages already printed by this process
 
 
-def as_device(device: str | torch.device | None = None) -> torch.device:
-    """``device`` as a ``torch.device`` (a string or one already); ``None``: the GPU if there is one."""
+def as_device(device: str | torch.device | None = None, flag: str = "device") -> torch.device:
+    """``device`` as a ``torch.device`` (a string or one already); ``None``: the GPU if there is one.
+    A device this machine lacks is one line naming it (``flag``: how the caller spells the setting), the
+    same for every command and for ``Policy.from_pretrained``, before any weight is placed on it."""
     if device is None:
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     try:
-        return torch.device(device)
-    except (RuntimeError, TypeError) as e:
-        raise UserError(f"device {device!r} is not a torch device (cpu, cuda, cuda:1, mps, ...)") from e
+        parsed = torch.device(device)
+    except (RuntimeError, ValueError, TypeError):
+        raise UserError(f"{flag} {device!r} is not a torch device (cpu, cuda, cuda:1, mps, ...)") from None
+    if parsed.type == "cuda":
+        if not torch.cuda.is_available():
+            raise UserError(f"{flag} {device}: no CUDA GPU is available here (give {flag} cpu)")
+        count = torch.cuda.device_count()
+        if parsed.index is not None and parsed.index >= count:
+            raise UserError(f"{flag} {device}: this machine has {count} CUDA GPU(s), cuda:0..cuda:{count - 1}")
+    if parsed.type == "mps" and not torch.backends.mps.is_available():
+        raise UserError(f"{flag} {device}: MPS is not available here (give {flag} cpu)")
+    return parsed
 
 
 def auto_precision(device: str | torch.device | None = None) -> str:
@@ -65,21 +76,8 @@ def _say_once(message: str) -> None:
         _said.add(message)
         if os.environ.get("RANK", "0") == "0":
             print(message, file=sys.stderr)
+
+
 def check_device(device: str | None) -> None:
     """--device names a torch device this machine has (before the weights are loaded)."""
-    if device is None:
-        return
-    try:
-        parsed = torch.device(device)
-    except (RuntimeError, ValueError, TypeError):
-        raise UserError(f"--device {device!r} is not a torch device (cpu, cuda, cuda:1, mps, ...)") from None
-    if parsed.type == "cuda":
-        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
-        if count == 0:
-            raise UserError(f"--device {device}: no CUDA GPU is available here (give --device cpu)")
-        if parsed.index is not None and parsed.index >= count:
-            raise UserError(f"--device {device}: this machine has {count} CUDA GPU(s), cuda:0..cuda:{count - 1}")
-    if parsed.type == "mps" and not torch.backends.mps.is_available():
-        raise UserError(f"--device {device}: MPS is not available here (give --device cpu)")
-
-
+    as_device(device, "--device")

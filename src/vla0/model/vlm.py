@@ -10,6 +10,7 @@ datasets, simulators or ensembling.
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,14 +19,14 @@ import torch
 import torch.nn.functional as F
 
 from vla0.config import PolicyConfig
-from vla0.errors import UserError, one_line
-from vla0.model.decode import DECODES, ActionTokens, DecodeStats, check_choice, make_constraint, shifted_draft
+from vla0.errors import UserError, check_choice, one_line
+from vla0.model.decode import DECODES, ActionTokens, DecodeStats, make_constraint, shifted_draft
 from vla0.model.decode import decode as decode_batch
 from vla0.model.devices import as_device
+from vla0.model.encoder import SampleEncoder
 from vla0.model.families import body_and_head
 from vla0.recipe.chat import IGNORE
 from vla0.recipe.codec import ActionCodec, DecodeResult
-from vla0.recipe.encoder import SampleEncoder
 from vla0.storage.records import read_json
 
 
@@ -52,7 +53,7 @@ def check_folder_files(folder: Path) -> None:
     cfg = folder / "config.json"
     if not cfg.is_file():
         raise UserError(f"{folder} has no config.json: not a transformers model folder")
-    read_json(cfg, need_object=True)
+    _check_model_type(cfg, read_json(cfg, need_object=True))
     _check_processor_files(folder)
     weights = sorted(folder.glob("*.safetensors"))
     if not weights and not list(folder.glob("*.bin")):
@@ -63,6 +64,28 @@ def check_folder_files(folder: Path) -> None:
                 f.keys()
         except Exception as e:  # SafetensorError is not exported under a stable name
             raise UserError(f"{w} is not a readable safetensors file ({e}); it may be truncated or empty") from e
+
+
+def _check_model_type(path: Path, config: dict) -> None:
+    """config.json's model_type is a vision-language model of transformers, and the one its weights were
+    saved as (its ``architectures``): checked before transformers, which for weights of another family
+    prints a report of every weight that does not fit before anything can say what is wrong."""
+    from transformers.models.auto.configuration_auto import CONFIG_MAPPING_NAMES
+    from transformers.models.auto.modeling_auto import MODEL_FOR_IMAGE_TEXT_TO_TEXT_MAPPING_NAMES as VLMS
+
+    model_type = config.get("model_type")
+    if not isinstance(model_type, str) or not model_type:
+        raise UserError(f"{path} has no model_type: not a transformers model config")
+    if model_type not in VLMS:
+        what = "not a vision-language (image-text-to-text) model" if model_type in CONFIG_MAPPING_NAMES else (
+            "a model type this transformers does not know")  # fmt: skip
+        raise UserError(f"{path}: model_type {model_type!r} is {what}; vla0 needs a chat VLM (e.g. qwen2_5_vl, "
+                        "qwen3_vl, smolvlm)")  # fmt: skip
+    saved = config.get("architectures")
+    others = [a for a in saved if a in VLMS.values() and a != VLMS[model_type]] if isinstance(saved, list) else []
+    if others:
+        raise UserError(f"{path}: model_type {model_type!r} is transformers' {VLMS[model_type]}, but its weights were "
+                        f"saved from {others[0]} (its architectures): was model_type edited?")  # fmt: skip
 
 
 PROCESSOR_JSON = ("tokenizer.json", "tokenizer_config.json", "special_tokens_map.json", "added_tokens.json",
@@ -238,7 +261,12 @@ class VLA0Model:
         timesteps executed since) is the draft; the output is the same as greedy's."""
         check_choice("decode", decode, DECODES)
         dims, horizon = self.codec.action_dim, self.config.action.horizon
-        steps = horizon if steps is None else steps
+        if not isinstance(samples, (list, tuple)) or not samples:
+            what = "an empty list" if isinstance(samples, (list, tuple)) else type(samples).__name__
+            raise UserError(f"predict_chunks takes a list of one or more observations, got {what}")
+        if steps is not None and (not isinstance(steps, numbers.Integral) or isinstance(steps, bool)):
+            raise UserError(f"steps must be a whole number in 1..{horizon} (the horizon), got {steps!r}")
+        steps = horizon if steps is None else int(steps)
         drafts = None
         if decode == "speculative" and previous is not None:
             drafts = [shifted_draft(text, shift, dims, steps * dims) for text, shift in previous]

@@ -21,15 +21,15 @@ import numpy as np
 import torch
 
 from vla0.config import PolicyConfig
-from vla0.errors import UserError
-from vla0.model.decode import DECODES, DecodeStats, check_choice
+from vla0.errors import UserError, check_choice
+from vla0.keys import SCHEMA_VERSION
+from vla0.model.decode import DECODES, DecodeStats
 from vla0.model.devices import as_device, auto_dtype
 from vla0.model.vlm import VLA0Model
-from vla0.policy.ensemble import EnsembleConfig, check_execute_steps
 from vla0.policy.observations import as_observation
 from vla0.policy.stream import ChunkPolicy, ZeroPolicy  # noqa: F401  (re-exported)
 from vla0.recipe.codec import DecodeResult
-from vla0.serve.wire import SCHEMA_VERSION
+from vla0.recipe.ensemble import EnsembleConfig, check_execute_steps
 
 DECODE_COUNTERS = tuple(f.name for f in dataclasses.fields(DecodeStats))  # model_calls, generated_tokens, ...
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from vla0.policy.ensemble import ActionEnsembler, EnsembleConfig
+from vla0.recipe.ensemble import ActionEnsembler, EnsembleConfig
 
 
 class ChunkPolicy:

@@ -17,7 +17,8 @@ import torch
 from PIL import Image
 from torchvision.transforms.v2 import functional as F
 
-from vla0.errors import UserError
+from vla0.errors import UserError, check_finite
+from vla0.keys import camera_key
 
 
 @dataclass
@@ -43,8 +44,18 @@ class ImageConfig:
         # Which sizes a model accepts (Qwen2-VL: multiples of 28) is the processor's rule: SampleEncoder checks it.
         if not isinstance(self.size, int) or self.size < 1:
             raise UserError(f"image size must be a positive integer, got {self.size!r}")
+        check_finite(self, "images.")
         if not 0 < self.crop_scale <= 1:
             raise UserError(f"crop_scale must be in (0, 1], got {self.crop_scale}")
+        # the jitter draws a factor in [1 - x, 1 + x] (torchvision refuses a negative one) and a hue shift in
+        # [-x, x] (torchvision: at most half the colour circle)
+        for name in ("brightness", "contrast", "saturation"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise UserError(f"images.{name} must be in [0, 1] (the jitter's factor is drawn from [1 - x, 1 + x]), "
+                                f"got {getattr(self, name)}")  # fmt: skip
+        if not 0 <= self.hue <= 0.5:
+            raise UserError(f"images.hue (the jitter's hue shift, a fraction of the colour circle) must be in "
+                            f"[0, 0.5], got {self.hue}")  # fmt: skip
 
     @property
     def num_images(self) -> int:
@@ -58,11 +69,9 @@ class ImageConfig:
 
 def find_camera(images: dict, name: str):
     """Look a camera up by its exact key, else by its last dotted part ("observation.images.x" -> "x")."""
-    if name in images:
-        return images[name]
-    short = name.rsplit(".", 1)[-1]
-    if short in images:
-        return images[short]
+    key = camera_key(name, images)
+    if key is not None:
+        return images[key]
     raise UserError(f"camera {name!r} not in the observation; it has {sorted(images)}")
 
 

@@ -8,10 +8,27 @@ input those positions become the token of ``?``; their labels leave the loss.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-from vla0.config import MaskingConfig
+from vla0.errors import UserError
 from vla0.recipe.chat import IGNORE
+
+
+@dataclass
+class MaskingConfig:
+    """Masked action augmentation (training only)."""
+
+    enabled: bool = True
+    p_unmasked: float = 0.1  # share of samples left untouched
+    max_fraction: float = 0.4  # masked share of the action characters ~ Uniform(0, max_fraction)
+
+    def __post_init__(self):
+        if not 0 <= self.p_unmasked <= 1:
+            raise UserError(f"p_unmasked must be in [0, 1], got {self.p_unmasked}")
+        if not 0 <= self.max_fraction < 1:
+            raise UserError(f"max_fraction must be in [0, 1), got {self.max_fraction}")
 
 
 def mask_action_tokens(

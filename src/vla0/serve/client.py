@@ -38,7 +38,7 @@ from websockets.sync.client import ClientConnection, connect
 from websockets.uri import parse_uri
 
 from vla0.errors import UserError
-from vla0.keys import IMAGES, INSTRUCTION, STATE
+from vla0.keys import IMAGES, INSTRUCTION, STATE, camera_key
 from vla0.policy.observations import as_observation
 from vla0.serve.wire import SCHEMA_VERSION, WireError, pack, unpack
 
@@ -175,7 +175,7 @@ class PolicyClient:
         obs = as_observation(obs)
         out = {k: obs[k] for k in (IMAGES, INSTRUCTION, STATE) if k in obs}
         if isinstance(out.get(IMAGES), dict):
-            wanted = set(self.cameras) | {c.rsplit(".", 1)[-1] for c in self.cameras}
+            wanted = {camera_key(c, out[IMAGES]) for c in self.cameras}
             out[IMAGES] = {k: v for k, v in out[IMAGES].items() if k in wanted}
         return out
 

@@ -44,7 +44,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.frames import CloseCode
 
 from vla0.errors import UserError
-from vla0.keys import IMAGES, INSTRUCTION, STATE
+from vla0.keys import IMAGES, INSTRUCTION, STATE, camera_key
 from vla0.policy.observations import as_observation
 from vla0.policy.stream import EpisodeStream  # one per connection
 from vla0.serve.client import check_token
@@ -120,17 +120,17 @@ def check_observation(obs, metadata: dict) -> dict:
     images = obs.get(IMAGES)
     if not isinstance(images, dict):
         raise UserError(f"the observation needs {IMAGES!r}: a map of camera name -> image")
-    cameras, picked = metadata["cameras"], {}
+    cameras, picked, keys = metadata["cameras"], {}, {}
     for name in cameras:
-        key = name if name in images else name.rsplit(".", 1)[-1]
-        if key not in images:
+        key = camera_key(name, images)
+        if key is None:
             raise UserError(f"camera {name!r} is missing; this policy reads {cameras}, the observation has "
                             f"{sorted(images)}")  # fmt: skip
         problem = _image_problem(name, images[key])
         if problem:
             raise UserError(problem)
-        picked[name] = images[key]
-    extra = sorted(set(images) - {name if name in images else name.rsplit(".", 1)[-1] for name in cameras})
+        picked[name], keys[name] = images[key], key
+    extra = sorted(set(images) - set(keys.values()))
     if extra:
         raise UserError(f"camera(s) {extra} are not read by this policy (it reads {cameras}): leave them out")
     out = {IMAGES: picked, INSTRUCTION: instruction}

@@ -19,8 +19,8 @@ import msgpack
 import numpy as np
 
 from vla0.errors import UserError
+from vla0.keys import SCHEMA_VERSION  # noqa: F401  (the messages' version, also in a policy's metadata)
 
-SCHEMA_VERSION = 1  # bumped when a message or a field changes meaning
 DTYPES = ("uint8", "float32", "float64", "int64")  # the only array dtypes admitted on the wire
 ARRAY_KEYS = frozenset(("dtype", "shape", "data"))
 MAX_DEPTH = 8  # message {obs {images {camera array}}} is 4 deep; more is not a vla0 message

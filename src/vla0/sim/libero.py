@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from vla0.errors import UserError
-from vla0.keys import IMAGES, INSTRUCTION, STATE
+from vla0.keys import IMAGES, INSTRUCTION, STATE, camera_key
 from vla0.sim.counters import decode_rates
 from vla0.sim.episode import WorkItem
 from vla0.sim.identity import IDENTITY_FILE, policy_identity
@@ -151,9 +151,7 @@ def check_policy(policy) -> None:
     dim = getattr(policy, "action_dim", None)
     if dim is not None and dim != ACTION_DIM:
         raise UserError(f"this policy writes {dim}-D actions; LIBERO needs {ACTION_DIM} (delta EEF pose + gripper)")
-    missing = [
-        c for c in getattr(policy, "cameras", None) or [] if c not in CAMERAS and c.rsplit(".", 1)[-1] not in CAMERAS
-    ]
+    missing = [c for c in getattr(policy, "cameras", None) or [] if camera_key(c, CAMERAS) is None]
     if missing:
         raise UserError(f"this policy reads cameras {missing}; LIBERO provides {', '.join(CAMERAS)}")
 

@@ -19,6 +19,7 @@ import numpy as np
 
 from vla0.errors import UserError
 from vla0.sim.libero_pro import PRO, PRO_PERTURBATIONS, perturbation_suites, split_suite
+from vla0.storage.records import write_atomic
 
 # suite -> (column in the paper's table, policy step limit)
 SUITES = {
@@ -75,9 +76,7 @@ def import_libero():
         text = "".join(f"{k}: {json.dumps(v)}\n" for k, v in paths.items())  # JSON strings are YAML
         config = folder / "config.yaml"
         if not config.exists() or config.read_text() != text:
-            tmp = folder / f"config.yaml.{os.getpid()}"  # atomic: array jobs may race here
-            tmp.write_text(text)
-            tmp.replace(config)
+            write_atomic(config, text)  # array jobs may race here
         os.environ["LIBERO_CONFIG_PATH"] = str(folder)
     try:
         from libero.libero import benchmark

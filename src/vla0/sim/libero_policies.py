@@ -17,8 +17,8 @@ import numpy as np
 
 from vla0.errors import UserError
 from vla0.keys import STATE
-from vla0.policy.ensemble import EnsembleConfig
 from vla0.policy.stream import ChunkPolicy
+from vla0.recipe.ensemble import EnsembleConfig
 from vla0.sim.libero_expert import LiberoExpert
 from vla0.sim.replay import ReplayPolicy, episode_actions
 from vla0.storage.records import read_record

@@ -26,7 +26,7 @@ from vla0.sim.identity import IDENTITY_FILE
 from vla0.sim.results import EPISODES_FILE, RESULTS_FILE, TABLE_FILE, EpisodeLog, EpisodeResult
 from vla0.storage.folders import identity_difference
 from vla0.storage.lock import FolderLock
-from vla0.storage.records import read_record, write_record
+from vla0.storage.records import read_record, write_atomic, write_record
 
 RESULT_FILES = (IDENTITY_FILE, EPISODES_FILE, RESULTS_FILE, TABLE_FILE)  # a folder with any of them holds results
 
@@ -66,10 +66,7 @@ def merge_folders(dirs: Sequence[str | Path], out_dir: str | Path, write: Callab
         refuse_results(out)  # again, now that no other process can write it
         write_record(out / IDENTITY_FILE, settings)
         results = sorted(combined.values(), key=lambda r: r.key)
-        log = EpisodeLog(out).path
-        tmp = log.with_name(log.name + ".tmp")
-        tmp.write_text("".join(json.dumps(asdict(r)) + "\n" for r in results))
-        tmp.replace(log)
+        write_atomic(EpisodeLog(out).path, "".join(json.dumps(asdict(r)) + "\n" for r in results))
         return write(out, results, settings)
 
 

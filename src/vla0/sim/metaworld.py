@@ -30,8 +30,8 @@ import numpy as np
 
 from vla0.errors import UserError
 from vla0.keys import IMAGES
-from vla0.policy.ensemble import EnsembleConfig
 from vla0.policy.stream import ChunkPolicy
+from vla0.recipe.ensemble import EnsembleConfig
 from vla0.sim.counters import decode_rates
 from vla0.sim.episode import WorkItem
 from vla0.sim.identity import policy_identity
@@ -45,6 +45,7 @@ from vla0.sim.metaworld_env import (
     RAW_OBS,
     MetaWorldEnv,
     camera_names,
+    check_image_size,
     check_tasks,
 )
 from vla0.sim.replay import ReplayPolicy, episode_actions
@@ -153,8 +154,21 @@ def check_disjoint(tasks: Sequence[str], seeds: Sequence[int], demos: str | Path
                             f"use seeds from {EVAL_SEED_START} upward")
 
 
+MAX_SEED = 2**32 - 1  # numpy's seeds, which Meta-World's env is built with, are 0..2**32 - 1
+
+
+def check_seeds(seeds: Sequence[int], flag: str = "--seed-start") -> None:
+    """Refuse seeds Meta-World cannot build an env with (negative, or past ``MAX_SEED``), naming ``flag``."""
+    bad = [s for s in seeds if not 0 <= s <= MAX_SEED]
+    if bad:
+        raise UserError(f"{flag}: Meta-World seeds are 0..{MAX_SEED}, got {bad[0]}")
+
+
 def eval_seeds(episodes: int, seed_start: int = EVAL_SEED_START) -> list[int]:
-    return list(range(seed_start, seed_start + episodes))
+    """The seeds of ``episodes`` episodes from ``seed_start`` (checked: before anything is created)."""
+    seeds = list(range(seed_start, seed_start + episodes))
+    check_seeds(seeds[:1] + seeds[-1:])
+    return seeds
 
 
 class MetaWorldSim:
@@ -212,7 +226,9 @@ def run(policy, tasks: str | Sequence[str], episodes: int, seeds: Sequence[int] 
     if len(seeds) < episodes:
         raise UserError(f"{episodes} episodes need {episodes} seeds, got {len(seeds)}")
     seeds = seeds[:episodes]
+    check_seeds(seeds, "seeds")
     check_max_steps(max_steps)
+    check_image_size(image_size, "image_size")
     if demos is not None:
         check_disjoint(tasks, seeds, demos)
     is_factory = isinstance(policy, type) or not hasattr(policy, "act")
@@ -227,7 +243,8 @@ def run(policy, tasks: str | Sequence[str], episodes: int, seeds: Sequence[int] 
         name.update({k: v for k, v in policy_identity(probe).items() if k != "policy"})
     identity = {**name, **(meta or {}), "suite": SUITE, "max_steps": max_steps,
                 "image_size": image_size if cameras else None, "cameras": list(cameras),
-                "state": "full" if full_state else "proprio"}  # fmt: skip
+                "state": "full" if full_state else "proprio",  # and the seeds: shards or resumes of another
+                "seed_start": seeds[0] if seeds else None}  # --seed-start are refused  # fmt: skip
     i, n = check_shard(shard)
     items = [WorkItem(SUITE, task, episode, seed, max_steps, (task, seed))
              for task in tasks for episode, seed in enumerate(seeds)][i::n]  # fmt: skip

@@ -53,6 +53,7 @@ from vla0.sim.metaworld_env import (
     STATE_DIM,
     MetaWorldEnv,
     camera_names,
+    check_image_size,
     check_tasks,
 )
 from vla0.storage.records import write_record
@@ -92,6 +93,10 @@ def generate_demos(tasks: str | Sequence[str], episodes: int, out_dir: str | Pat
     if not cameras:
         raise UserError("at least one camera is needed")
     check_max_steps(max_steps)
+    check_image_size(image_size)
+    if not DEMO_SEED_START <= seed_start <= EVAL_SEED_START - episodes:  # demos never play an evaluation seed
+        raise UserError(f"--seed-start must be in {DEMO_SEED_START}..{EVAL_SEED_START - episodes} for {episodes} "
+                        f"episodes: seeds from {EVAL_SEED_START} up are the evaluation's, got {seed_start}")  # fmt: skip
     max_tries = max_tries or 2 * episodes + 10
     out = Path(out_dir)
     settings = {"tasks": tasks, "episodes": episodes, "seed_start": seed_start, "image_size": image_size,

@@ -27,6 +27,7 @@ FULL_STATE_DIM = 39  # Meta-World's whole observation: hand, gripper, objects, g
 RAW_OBS = "metaworld_obs"  # extra obs key: Meta-World's full 39-D vector
 DEFAULT_CAMERAS = ("corner", "gripperPOV")
 DEFAULT_IMAGE_SIZE = 224
+MIN_IMAGE_SIZE = 16  # rendered frames smaller than this hold too little to learn from or to evaluate on
 
 INSTRUCTIONS = {
     "assembly-v3": "pick up the nut and place it onto the peg",
@@ -91,7 +92,18 @@ def check_tasks(tasks: str | Sequence[str]) -> list[str]:
         raise UserError(f"unknown Meta-World task(s) {', '.join(unknown)}; valid: {', '.join(INSTRUCTIONS)}")
     if not tasks:
         raise UserError("no Meta-World task given")
+    twice = sorted({t for t in tasks if tasks.count(t) > 1})
+    if twice:  # its episodes would replay the same seeds and count twice
+        raise UserError(f"Meta-World task(s) {', '.join(twice)} given twice: name each task once")
     return list(tasks)
+
+
+def check_image_size(size: int, flag: str = "--image-size") -> int:
+    """A rendered image side of at least ``MIN_IMAGE_SIZE`` pixels (MuJoCo's renderer fails on a
+    size of 0 or less, deep in EGL); ``size`` itself."""
+    if not isinstance(size, int) or isinstance(size, bool) or size < MIN_IMAGE_SIZE:
+        raise UserError(f"{flag} must be a whole number of pixels >= {MIN_IMAGE_SIZE}, got {size}")
+    return size
 
 
 def camera_names(cameras: str | Sequence[str] | None) -> tuple[str, ...]:

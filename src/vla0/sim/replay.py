@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from vla0.policy.ensemble import EnsembleConfig
 from vla0.policy.stream import ChunkPolicy
+from vla0.recipe.ensemble import EnsembleConfig
 
 
 class ReplayPolicy(ChunkPolicy):

@@ -20,6 +20,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from vla0.errors import UserError
+from vla0.storage.records import write_atomic
 
 EPISODES_FILE = "episodes.jsonl"
 RESULTS_FILE = "results.json"
@@ -130,9 +131,7 @@ def write_results(out_dir: str | Path, results: list[EpisodeResult], meta: dict 
     out.mkdir(parents=True, exist_ok=True)
     summary = summarize(results)
     payload = {"meta": meta or {}, "summary": summary, "episodes": [asdict(r) for r in results]}
-    tmp = out / (RESULTS_FILE + ".tmp")
-    tmp.write_text(json.dumps(payload, indent=2))
-    tmp.replace(out / RESULTS_FILE)
+    write_atomic(out / RESULTS_FILE, json.dumps(payload, indent=2))
     (out / TABLE_FILE).write_text(markdown_table(summary))
     return summary
 

@@ -5,14 +5,15 @@ when it is started again on that folder, compares it with its own settings befor
 the same settings resume, others are refused with one line naming the fields. This module is
 the shared part: read a record (a broken one is one line, not a traceback: ``read_json``, which
 also reads the JSON of checkpoints, model folders and datasets), list the fields that differ,
-and write it atomically (a kill mid-write must not leave a torn record that then
-refuses every rerun). What a record means for a folder (resume, refuse, write) is
+and write it atomically (``write_atomic``, which every file vla0 rewrites in place goes through: a
+kill mid-write must not leave a torn record that then refuses every rerun). What a record means for a folder (resume, refuse, write) is
 ``vla0.storage.folders.claim``; the wording of each refusal stays with its caller.
 """
 
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Collection
 from pathlib import Path
 
@@ -53,8 +54,20 @@ def differing_fields(old: dict, new: dict, ignore: Collection[str] = (), missing
 
 
 def write_record(path: Path, record: dict) -> None:
-    """Write ``record`` to ``path`` through a temporary file and a rename."""
+    """Write ``record`` to ``path`` atomically (``write_atomic``), making its folder if need be."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(record, indent=2))
-    tmp.replace(path)
+    write_atomic(path, json.dumps(record, indent=2))
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file beside it and a rename: a reader sees the
+    old file or the new one, never a torn one, even if the writer is killed mid-write. The temporary
+    name holds the process id, so processes writing the same file at once do not share one."""
+    path = Path(path)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise

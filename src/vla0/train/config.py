@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from vla0.config import PolicyConfig, debug_policy, libero_policy
-from vla0.errors import UserError
+from vla0.errors import UserError, check_finite
 from vla0.train.dataset import DataConfig, open_dataset
 
 
@@ -43,6 +43,7 @@ class TrainConfig:
     record_samples: bool = False  # write the frame indices each rank trained on (checks sharding)
 
     def __post_init__(self):
+        check_finite(self, "--train.")  # lr inf, weight_decay nan, epochs inf: refused here, not in torch
         if self.schedule not in ("constant", "cosine"):
             raise UserError(f"schedule must be constant or cosine, got {self.schedule!r}")
         if self.mixed_precision not in ("auto", "bf16", "fp16", "no"):

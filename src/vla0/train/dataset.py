@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vla0.errors import UserError, one_line
-from vla0.keys import IMAGES, INSTRUCTION, STATE
+from vla0.errors import UserError, check_choice, one_line
+from vla0.keys import IMAGES, INSTRUCTION, STATE, camera_key
 from vla0.storage.records import read_json, read_record
 
 # Key names of known datasets: cameras (in prompt order), action, state.
@@ -52,10 +52,8 @@ class DataConfig:
     num_workers: int = 0  # DataLoader worker processes
 
     def __post_init__(self):
-        if self.keys not in KEY_CHOICES:
-            raise UserError(f"--data.keys must be one of {', '.join(KEY_CHOICES)}, got {self.keys!r}")
-        if self.video_backend not in VIDEO_BACKENDS:
-            raise UserError(f"--data.video-backend must be one of {', '.join(VIDEO_BACKENDS)}, got {self.video_backend!r}")
+        check_choice("--data.keys", self.keys, KEY_CHOICES)
+        check_choice("--data.video-backend", self.video_backend, VIDEO_BACKENDS)
         for name in ("num_workers", "val_episodes"):
             if getattr(self, name) < 0:
                 raise UserError(f"--data.{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
@@ -192,6 +190,16 @@ def load_lerobot(repo_id: str, root: Path | None, name: str | None = None, **kwa
         ) from e
 
 
+def _camera_feature(name: str, features, camera_keys: list[str]) -> str:
+    """A camera as the dataset names it: ``name`` itself, or for a short name (as ``vla0 demos`` /
+    ``eval`` take them) the one camera key it is the last dotted part of (corner ->
+    observation.images.corner: ``vla0.keys.camera_key``'s rule); else ``name``, refused by the caller."""
+    if name in features:
+        return name
+    found = [key for key in camera_keys if camera_key(key, (name,)) is not None]
+    return found[0] if len(found) == 1 else name
+
+
 def open_dataset(cfg: DataConfig, cameras: list[str] | None, horizon: int, with_state: bool = False):
     """Validate the dataset and return (LeRobotDataset, DatasetInfo). Raises UserError on bad input."""
     if not cfg.dataset:
@@ -216,9 +224,7 @@ def open_dataset(cfg: DataConfig, cameras: list[str] | None, horizon: int, with_
     cameras = list(cameras or preset.get("cameras") or camera_keys)
     if not cameras:
         raise UserError(f"dataset {cfg.dataset} has no camera features; features: {sorted(features)}")
-    # a short name, as `vla0 demos` / `eval` take them: corner -> observation.images.corner
-    cameras = [f"observation.images.{c}" if c not in features and f"observation.images.{c}" in camera_keys else c
-               for c in cameras]  # fmt: skip
+    cameras = [_camera_feature(c, features, camera_keys) for c in cameras]
     missing = [c for c in cameras if c not in features]
     if missing:
         raise UserError(f"camera(s) {missing} not in dataset {cfg.dataset}; its cameras are {camera_keys}")

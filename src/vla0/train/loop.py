@@ -279,6 +279,8 @@ def _train(cfg: RunConfig, resume: bool, accelerator, out: Path) -> Path:
                         f.write(json.dumps({"step": step, "indices": indices}) + "\n")
             step += 1
             step_loss = accelerator.reduce(torch.stack(losses).mean(), reduction="mean").item()
+            if not math.isfinite(step_loss):  # every rank sees the reduced loss: all stop, before it is logged or saved
+                raise UserError(non_finite_loss(step_loss, step, out))
             bar.update(1)
             if step % tc.log_every == 0 or step == total:
                 now = time.perf_counter()
@@ -302,6 +304,15 @@ def _train(cfg: RunConfig, resume: bool, accelerator, out: Path) -> Path:
         bar.close()
         logger.close()
     return last_checkpoint(out)
+
+
+def non_finite_loss(loss: float, step: int, out: Path) -> str:
+    """The line that stops a run whose loss became NaN or infinite (its weights are then too): nothing of
+    that step is logged or saved, and the last checkpoint, if any, is the one to go back to."""
+    last = last_checkpoint(out)
+    kept = f"the last checkpoint {last} is from before it" if last is not None else "no checkpoint was saved"
+    return (f"the training loss is {loss} at step {step}: training stopped and nothing of that step was saved "
+            f"({kept}); lower --train.lr, clip gradients (--train.max-grad-norm) or check the data")
 
 
 def _validate(accelerator, module, model, model_path: str, tc: TrainConfig, val_ds, info, frames) -> dict:

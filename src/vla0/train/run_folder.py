@@ -27,7 +27,7 @@ import torch
 
 from vla0.errors import UserError
 from vla0.storage.folders import not_a_folder
-from vla0.storage.records import read_record
+from vla0.storage.records import read_record, write_atomic
 
 STATE_DIR = "training_state"
 TRAINER_STATE = "trainer_state.json"
@@ -259,9 +259,7 @@ def truncate_metrics(path: Path, step: int) -> None:
             continue
         if row.get("step", 0) <= step:
             keep.append(line + "\n")
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text("".join(keep))
-    os.replace(tmp, path)
+    write_atomic(path, "".join(keep))
 
 
 RUN_CONFIG = "run_config.json"
@@ -285,13 +283,22 @@ def read_run_config(out: Path) -> tuple[dict, int | None]:
     return saved, saved.pop(PROCESSES, None)
 
 
-def check_run_folder(out: Path, resume: bool) -> None:
+def check_run_folder(out: Path, resume: bool, config_needed: bool = False) -> None:
     """What ``out`` must be before anything loads or the lock creates it: not a file, and, to
-    ``resume``, holding a run (a ``run_config.json`` or a checkpoint: a mistyped ``--out`` is an error)."""
+    ``resume``, holding a run (a ``run_config.json`` or a checkpoint: a mistyped ``--out`` is an error;
+    with ``config_needed``, as ``vla0 train --resume`` continues the run's own configuration, the
+    ``run_config.json``)."""
     check_out_folder(out)
-    if resume and not (out / RUN_CONFIG).is_file() and last_checkpoint(out) is None:
-        raise UserError(f"--resume: {out} holds no run to continue (no {RUN_CONFIG}, no checkpoint); check --out, "
-                        "or drop --resume to start a new run there")  # fmt: skip
+    if not resume or (out / RUN_CONFIG).is_file():
+        return
+    if config_needed:
+        why = f"{out / RUN_CONFIG} does not exist"
+    elif last_checkpoint(out) is None:
+        why = f"no {RUN_CONFIG}, no checkpoint"
+    else:
+        return
+    raise UserError(f"--resume: {out} holds no run to continue ({why}); check --out, or drop --resume to start a "
+                    "new run there")  # fmt: skip
 
 
 def resume_point(out: Path, resume: bool, processes: int) -> Path | None:

@@ -22,7 +22,7 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 
 from vla0.config import ActionConfig, MaskingConfig, PolicyConfig, PromptConfig, check_bins, libero_policy
 from vla0.errors import UserError
-from vla0.policy.ensemble import EnsembleConfig
+from vla0.recipe.ensemble import EnsembleConfig
 from vla0.recipe.images import ImageConfig
 
 _RECIPE = libero_policy()  # the defaults below come from vla0's preset, not from a copy of it
@@ -82,9 +82,9 @@ class VLA0Config(PreTrainedConfig):
             raise ValueError(f"policy.execute_steps {self.execute_steps} > policy.horizon {self.horizon}")
         try:
             check_bins(self.bins, "policy.bins")
+            EnsembleConfig(mode=self.ensemble_mode, execute_steps=self.execute_steps, max_chunks=self.max_chunks)
         except UserError as e:  # LeRobot's config parsing reports a ValueError
             raise ValueError(str(e)) from None
-        EnsembleConfig(mode=self.ensemble_mode, execute_steps=self.execute_steps, max_chunks=self.max_chunks)
         if self.server_token and not self.server_url:
             raise ValueError("policy.server_token is set but policy.server_url is not")
 

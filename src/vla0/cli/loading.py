@@ -36,7 +36,7 @@ def load_served(url: str, args):
     """A policy served by ``vla0 serve`` and the identity the runner records: the URL, the served
     checkpoint and its digest, and the server's ensembling (so a folder made through one served
     checkpoint refuses another). ``(client, identity)``."""
-    from vla0.policy.ensemble import EnsembleConfig
+    from vla0.recipe.ensemble import EnsembleConfig
     from vla0.serve.client import PolicyClient
     from vla0.sim.identity import ensemble_identity
 

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vla0.errors import UserError
+from vla0.errors import UserError, check_choice
 
 MODES = ("none", "v1", "v2", "act")
 
@@ -32,14 +32,16 @@ class EnsembleConfig:
     act_k: float = 0.01  # k for "act"
 
     def __post_init__(self):
-        if self.mode not in MODES:
-            raise ValueError(f"ensemble mode must be one of {', '.join(MODES)}; got {self.mode!r}")
+        check_choice("ensemble mode", self.mode, MODES)
         if self.execute_steps < 1:
             raise ValueError(f"execute_steps must be >= 1, got {self.execute_steps}")
         if self.max_chunks < 1:
             raise ValueError(f"max_chunks must be >= 1, got {self.max_chunks}")
         if not 0 < self.decay <= 1:
             raise ValueError(f"decay must be in (0, 1], got {self.decay}")
+        if not 0 <= self.act_k < float("inf"):  # NaN too: weights exp(-k i) of NaN divide by zero mid-episode
+            raise ValueError(f"act_k must be a finite number >= 0 (ACT's weights exp(-k i) are largest for the "
+                             f"oldest chunk), got {self.act_k}")  # fmt: skip
 
 
 def check_execute_steps(execute_steps: int, horizon: int, names: tuple[str, str] = ("execute_steps", "horizon")) -> None:
