@@ -281,9 +281,9 @@ def test_shards_play_whole_tasks_and_merge_equal_one_run(tmp_path):
     with pytest.raises(UserError, match=r"seed_every_episode was False, now True \(and shard_layout\)"):
         L.merge([tmp_path / "s0", tmp_path / "every"], tmp_path / "bad")  # another layout
     settings = json.loads((tmp_path / "s2/run.json").read_text())
-    del settings["shard_layout"]  # as an older vla0 wrote it: its shards held single episodes of a task
+    del settings["shard_layout"]  # a run.json without it: its shards may hold single episodes of a task
     (tmp_path / "s2/run.json").write_text(json.dumps(settings))
-    with pytest.raises(UserError, match="s2 was made by an older vla0, whose --shard dealt single episodes"):
+    with pytest.raises(UserError, match="s2 has no shard_layout in its run.json, so its shards may hold single episodes"):
         L.merge([tmp_path / "s2"], tmp_path / "bad")
     with pytest.raises(UserError, match="not an output folder of vla0 eval"):
         L.merge([tmp_path / "nowhere"], tmp_path / "bad")

@@ -369,7 +369,8 @@ def write_libero_results(out_dir: str | Path, results: list[EpisodeResult], sett
 def merge(dirs: list[str | Path], out_dir: str | Path) -> dict:
     """Join the logs of several LIBERO output folders (shards, or runs of other tasks) into the new
     folder ``out_dir`` (``vla0.sim.merge``: equal settings, each episode once, nothing overwritten);
-    folders of another shard layout, or of an older vla0 that dealt a task's episodes over shards, are refused."""
+    folders of another shard layout, or whose ``run.json`` has no shard layout (their shards may hold single
+    episodes of a task), are refused."""
     return merge_folders(dirs, out_dir, write_libero_results, check=_check_mergeable)
 
 
@@ -377,6 +378,6 @@ def _check_mergeable(folder: Path, settings: dict) -> None:
     if settings.get("suite") == "metaworld" or not {"seed", "settle_steps"} <= settings.keys():
         raise UserError(f"{folder} is not a LIBERO output folder (its {RUN_FILE} has no LIBERO settings)")
     if "shard_layout" not in settings and not settings.get("seed_every_episode"):
-        raise UserError(f"{folder} was made by an older vla0, whose --shard dealt single episodes of a task to "
-                        "different shards: its episodes may follow other episodes than the protocol's in their "
-                        "env; run it again into a new folder")  # fmt: skip
+        raise UserError(f"{folder} has no shard_layout in its {RUN_FILE}, so its shards may hold single episodes "
+                        "of a task: its episodes may follow other episodes than the protocol's in their env; run "
+                        "it again into a new folder")  # fmt: skip

@@ -275,8 +275,8 @@ def check_out_folder(out: Path) -> None:
 
 
 def read_run_config(out: Path) -> tuple[dict, int | None]:
-    """(the configuration saved in ``out/run_config.json``, the process count it recorded: None in runs
-    from before the count was recorded)."""
+    """(the configuration saved in ``out/run_config.json``, the process count it recorded: None where it
+    records none)."""
     saved = read_record(Path(out) / RUN_CONFIG, fix="the run folder is damaged")
     if saved is None:
         raise UserError(f"{Path(out) / RUN_CONFIG} does not exist: {out} holds no run")
