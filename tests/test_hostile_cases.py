@@ -194,7 +194,7 @@ def test_an_old_module_name_runs_with_python_m():
                           text=True, timeout=300)  # fmt: skip
     assert done.returncode == 0 and "usage: vla0 eval" in done.stdout, done.stderr
     assert done.stderr.strip() == ("python -m vla0.commands.eval_libero: now python -m vla0.cli.eval_libero; the old "
-                                   "name goes in a later vla0 release")  # fmt: skip
+                                   "name goes in vla0 0.3")  # fmt: skip
 
 
 def test_a_non_finite_loss_stops_training_before_it_is_saved(tiny_model_dir, tmp_path, monkeypatch, capsys):

@@ -1,11 +1,12 @@
-"""The module names of vla0 0.1's flat layout, kept importable for one release.
+"""The 0.1 names, importable, with their warning, until vla0 0.3 (``REMOVED_IN``).
 
-``import vla0.codec`` (now ``vla0.recipe.codec``) still works and gives the new module's names,
-with a ``DeprecationWarning`` naming the new module; so do the old modules that are packages
-now (``from vla0.model import VLA0Model``: ``vla0.model.vlm``), and the modules moved since to keep
-the folders in layers (``vla0.policy.ensemble``: ``vla0.recipe.ensemble``). ``from vla0.policy import Policy``
-and ``from vla0.client import PolicyClient`` are the public names and warn about nothing.
-Nothing here is imported until an old name is asked for.
+They are the modules of vla0 0.1's flat layout (``vla0.codec``: ``vla0.recipe.codec``), the old
+modules that are packages (``from vla0.model import VLA0Model``: ``vla0.model.vlm``) and three
+names whose modules belong to another floor of the layers (``vla0.policy.ensemble``:
+``vla0.recipe.ensemble``; docs/extending.md). Each gives the new module's objects, with a
+``DeprecationWarning`` naming the new module and the release the old name goes in.
+``from vla0.policy import Policy`` and ``from vla0.client import PolicyClient`` are the public
+names and warn about nothing. Nothing here is imported until an old name is asked for.
 """
 
 from __future__ import annotations
@@ -17,7 +18,9 @@ import importlib.util
 import sys
 import warnings
 
-MOVED = {  # old module -> where its names are now
+REMOVED_IN = "0.3"  # the release without the old names
+
+MOVED = {  # old module -> where its names are
     "vla0.ablate": "vla0.experiments.ablate",
     "vla0.authors": "vla0.importers.authors",
     "vla0.chat": "vla0.recipe.chat",
@@ -49,7 +52,7 @@ MOVED = {  # old module -> where its names are now
     "vla0.tiny_qwen3_vl": "vla0.testing.tiny_qwen3_vl",
     "vla0.tiny_smolvlm": "vla0.testing.tiny_smolvlm",
     "vla0.wire": "vla0.serve.wire",
-    # moved since, to keep the folders in layers (docs/extending.md)
+    # modules of other floors, to keep the folders in layers (docs/extending.md)
     "vla0.policy.ensemble": "vla0.recipe.ensemble",
     "vla0.policy.loading": "vla0.cli.loading",
     "vla0.recipe.encoder": "vla0.model.encoder",
@@ -64,7 +67,7 @@ PUBLIC = {("vla0.policy", "Policy")}  # where users' scripts import it: no warni
 
 
 def warn(old: str, new: str, stacklevel: int = 3) -> None:
-    warnings.warn(f"{old} is now {new}; the old name goes in a later vla0 release", DeprecationWarning,
+    warnings.warn(f"{old} is now {new}; the old name goes in vla0 {REMOVED_IN}", DeprecationWarning,
                   stacklevel=stacklevel)  # fmt: skip
 
 
@@ -94,7 +97,7 @@ class MovedModules(importlib.abc.MetaPathFinder, importlib.abc.Loader):
         new = _new_name(name)
         run = new.removesuffix(".__main__")
         old = name.removesuffix(".__main__")
-        note = f"python -m {old}: now python -m {run}; the old name goes in a later vla0 release"
+        note = f"python -m {old}: now python -m {run}; the old name goes in vla0 {REMOVED_IN}"
         source = (f"import runpy, sys\nprint({note!r}, file=sys.stderr)\n"
                   f"runpy.run_module({run!r}, run_name='__main__', alter_sys=True)\n")  # fmt: skip
         return compile(source, f"<{name}, moved to {new}>", "exec")
