@@ -19,6 +19,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from vla0.sim.libero_articulated import SPEED as ARTICULATED_SPEED
+from vla0.sim.libero_articulated import Drawer, Knob
+
 POS_UNIT, ROT_UNIT = 0.05, 0.5  # metres / radians of target change per unit of action (osc_pose.json)
 OPEN, CLOSE = -1.0, 1.0
 # eef orientation pointing down, fingers closing along world y (the Panda's rest pose in LIBERO)
@@ -29,12 +32,20 @@ RIM_DEPTH = 0.015  # how far below a rim the fingers close
 RIM_IN = 0.005  # the rim wall this far inside the outer edge
 DROP = 0.025  # the object's bottom this high above its target when released
 SPEED = {"above": 1.0, "descend": 0.8, "lift": 1.0, "carry": 1.0, "lower": 0.5}  # action caps per phase
-PRIMITIVES = ("on", "in")
+PRIMITIVES = ("on", "in", "open", "close", "turnon", "turnoff")
+DRAWER_FIXTURES = ("cabinet",)  # open / close: the drawers of LIBERO's cabinets (slide joints), not doors
 
 
 def covered(goal_state) -> bool:
-    """True when every predicate of a BDDL goal has a primitive here."""
-    return all(p[0].lower() in PRIMITIVES for p in goal_state)
+    """True when every predicate of a BDDL goal has a primitive here (``open`` / ``close`` only of a
+    cabinet's drawer region: the microwave's door is a hinge)."""
+    def one(p) -> bool:
+        name = p[0].lower()
+        if name in ("open", "close"):
+            return any(f in p[1] for f in DRAWER_FIXTURES) and p[1].endswith("_region")
+        return name in PRIMITIVES
+
+    return all(one(p) for p in goal_state)
 
 
 def _rot_z(angle: float) -> np.ndarray:
@@ -263,6 +274,33 @@ class PickPlace:
         self.phase, self.count = phase, 0
 
 
+def plan(scene: Scene, goal_state) -> list:
+    """The primitives of a BDDL goal, in an order that can reach it: knobs first, then drawers opened
+    (also a closed drawer that an ``in`` puts something into), then the pick-and-places in the
+    goal's order, then drawers closed."""
+    first, opens, places, closes = [], [], [], []
+    for p in goal_state:
+        name = p[0].lower()
+        if name in ("turnon", "turnoff"):
+            first.append(Knob(scene, p[1], name))
+        elif name == "open":
+            opens.append(Drawer(scene, p[1], "open"))
+        elif name == "close":
+            closes.append(Drawer(scene, p[1], "close"))
+        else:
+            if name == "in" and _is_drawer(scene, p[2]) and p[2] not in {d.name for d in opens}:
+                drawer = Drawer(scene, p[2], "open")
+                if not drawer.holds():
+                    opens.append(drawer)
+            places.append(PickPlace(scene, p[1], p[2], name))
+    return first + opens + places + closes
+
+
+def _is_drawer(scene: Scene, region: str) -> bool:
+    site = scene.env.object_sites_dict.get(region)
+    return scene.is_site(region) and bool(getattr(site, "joints", None)) and any(f in region for f in DRAWER_FIXTURES)
+
+
 class LiberoExpert:
     """The scripted expert of one LIBERO task (its env's BDDL goal)."""
 
@@ -276,7 +314,7 @@ class LiberoExpert:
         goal = self.scene.env.parsed_problem["goal_state"]
         if not covered(goal):
             raise ValueError(f"no scripted expert for the goal {goal}")
-        self.primitives = [PickPlace(self.scene, p[1], p[2], p[0].lower()) for p in goal]
+        self.primitives = plan(self.scene, goal)
 
     def act(self, raw: dict) -> np.ndarray:
         """The action for LIBERO's raw observation (``robot0_eef_pos``, ``robot0_gripper_qpos``)."""
@@ -288,9 +326,11 @@ class LiberoExpert:
         while len(self.primitives) > 1 and self.primitives[0].done:
             self.primitives.pop(0)
         prim = self.primitives[0]
-        goal, yaw, grip = prim.step(eef, rot, np.asarray(gripper_qpos, float))
-        cap = SPEED.get(getattr(prim, "phase", ""), 1.0)
+        goal, yaw, grip = prim.step(eef, rot, np.asarray(gripper_qpos, float))  # yaw: a float, or a rotation
+        speeds = ARTICULATED_SPEED if isinstance(prim, (Drawer, Knob)) else SPEED
+        cap = speeds.get(getattr(prim, "phase", ""), 1.0)
         pos = np.clip((goal - eef) / POS_UNIT * self.gain, -cap, cap)
-        turn = _axis_angle(_rot_z(yaw) @ DOWN @ rot.T)
+        target = _rot_z(yaw) @ DOWN if np.ndim(yaw) == 0 else yaw
+        turn = _axis_angle(target @ rot.T)
         ang = np.clip(turn / ROT_UNIT, -1.0, 1.0)
         return np.concatenate([pos, ang, [grip]])
