@@ -11,6 +11,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import argparse
 import importlib.util
 import json
+import signal
+import threading
 
 import numpy as np
 import pytest
@@ -225,6 +227,57 @@ def test_resume_after_kill_runs_each_episode_once(tmp_path):
     assert sorted(e["episode"] for e in eps) == [0, 1, 2, 3, 4]
     with pytest.raises(UserError, match="max_steps was 3, now 4"):  # resuming with other settings would mix results
         L.run(second, "libero_spatial", tasks="0", episodes=5, out_dir=tmp_path, max_steps=4, env_factory=FakeEnv)
+
+
+class CtrlCInResetEnv(FakeEnv):
+    """FakeEnv under LIBERO's own ``ControlEnv.reset``, whose retry loop ends in ``finally: continue`` and so
+    swallows every exception raised in it; a Ctrl-C (a real SIGINT to this process) comes in reset number
+    ``at`` of the env."""
+
+    at = 3
+
+    def __init__(self, task):
+        super().__init__(task)
+        self.resets, self.env = 0, self  # ControlEnv.reset calls self.env.reset()
+
+    def reset(self):
+        E.import_libero()
+        from libero.libero.envs.env_wrapper import ControlEnv
+
+        if getattr(self, "_inner", False):  # the wrapped simulator's reset
+            self.resets += 1
+            if self.resets == self.at:
+                os.kill(os.getpid(), signal.SIGINT)  # the default handler raises KeyboardInterrupt here
+            return FakeEnv.reset(self)
+        self._inner = True
+        try:
+            return ControlEnv.reset(self)
+        finally:
+            self._inner = False
+
+
+@pytest.mark.skipif(threading.current_thread() is not threading.main_thread(), reason="SIGINT reaches the main thread")
+def test_ctrl_c_in_libero_reset_stops_the_run_and_keeps_the_finished_episodes(tmp_path, monkeypatch, capsys):
+    from vla0.cli import main
+
+    monkeypatch.setattr(L, "make_env", CtrlCInResetEnv)
+    argv = ["eval", "libero", "--policy", "zero", "--suites", "libero_object", "--tasks", "0", "--episodes", "5",
+            "--max-steps", "3", "--out", str(tmp_path)]  # fmt: skip
+    assert main(argv) == 130  # interrupted in the third episode's reset, not played on
+    assert "vla0 eval: interrupted" in capsys.readouterr().err
+    assert [json.loads(x)["episode"] for x in lines(tmp_path)] == [0, 1]  # the two finished episodes kept
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is given back
+    monkeypatch.setattr(CtrlCInResetEnv, "at", 0)  # no Ctrl-C: the rerun plays the other three
+    assert main(argv) == 0 and [json.loads(x)["episode"] for x in lines(tmp_path)] == [0, 1, 2, 3, 4]
+    with pytest.raises(KeyboardInterrupt):  # the demos' placement resets through the same guard
+        ld_place(CtrlCInResetEnv(L.suite_tasks("libero_object")[0]), at=1)
+
+
+def ld_place(env, at):
+    from vla0.sim import libero_demos
+
+    env.at = at
+    return libero_demos.place(env, 0)
 
 
 def trace(env) -> list:

@@ -302,6 +302,8 @@ SERVE_ERRORS = [
     (["--host", "0.0.0.0"], "refusing to listen on 0.0.0.0 with --protocol vla-eval"),
     (["--camera-map", "agentview"], "--camera-map takes vla-eval's camera=the checkpoint's camera"),
     (["--max-batch", "0"], "--max-batch must be >= 1"),
+    (["--state-form", "canonical"], "--state-form must be one of robosuite, as-sent; got 'canonical'"),
+    (["--state-form", ""], "--state-form must be one of robosuite, as-sent; got ''"),
 ]  # fmt: skip
 
 
@@ -315,6 +317,22 @@ def test_serve_vla_eval_refuses_bad_flags_in_one_line(checkpoint, capsys, flags,
 def test_camera_map_is_refused_with_vla0s_protocol(checkpoint, capsys):
     assert main(["serve", "--policy", str(checkpoint), "--camera-map", "agentview=image"]) == 2
     assert "--camera-map is for --protocol vla-eval" in capsys.readouterr().err
+    assert main(["serve", "--policy", str(checkpoint), "--state-form", "as-sent"]) == 2
+    assert "--state-form is for --protocol vla-eval" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("flags, form", [([], "robosuite"), (["--state-form", "as-sent"], "as-sent")])
+def test_serve_vla_eval_passes_the_state_form_to_the_server(checkpoint, monkeypatch, flags, form):
+    from vla0.integrations import vla_eval as integration
+
+    served = []
+    monkeypatch.setattr(integration, "serve", lambda server, host, port, name: served.append(server))
+    assert main(["serve", "--policy", str(checkpoint), "--protocol", "vla-eval", "--device", "cpu", *flags]) == 0
+    assert served[0].state_form == form
+    state = np.array([0.1, 0.2, 0.3, -3.1398, 0.0, 0.0, 0.04, -0.04])  # vla-eval's rotation: robosuite's differs
+    seen = served[0].observation(fake_obs(np.random.default_rng(0)) | {"states": state})["state"]
+    np.testing.assert_array_equal(seen, libero_state(state) if form == "robosuite" else state)
+    assert not np.array_equal(libero_state(state), state)
 
 
 def test_action_spec_and_gripper(policy):

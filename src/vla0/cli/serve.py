@@ -18,7 +18,8 @@ served on), --max-pending requests waiting for the model, --max-message-mb a mes
 run --config CONFIG --no-docker` then evaluates the checkpoint on its benchmarks. Each episode has
 its own ensembling; episodes of concurrent shards share model calls (up to --max-batch); GET
 /health answers 200. LIBERO's cameras (agentview, wrist) fill the checkpoint's image and
-wrist_image unless --camera-map says otherwise. vla-eval's protocol has no token: it is served on
+wrist_image unless --camera-map says otherwise; its state is turned into the LIBERO data's form
+unless --state-form as-sent. vla-eval's protocol has no token: it is served on
 a loopback address only.
 """
 
@@ -27,7 +28,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from vla0.errors import UserError
+from vla0.errors import UserError, check_choice
 
 PROTOCOLS = ("vla0", "vla-eval")
 VLA0_ONLY = ("token", "token_file", "max_connections", "max_pending", "max_message_mb")  # flags of vla0's protocol
@@ -70,6 +71,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--camera-map", default=None,
                    help="with --protocol vla-eval: vla-eval's camera=the checkpoint's camera, comma-separated "
                         "(default agentview=image,wrist=wrist_image,wrist=image2: LIBERO's)")  # fmt: skip
+    p.add_argument("--state-form", default=None,
+                   help="with --protocol vla-eval: robosuite (vla-eval's LIBERO state turned into the LIBERO "
+                        "data's form) or as-sent (the benchmark's state untouched) (default robosuite)")  # fmt: skip
     add_ensemble_flags(p)
     add_decode_flags(p)
     p.add_argument("--device", default=None, help="torch device (default cuda if available)")
@@ -112,6 +116,8 @@ def run(args) -> int:
         return run_vla_eval(args)
     if args.camera_map is not None:
         raise UserError("--camera-map is for --protocol vla-eval: vla0's own protocol names the checkpoint's cameras")
+    if args.state_form is not None:
+        raise UserError("--state-form is for --protocol vla-eval: vla0's own protocol passes obs['state'] untouched")
     token = read_token(args)
     check_bind(args.host, token)  # before minutes of loading weights
     for flag in ("max_batch", "max_connections", "max_pending"):  # before minutes of loading weights
@@ -163,18 +169,19 @@ def run_vla_eval(args) -> int:
     if not 0 <= args.port <= 65535:
         raise UserError(f"--port must be 0..65535, got {args.port}")
     try:
-        from vla0.integrations.vla_eval import VLA0ModelServer, parse_camera_map, serve
+        from vla0.integrations.vla_eval import STATE_FORMS, VLA0ModelServer, parse_camera_map, serve
     except ImportError as e:
         raise UserError(f"--protocol vla-eval needs vla-eval ({e}): pip install 'vla0[vla-eval]'") from None
 
     camera_map = parse_camera_map(args.camera_map)  # before minutes of loading weights
+    state_form = check_choice("--state-form", "robosuite" if args.state_form is None else args.state_form, STATE_FORMS)
     policy_dir = checkpoint_folder(args.policy, "--policy")
     check_listen(args.host, args.port)
     check_device(args.device)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s vla0 serve: %(message)s")
     logging.getLogger("websockets").setLevel(logging.WARNING)
     policy, _ = load_checkpoint(policy_dir, args, device=args.device)
-    server = VLA0ModelServer(policy, camera_map=camera_map, max_batch_size=args.max_batch)
+    server = VLA0ModelServer(policy, camera_map=camera_map, state_form=state_form, max_batch_size=args.max_batch)
     try:
         serve(server, args.host, args.port, name=str(policy_dir))
     except OSError as e:

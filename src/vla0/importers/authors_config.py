@@ -12,7 +12,7 @@ import ast
 import re
 from pathlib import Path
 
-from vla0.config import ActionConfig, MaskingConfig, PolicyConfig, PromptConfig
+from vla0.config import BINS_RANGE, ActionConfig, MaskingConfig, PolicyConfig, PromptConfig
 from vla0.errors import UserError, one_line
 from vla0.recipe.ensemble import EnsembleConfig
 from vla0.recipe.images import ImageConfig
@@ -184,7 +184,12 @@ def policy_config(cfg: dict, low: list[float], high: list[float]) -> PolicyConfi
         if q[name] != want:
             raise _unsupported(key + name, q[name], why)
     horizon = _check(q["horizon"], "int", key + "horizon")
+    if horizon < 1:
+        raise _unsupported(key + "horizon", horizon, "the action horizon H must be >= 1")
     bins = _check(q["num_bins_actions"], "int", key + "num_bins_actions")
+    if not BINS_RANGE[0] <= bins <= BINS_RANGE[1]:
+        raise _unsupported(key + "num_bins_actions", bins, f"the action bins B must be {BINS_RANGE[0]}..{BINS_RANGE[1]} "
+                           "(each action dimension is written as an integer 0..B; the authors' release uses 1000)")  # fmt: skip
     dims = _check(q["original_action_dim"], "int", key + "original_action_dim")
     if dims != len(low):
         raise UserError(f"config.yaml: MODEL.QWEN.original_action_dim = {dims}, but {STATS_FILE} has statistics "
@@ -221,11 +226,9 @@ def policy_config(cfg: dict, low: list[float], high: list[float]) -> PolicyConfi
         p_unmasked=AUTHORS_P_UNMASKED,
         max_fraction=float(_check(q["action_mask_aug_per"], "number", key + "action_mask_aug_per")),
     )
-    if horizon < 1 or bins < 1:
-        raise _unsupported(key + ("horizon" if horizon < 1 else "num_bins_actions"), min(horizon, bins), "must be >= 1")
     try:
         action = ActionConfig(horizon=horizon, bins=bins, low=low, high=high)
-    except UserError as e:  # statistics the codec cannot use (max <= min)
+    except UserError as e:  # statistics the codec cannot use (max <= min); H and B are checked above
         raise UserError(f"{STATS_FILE}: {e}") from None
     return PolicyConfig(
         model=_check(q["qwen_model_id"], "str", key + "qwen_model_id"),

@@ -47,6 +47,7 @@ from vla0.sim.libero_env import (
     fast_render,
     init_states,
     make_env,
+    reset_env,
     step_limit,
     suite_tasks,
     valid_suites,
@@ -196,7 +197,7 @@ def run_episode(env, policy, task: LiberoTask, state: np.ndarray, limit: int, fa
     caller's (once, when the env is built) unless ``seed_every_episode``."""
     if seed_every_episode:
         env.seed(SEED)
-    env.reset()
+    reset_env(env)  # a Ctrl-C in LIBERO's reset stops the run
     if fast:
         fast_render(env)
     raw = env.set_init_state(state)

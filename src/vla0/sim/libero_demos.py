@@ -85,6 +85,7 @@ from vla0.sim.libero_env import (
     fast_render,
     init_states,
     make_env,
+    reset_env,
     step_limit,
 )
 from vla0.sim.libero_pro import PRO
@@ -208,7 +209,7 @@ def matching_init_state(state: np.ndarray, states: np.ndarray, columns: Sequence
 def place(env, seed: int, fast: bool = False) -> dict:
     """``env.seed(seed); env.reset()``: the raw observation of the seed's placement."""
     env.seed(seed)
-    raw = env.reset()
+    raw = reset_env(env)  # a Ctrl-C in LIBERO's reset stops the run
     if fast:
         fast_render(env)  # after every reset: a hard reset makes a new render context
     return raw

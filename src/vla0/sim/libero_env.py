@@ -12,6 +12,8 @@ import functools
 import io
 import json
 import os
+import signal
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -214,6 +216,29 @@ def make_env(task: LiberoTask, cameras: bool = True, hard_reset: bool = True):
                           hard_reset=hard_reset)  # fmt: skip
     return OffScreenRenderEnv(bddl_file_name=task.bddl_file, camera_heights=RESOLUTION, camera_widths=RESOLUTION,
                               hard_reset=hard_reset)  # fmt: skip
+
+
+def reset_env(env):
+    """``env.reset()``, where a Ctrl-C stops the run. LIBERO's ``ControlEnv.reset`` retries the
+    simulator's reset in a loop whose ``finally: continue`` swallows every exception, so a
+    KeyboardInterrupt raised in it would start the reset again and the run would go on. For the
+    reset's duration SIGINT is only recorded (in the main thread, where Python handles it); once
+    the reset returns, the handler it had runs (``KeyboardInterrupt`` for the default one)."""
+    held: list = []
+    try:
+        before = signal.getsignal(signal.SIGINT)
+        if not callable(before) or threading.current_thread() is not threading.main_thread():
+            return env.reset()  # SIGINT ignored or not Python's (SIG_IGN, SIG_DFL), or not this thread's
+        signal.signal(signal.SIGINT, lambda signum, frame: held.append((signum, frame)))
+    except ValueError:  # no signals here (an embedded interpreter)
+        return env.reset()
+    try:
+        raw = env.reset()
+    finally:
+        signal.signal(signal.SIGINT, before)
+    if held:
+        before(*held[0])
+    return raw
 
 
 def fast_render(env) -> None:
