@@ -70,7 +70,9 @@ def run_methods(model, grammar, streams: list[list[dict]], single: int) -> list[
     import dataclasses
 
     from vla0.model.decode import shifted_draft
+    from vla0.model.stats import DECODE_COUNTERS
 
+    summed = [k for k in DECODE_COUNTERS if k != "model_calls"]  # model_calls: one per chunk, as "chunks" counts
     dims, horizon = model.codec.action_dim, model.config.action.horizon
     feats = [[model.encode(o) for o in s] for s in streams]
     tok = model.tokenizer
@@ -91,8 +93,7 @@ def run_methods(model, grammar, streams: list[list[dict]], single: int) -> list[
                ("6a. batched speculative, 4 streams", ours(model, speculative=True), 4),
                ("6b. batched speculative, 16 streams", ours(model, speculative=True), 16)]  # fmt: skip
     methods = [m for m in methods if m[2] <= len(streams)]
-    acc = {name: {"ms": 0.0, "chunks": 0, "forward_passes": 0, "generated_tokens": 0, "accepted_draft_tokens": 0,
-                  "texts": {}} for name, _, _ in methods}  # fmt: skip
+    acc = {name: {"ms": 0.0, "chunks": 0, **dict.fromkeys(summed, 0), "texts": {}} for name, _, _ in methods}
     previous = {name: [None] * len(streams) for name, _, _ in methods}
     for t in range(min(len(s) for s in streams)):
         for name, call, width in methods:
@@ -107,7 +108,7 @@ def run_methods(model, grammar, streams: list[list[dict]], single: int) -> list[
                     previous[name][i] = tok.decode(row, skip_special_tokens=True)
                     a["texts"][(i, t)] = previous[name][i]
                     a["chunks"] += 1
-                    for k in ("forward_passes", "generated_tokens", "accepted_draft_tokens"):
+                    for k in summed:
                         a[k] += s[k]
     reference = acc[methods[1][0]]["texts"]  # vla0 greedy (tokens)
     for name, _, _ in methods:
@@ -185,7 +186,7 @@ def part_b(args) -> str:
                 a, b = greedy.act(obs), spec.act(obs)
                 if step:  # the first call of an episode has no previous chunk: plain greedy, 100%
                     ratios.append((spec.forward_passes - before[0]) / (spec.generated_tokens - before[1]))
-                identical &= np.array_equal(a, b) and greedy.last_text == spec.last_text
+                identical &= np.array_equal(a, b) and greedy.previous_text == spec.previous_text  # this step's text
                 steps += 1
                 if len(kept) < args.timing_steps:
                     kept.append({IMAGES: obs[IMAGES], INSTRUCTION: obs[INSTRUCTION]})

@@ -300,7 +300,7 @@ def check_decoding(s: Setup, model) -> dict:
     for name, decode, steps in DECODINGS:
         policy = Policy(model, decode=decode)
         times = decode_stream(policy, stream, steps, sync)[1:]  # the first chunk warms up (and has no draft)
-        n = policy.calls
+        n = policy.chunks
         row = {"ms_per_chunk": round(float(np.median(times)), 1), "forwards_per_chunk": round(policy.forward_passes / n, 1),
                "generated_tokens_per_chunk": round(policy.generated_tokens / n, 1)}  # fmt: skip
         if s.device == "cuda":

@@ -41,15 +41,12 @@ class ReplayModel:
         self.replay = ReplayPolicy(actions)
         self.ensembler = type("E", (), {"config": EnsembleConfig(mode="none")})()
         self.metadata = {"action_dim": actions.shape[1]}
-        self.last_texts = []
 
     def act_steps(self):
         return None
 
     def predict_chunks(self, observations, steps=None, previous=None):
-        chunks = [self.replay.predict_chunk(o) for o in observations]
-        self.last_texts = [None] * len(chunks)
-        return chunks
+        return [self.replay.predict_chunk(o) for o in observations]  # bare chunks: no text drafts the next
 
 
 @pytest.mark.slow  # three LIBERO episodes (~1 min)

@@ -158,7 +158,7 @@ def run_episode(model, episode, decode, **ensemble):
     actions, texts = [], []
     for obs in episode:
         actions.append(policy.act(obs))
-        texts.append(policy.last_text)
+        texts.append(policy.previous_text)  # the text of the chunk this act ensembled
     return policy, actions, texts
 
 
@@ -212,9 +212,9 @@ def test_one_step_generates_only_the_first_timesteps(trained):
     assert one.generated_tokens < full.generated_tokens / 2
     one.reset()
     one.act(episode[2])  # no ensembling, execute_steps 1 < H: act asks for one timestep
-    assert one.last_decode.integers.shape == (1, D) and one.last_text == " ".join(full.last_text.split()[:D])
+    assert one.previous_text == " ".join(full.previous_text.split()[:D])  # D numbers: one timestep
     grammar = VLA0Model(model.vlm, model.processor, dataclasses.replace(model.config, constraint="grammar"))
-    assert grammar.predict_chunks([episode[2]], steps=2)[0].text == " ".join(full.last_text.split()[: 2 * D])
+    assert grammar.predict_chunks([episode[2]], steps=2)[0].text == " ".join(full.previous_text.split()[: 2 * D])
     with pytest.raises(UserError, match="steps must be in 1..4"):
         model.predict_chunks([episode[2]], steps=5)
 

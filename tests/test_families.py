@@ -192,4 +192,4 @@ def test_smolvlm_checkpoint_runs_a_metaworld_episode(smol_trained, tmp_path):
     policy = Policy.from_pretrained(smol_trained, device="cpu")
     summary = metaworld.run(policy, ["reach-v3"], 1, out_dir=tmp_path, max_steps=5, progress=False)
     assert summary["episodes"] == 1
-    assert policy.calls >= 1 and policy.failed_calls <= policy.calls
+    assert policy.chunks >= 1 and policy.failed_calls <= policy.chunks

@@ -163,9 +163,9 @@ def test_acting_saving_and_loading(trained_folder):
            "instruction": "pick up the cube"}  # fmt: skip
     np.testing.assert_allclose(local.predict_chunk(obs), chunk[0].numpy(), atol=1e-4)
     # select_action: one ensembler per sample, one generate call for the batch
-    calls = policy.local.calls
+    chunks = policy.local.chunks
     first = policy.select_action(batch)
-    assert first.shape == (2, 6) and policy.local.calls == calls + 2
+    assert first.shape == (2, 6) and policy.local.chunks == chunks + 2
     policy.reset()
     assert torch.equal(policy.select_action(batch), first)  # a new episode starts from the same state
 

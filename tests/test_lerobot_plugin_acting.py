@@ -67,6 +67,13 @@ def test_rows_with_different_observations_each_act_as_a_single_row_policy(folder
     base = Policy.from_pretrained(folder / CHECKPOINT_DIR, device="cpu")
     singles = [base.with_ensemble(mode=mode, execute_steps=execute_steps) for _ in range(ROWS)]
     policy.reset()
+    sizes, predict_chunks = [], policy.local.predict_chunks  # the rows of every decode call
+
+    def counted(observations, **kwargs):
+        sizes.append(len(observations))
+        return predict_chunks(observations, **kwargs)
+
+    policy.local.predict_chunks = counted
     rows_differ = False
     for step in range(5):
         batch = varied_batch(step)
@@ -81,9 +88,9 @@ def test_rows_with_different_observations_each_act_as_a_single_row_policy(folder
     # the same decoding work as the single-row policies: one-step decoding without ensembling (Policy.act_steps)
     local = policy.local
     assert local.act_steps() == singles[0].act_steps() == (1 if mode == "none" else None)
-    assert local.calls == sum(s.calls for s in singles)
+    assert local.chunks == sum(s.chunks for s in singles)
     assert local.generated_tokens == sum(s.generated_tokens for s in singles)
-    assert len(local.last_texts) == ROWS  # the rows that needed a chunk shared one decode call
+    assert sizes and set(sizes) == {ROWS}  # the rows that needed a chunk shared one decode call
 
 
 def test_a_new_episode_or_batch_size_starts_fresh_streams(folder):

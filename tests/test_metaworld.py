@@ -331,11 +331,11 @@ def test_a_tiny_vla0_policy_runs_in_the_runner(tiny_model_dir, tmp_path):
     config = make_policy_config(tiny_model_dir, cameras=("observation.images.corner", "gripperPOV"), dims=4)
     policy = Policy(VLA0Model.from_pretrained(str(tiny_model_dir), config))
     summary = mw.run(policy, ["reach-v3"], 1, out_dir=tmp_path, max_steps=2, image_size=SIZE, progress=False)
-    assert summary["episodes"] == 1 and policy.calls == 2
+    assert summary["episodes"] == 1 and policy.chunks == 2
     (result,) = EpisodeLog(tmp_path).read()
     # the episode's counters are exactly the policy's own (random weights: the text itself is junk)
     assert (result.extra["calls"], result.extra["repaired_calls"], result.extra["failed_calls"]) == (
-        policy.calls, policy.repaired_calls, policy.failed_calls)  # fmt: skip
+        policy.chunks, policy.repaired_calls, policy.failed_calls)  # fmt: skip
     decode = json.loads((tmp_path / "results.json").read_text())["meta"]["decode"]
     assert decode["calls"] == 2 and decode["failed_calls"] == policy.failed_calls
     assert json.loads((tmp_path / "results.json").read_text())["meta"]["cameras"] == ["corner", "gripperPOV"]

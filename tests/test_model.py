@@ -92,7 +92,7 @@ def test_save_load_same_greedy_output_and_policy_api(overfit, tmp_path):
     a0 = policy.act(obs)
     a1 = policy.act(obs)  # second step: ensembled with the first chunk's remaining step
     assert a0.shape == (3,) and a1.shape == (3,)
-    assert policy.calls >= 3 and policy.failed_calls == 0
+    assert policy.chunks >= 3 and policy.failed_calls == 0
 
 
 def test_missing_camera_and_bad_checkpoint_are_clear_errors(tiny_model, tmp_path):

@@ -144,7 +144,7 @@ def test_served_actions_equal_the_local_policy_and_metadata_says_what_it_serves(
     assert len({c.tobytes() for c in chunks}) > 1  # the actions do depend on the observation
     for o, c in zip(obs, chunks):
         assert np.array_equal(client.predict_chunk(o), c)
-    assert client.calls == 12 and client.failed_calls == 0
+    assert client.chunks == 12 and client.failed_calls == 0
     client.close()
 
 

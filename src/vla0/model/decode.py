@@ -28,6 +28,7 @@ import torch
 from vla0.config import CONSTRAINTS
 from vla0.errors import UserError, check_choice  # noqa: F401  (check_choice: also imported from here)
 from vla0.model.decode_device import DeviceBatch
+from vla0.model.stats import DECODE_COUNTERS, DecodeStats  # noqa: F401  (DECODE_COUNTERS: also imported from here)
 
 DECODES = ("greedy", "speculative")  # speculative: drafts from the previous chunk, the same tokens as greedy
 
@@ -163,17 +164,6 @@ def draft_tokens(state: TextState, draft: list[str], vocab: ActionTokens, total:
         n += 1
         out += vocab.encode(number) + [vocab.end if n >= total else vocab.space]
     return out
-
-
-@dataclass
-class DecodeStats:
-    """What one row cost: generated tokens (end of turn included), forwards it took part in
-    (the prefill included; greedy takes one per generated token), draft tokens accepted."""
-
-    model_calls: int = 0
-    generated_tokens: int = 0
-    forward_passes: int = 0
-    accepted_draft_tokens: int = 0
 
 
 @dataclass

@@ -5,16 +5,23 @@
     action = policy.act(obs)            # [D], ensembled, model called every execute_steps steps
     chunk = policy.predict_chunk(obs)   # [H, D], one model call
     first = policy.predict_chunk(obs, steps=1)  # [1, D]: only the first timestep is generated
+    rows = policy.predict_chunks([obs_a, obs_b])  # one batched call: a ChunkResult per observation
+    rows[0].actions, rows[0].text, rows[0].stats  # [H, D], the model's text, what decoding it cost
 
 The checkpoint folder holds the weights, the processor and ``vla0_config.json`` (codec
 statistics, horizon, cameras, image crop, prompt options, decoding constraint): nothing else is needed.
 ``decode="speculative"`` drafts each chunk from the previous one of the same episode (kept here,
 cleared by ``reset``); its actions are those of ``greedy`` (``docs/decoding.md``).
+
+The policy counts what it predicted: ``chunks`` (one per row of ``predict_chunks``),
+``repaired_calls`` / ``failed_calls`` (rows whose text needed repair / held no action) and the
+decode counters of ``DECODE_COUNTERS`` (``vla0.model.stats``: model_calls, generated_tokens, ...).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -23,15 +30,15 @@ import torch
 from vla0.config import PolicyConfig
 from vla0.errors import UserError, check_choice
 from vla0.keys import SCHEMA_VERSION
-from vla0.model.decode import DECODES, DecodeStats
+from vla0.model.decode import DECODES
 from vla0.model.devices import as_device, auto_dtype
+from vla0.model.stats import DECODE_COUNTERS  # noqa: F401  (also imported from here)
 from vla0.model.vlm import VLA0Model
+from vla0.moved import REMOVED_IN
 from vla0.policy.observations import as_observation
-from vla0.policy.stream import ChunkPolicy, ZeroPolicy  # noqa: F401  (re-exported)
+from vla0.policy.stream import ChunkPolicy, ChunkResult, ZeroPolicy  # noqa: F401  (re-exported)
 from vla0.recipe.codec import DecodeResult
 from vla0.recipe.ensemble import EnsembleConfig, check_execute_steps
-
-DECODE_COUNTERS = tuple(f.name for f in dataclasses.fields(DecodeStats))  # model_calls, generated_tokens, ...
 
 
 def placement(model: VLA0Model) -> dict:
@@ -49,12 +56,8 @@ class Policy(ChunkPolicy):
         check_execute_steps(ensemble.execute_steps, horizon)
         super().__init__(ensemble)
         self.model = model
-        self.last_decode: DecodeResult | None = None
-        self.last_text: str | None = None
-        self.last_results: list[DecodeResult] = []
-        self.last_texts: list[str] = []  # of the last predict_chunks call, one per observation
-        self.last_stats: list[DecodeStats] = []  # what each row of that call cost
-        self.calls = 0
+        self._last: list[ChunkResult] = []  # the last call's rows: only for the deprecated last_* names
+        self.chunks = 0  # chunks predicted: rows of predict_chunks calls
         self.repaired_calls = 0
         self.failed_calls = 0
         self.decode = check_choice("decode", decode, DECODES)
@@ -123,34 +126,76 @@ class Policy(ChunkPolicy):
         return Policy(self.model, ensemble, decode=self.decode)
 
     def predict_chunks(self, observations: list[dict], steps: int | None = None,
-                       previous: list[tuple[str | None, int]] | None = None) -> list[np.ndarray]:  # fmt: skip
-        """Batched: one ``[steps, D]`` chunk per observation (default ``[H, D]``; one decode call). An
-        observation is vla0's dict or LeRobot's flat form (``vla0.policy.observations``). ``previous[i]``
-        (observation i's previous chunk text, timesteps executed since) drafts speculative decoding;
-        ``last_texts`` holds this call's texts for the next one."""
+                       previous: list[tuple[str | None, int]] | None = None) -> list[ChunkResult]:  # fmt: skip
+        """Batched, one decode call: a ``ChunkResult`` per observation, in order: its ``[steps, D]``
+        chunk (default ``[H, D]``), the text the model wrote, its ``DecodeStats`` and the codec's
+        reading (``decoded``: repairs). An observation is vla0's dict or LeRobot's flat form
+        (``vla0.policy.observations``). ``previous[i]`` (observation i's previous chunk text, timesteps
+        executed since) drafts speculative decoding: a caller keeps each row's ``text`` for its next call."""
         preds = self.model.predict_chunks([as_observation(o) for o in observations], steps=steps,
                                           decode=self.decode, previous=previous)  # fmt: skip
-        self.last_results = [p.decoded for p in preds]  # per observation: what was repaired (the server reports it)
-        self.last_texts = [p.text for p in preds]
-        self.last_stats = [p.stats for p in preds]
-        for p in preds:
-            self.calls += 1
-            self.repaired_calls += p.decoded.repaired
-            self.failed_calls += p.decoded.failed
+        results = [ChunkResult(p.decoded.actions, p.text, p.stats, p.decoded) for p in preds]
+        for r in results:
+            self.chunks += 1
+            self.repaired_calls += r.repaired
+            self.failed_calls += r.failed
             for name in DECODE_COUNTERS:
-                setattr(self, name, getattr(self, name) + getattr(p.stats, name))
-        self.last_decode, self.last_text = preds[-1].decoded, preds[-1].text
-        return [p.decoded.actions for p in preds]
+                setattr(self, name, getattr(self, name) + getattr(r.stats, name))
+        self._last = results
+        return results
 
     def predict_chunk(self, obs: dict, steps: int | None = None) -> np.ndarray:
         """One model call: ``[H, D]``, or only the first ``steps`` timesteps ``[steps, D]`` (fewer tokens).
         Drafted from this episode's previous chunk, shifted by the actions executed since (the
         ensembling's ``execute_steps`` when ``act`` was not used)."""
-        chunk = self.predict_chunks([obs], steps=steps, previous=[self.previous()])[0]
-        self.took(self.last_text)
-        return chunk
+        (result,) = self.predict_chunks([obs], steps=steps, previous=[self.previous()])
+        self.took(result.text)
+        return result.actions
 
     def act_steps(self) -> int | None:
         """Without ensembling, a call needs only the timesteps it will execute (one-step decoding)."""
         e = self.ensembler.config
         return e.execute_steps if e.mode == "none" and e.execute_steps < self.horizon else None
+
+    # -- the names of vla0 0.1, kept (with a DeprecationWarning) until vla0 REMOVED_IN
+    @property
+    def calls(self) -> int:
+        """Deprecated: ``chunks`` (it always counted chunks, one per row of a ``predict_chunks`` call)."""
+        _renamed("Policy.calls", "Policy.chunks (the number of chunks predicted)")
+        return self.chunks
+
+    @calls.setter
+    def calls(self, value: int) -> None:
+        _renamed("Policy.calls", "Policy.chunks (the number of chunks predicted)")
+        self.chunks = value
+
+    @property
+    def last_results(self) -> list[DecodeResult]:
+        _renamed("Policy.last_results", "the .decoded of each ChunkResult predict_chunks returns")
+        return [r.decoded for r in self._last]
+
+    @property
+    def last_texts(self) -> list[str]:
+        _renamed("Policy.last_texts", "the .text of each ChunkResult predict_chunks returns")
+        return [r.text for r in self._last]
+
+    @property
+    def last_stats(self) -> list:
+        _renamed("Policy.last_stats", "the .stats of each ChunkResult predict_chunks returns")
+        return [r.stats for r in self._last]
+
+    @property
+    def last_decode(self) -> DecodeResult | None:
+        _renamed("Policy.last_decode", "the .decoded of the ChunkResult predict_chunks returns")
+        return self._last[-1].decoded if self._last else None
+
+    @property
+    def last_text(self) -> str | None:
+        _renamed("Policy.last_text", "the .text of the ChunkResult predict_chunks returns (after act or "
+                 "predict_chunk: policy.previous_text)")  # fmt: skip
+        return self._last[-1].text if self._last else None
+
+
+def _renamed(old: str, new: str) -> None:
+    warnings.warn(f"{old} is deprecated: use {new}; the old name goes in vla0 {REMOVED_IN}", DeprecationWarning,
+                  stacklevel=3)  # fmt: skip

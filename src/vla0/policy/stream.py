@@ -4,6 +4,10 @@
   predict_chunk(obs) -> [H, D]  one model call: the next H actions (``steps=k``: only the first k)
   act(obs) -> [D]               the action to execute now
 
+A model policy also decodes many observations in one call: ``predict_chunks(observations) ->
+[ChunkResult]``, one per observation, each its chunk (``.actions``), the text the model wrote
+(``.text``), what decoding it cost (``.stats``) and what the codec made of the text (``.decoded``).
+
 ``obs`` is the dict described in ``vla0.keys``. Runners only ever call ``reset`` and
 ``act``, so a policy can equally be a local model, a scripted expert or a remote server.
 
@@ -15,9 +19,44 @@ LeRobot plugin), and ``refill`` makes that batched call for the streams that nee
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
+from vla0.model.stats import DecodeStats
+from vla0.recipe.codec import DecodeResult
 from vla0.recipe.ensemble import ActionEnsembler, EnsembleConfig
+
+
+@dataclass(frozen=True, eq=False)  # eq=False: results compare (and hash) by identity, not by their arrays
+class ChunkResult:
+    """One observation's row of a ``predict_chunks`` call. ``np.asarray(result)`` is ``actions``."""
+
+    actions: np.ndarray  # [H, D], or [steps, D]
+    text: str | None = None  # as the model wrote it: drafts the stream's next chunk (speculative decoding)
+    stats: DecodeStats | None = None  # what decoding this row cost; None: no model decoded it
+    decoded: DecodeResult | None = None  # what the codec made of ``text``: its repairs, the integers
+
+    @property
+    def repaired(self) -> bool:
+        """The text needed repair before it read as actions (``vla0.recipe.codec``)."""
+        return self.decoded is not None and self.decoded.repaired
+
+    @property
+    def failed(self) -> bool:
+        """The text held no whole action: ``actions`` are the codec's mid-range fallback."""
+        return self.decoded is not None and self.decoded.failed
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        if copy:
+            return np.array(self.actions, dtype=dtype, copy=True)
+        return np.asarray(self.actions, dtype=dtype)
+
+
+def as_result(row) -> ChunkResult:
+    """A row of ``predict_chunks``: a ``ChunkResult``, or the bare ``[H, D]`` chunk a policy of its own
+    may return (no text, so it drafts nothing; no statistics)."""
+    return row if isinstance(row, ChunkResult) else ChunkResult(np.asarray(row))
 
 
 class ChunkPolicy:
@@ -91,21 +130,23 @@ class EpisodeStream(ChunkPolicy):
         return chunk
 
 
-def refill(policy, streams: list[EpisodeStream], observations: list[dict]) -> list[int]:
+def refill(policy, streams: list[EpisodeStream], observations: list[dict]) -> dict[int, ChunkResult]:
     """Give every stream that ``needs_chunk`` its next chunk, all from one ``policy.predict_chunks`` call
     on the streams' observations; then ``streams[i].act(observations[i])`` is each stream's action.
 
     The call asks for ``policy.act_steps()`` timesteps (one-step decoding without ensembling, as
-    ``Policy.act``) and drafts each row from its own stream's previous chunk. Returns the indices
-    of the refilled streams: the rows of the policy's ``last_texts`` / ``last_results`` / ``last_stats``."""
+    ``Policy.act``) and drafts each row from its own stream's previous chunk (the text of its
+    ``ChunkResult``). Returns {index of a refilled stream: its ``ChunkResult``}, in stream order;
+    empty when no stream needed a chunk (then no call was made)."""
     need = [i for i, stream in enumerate(streams) if stream.needs_chunk]
-    if need:
-        steps = policy.act_steps()
-        chunks = policy.predict_chunks([observations[i] for i in need], steps=steps,
-                                       previous=[streams[i].previous() for i in need])  # fmt: skip
-        for i, chunk, text in zip(need, chunks, policy.last_texts):
-            streams[i].give(chunk, text)
-    return need
+    if not need:
+        return {}
+    rows = policy.predict_chunks([observations[i] for i in need], steps=policy.act_steps(),
+                                 previous=[streams[i].previous() for i in need])  # fmt: skip
+    results = {i: as_result(row) for i, row in zip(need, rows, strict=True)}
+    for i, result in results.items():
+        streams[i].give(result.actions, result.text)
+    return results
 
 
 class ZeroPolicy(ChunkPolicy):

@@ -30,6 +30,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+import warnings
 from contextlib import ExitStack
 
 import numpy as np
@@ -39,6 +40,7 @@ from websockets.uri import parse_uri
 
 from vla0.errors import UserError
 from vla0.keys import IMAGES, INSTRUCTION, STATE, camera_key
+from vla0.moved import REMOVED_IN
 from vla0.policy.observations import as_observation
 from vla0.serve.wire import SCHEMA_VERSION, WireError, pack, unpack
 
@@ -118,7 +120,7 @@ class PolicyClient:
         if token is not None:
             check_token(token, "the token")
         self.url, self.token, self.timeout, self.connect_timeout = url, token, timeout, connect_timeout
-        self.calls = self.repaired_calls = self.failed_calls = 0  # as vla0.policy.local.Policy keeps them
+        self.chunks = self.repaired_calls = self.failed_calls = 0  # as vla0.policy.local.Policy keeps them
         self._ws: ClientConnection | None = None
         self._open = ExitStack()  # holds the connection (connect() used as a context manager, as websockets asks)
         self._lock = threading.Lock()
@@ -142,6 +144,13 @@ class PolicyClient:
     @property
     def cameras(self) -> list[str]:
         return list(self.metadata["cameras"])
+
+    @property
+    def calls(self) -> int:
+        """Deprecated: ``chunks`` (the chunks the server predicted for this client), as ``Policy.calls``."""
+        warnings.warn("PolicyClient.calls is deprecated: use PolicyClient.chunks (the number of chunks predicted); "
+                      f"the old name goes in vla0 {REMOVED_IN}", DeprecationWarning, stacklevel=2)  # fmt: skip
+        return self.chunks
 
     def reset(self) -> None:
         """A new episode: the server clears this connection's ensembling and draft. After a lost
@@ -300,7 +309,7 @@ class PolicyClient:
                 self._episode_live, self._lost = False, None
             elif kind in STATEFUL:
                 self._episode_live = True
-        self.calls += reply.get("calls", 0)
+        self.chunks += reply.get("calls", 0)  # the wire's "calls": chunks the model predicted for this request
         self.repaired_calls += reply.get("repaired_calls", 0)
         self.failed_calls += reply.get("failed_calls", 0)
         return reply

@@ -46,7 +46,7 @@ from websockets.frames import CloseCode
 from vla0.errors import UserError
 from vla0.keys import IMAGES, INSTRUCTION, STATE, camera_key
 from vla0.policy.observations import as_observation
-from vla0.policy.stream import EpisodeStream  # one per connection
+from vla0.policy.stream import ChunkResult, EpisodeStream, as_result  # an EpisodeStream per connection
 from vla0.serve.client import check_token
 from vla0.serve.wire import Limits, WireError, pack, unpack
 
@@ -156,9 +156,9 @@ class Batcher:
         self.batch_sizes: Counter[int] = Counter()  # model calls by their batch size
 
     async def predict(self, obs: dict, steps: int | None = None,
-                      previous: tuple[str | None, int] = (None, 1)) -> tuple[np.ndarray, dict]:  # fmt: skip
-        """One observation and its stream's previous chunk (text, timesteps since) -> (chunk ``[H, D]``
-        or ``[steps, D]``, {"repaired": bool, "failed": bool, "text": the chunk's text})."""
+                      previous: tuple[str | None, int] = (None, 1)) -> ChunkResult:  # fmt: skip
+        """One observation and its stream's previous chunk (text, timesteps since) -> its row of the
+        batched ``predict_chunks`` call: the chunk ``[H, D]`` or ``[steps, D]``, its text, its repairs."""
         future = asyncio.get_running_loop().create_future()
         await self.queue.put((obs, steps, previous, future))  # waits while max_pending requests are queued
         return await future
@@ -200,15 +200,15 @@ class Batcher:
                 outcomes.append(e)
         return outcomes
 
-    def _call(self, observations: list[dict], steps: int | None, previous: list) -> list:
+    def _call(self, observations: list[dict], steps: int | None, previous: list) -> list[ChunkResult]:
         """``previous`` (each row's own previous chunk) drafts speculative decoding; greedy ignores it."""
-        chunks = self.policy.predict_chunks(observations, previous=previous,
-                                            **({} if steps is None else {"steps": steps}))  # fmt: skip
+        rows = self.policy.predict_chunks(observations, previous=previous,
+                                          **({} if steps is None else {"steps": steps}))  # fmt: skip
         self.batch_sizes[len(observations)] += 1
-        results = getattr(self.policy, "last_results", None) or [None] * len(chunks)
-        texts = getattr(self.policy, "last_texts", None) or [None] * len(chunks)
-        return [(c, {"repaired": bool(r and r.repaired), "failed": bool(r and r.failed), "text": t})
-                for c, r, t in zip(chunks, results, texts)]  # fmt: skip
+        results = [as_result(row) for row in rows]
+        if len(results) != len(observations):
+            raise RuntimeError(f"predict_chunks returned {len(results)} rows for {len(observations)} observations")
+        return results
 
 
 class PolicyServer:
@@ -331,13 +331,13 @@ class PolicyServer:
                 not isinstance(steps, int) or isinstance(steps, bool) or not 1 <= steps <= horizon
             ):
                 raise WireError(f"'steps' must be an integer in 1..{horizon} (the horizon), got {steps!r}")
-            chunk, info = await self.batcher.predict(obs, steps, stream.previous())
-            stream.took(info["text"])  # as the local Policy.predict_chunk: it drafts this stream's next chunk
-            return {"kind": kind, "chunk": chunk, **_counts(info)}
+            result = await self.batcher.predict(obs, steps, stream.previous())
+            stream.took(result.text)  # as the local Policy.predict_chunk: it drafts this stream's next chunk
+            return {"kind": kind, "chunk": np.asarray(result.actions), **_counts(result)}
         if stream.needs_chunk:
-            chunk, info = await self.batcher.predict(obs, self.act_steps, stream.previous())
-            stream.give(chunk, info["text"])
-            decode = _counts(info)
+            result = await self.batcher.predict(obs, self.act_steps, stream.previous())
+            stream.give(result.actions, result.text)
+            decode = _counts(result)
         return {"kind": kind, "action": np.asarray(stream.act(obs)), **decode}
 
     async def serve(self, host: str, port: int, ready: threading.Event | None = None, bound: list | None = None):
@@ -361,8 +361,9 @@ class PolicyServer:
             worker.cancel()
 
 
-def _counts(info: dict) -> dict:
-    return {"calls": 1, "repaired_calls": int(info["repaired"]), "failed_calls": int(info["failed"])}
+def _counts(result: ChunkResult) -> dict:
+    """A reply's counters for one predicted chunk (the wire's names: ``calls`` counts chunks)."""
+    return {"calls": 1, "repaired_calls": int(result.repaired), "failed_calls": int(result.failed)}
 
 
 def _peer(connection) -> str:

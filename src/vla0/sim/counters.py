@@ -1,24 +1,43 @@
 """The policy's decode counters: their names, an episode's deltas, and the rates over results.
 
-A model policy (``vla0.policy.local.Policy``) keeps ``POLICY_COUNTERS``; each episode logs how much
-they grew during it, and the run's summary line says how many model outputs were repaired or
-failed to decode (with a warning past ``WARN_FAILED``). Scripted policies keep none.
+A model policy (``vla0.policy.local.Policy``) keeps the counters of ``POLICY_COUNTERS``; each
+episode logs how much they grew during it, and the run's summary line says how many model
+outputs were repaired or failed to decode (with a warning past ``WARN_FAILED``). Scripted
+policies keep none. An episode record (like a ``vla0 serve`` reply) names the chunks predicted
+``calls``: the policy's ``chunks`` attribute (``ATTRIBUTES``).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
+from vla0.model.stats import DECODE_COUNTERS
 from vla0.sim.results import EpisodeResult
 
-# kept by vla0.policy.local.Policy: chunks and their repairs, then the decode statistics (vla0.model.decode.DecodeStats)
-POLICY_COUNTERS = ("calls", "repaired_calls", "failed_calls",
-                   "model_calls", "generated_tokens", "forward_passes", "accepted_draft_tokens")  # fmt: skip
+# an episode record's counters: chunks and their repairs, then the decode statistics (vla0.model.stats.DecodeStats)
+CHUNK_COUNTERS = ("calls", "repaired_calls", "failed_calls")
+POLICY_COUNTERS = (*CHUNK_COUNTERS, *DECODE_COUNTERS)
+ATTRIBUTES = {"calls": "chunks"}  # a record's counter -> the policy attribute it counts, where they differ
 WARN_FAILED = 0.10  # more failed decodes than this and the summary warns
 
 
 def counters(policy) -> dict[str, int]:
-    return {k: int(getattr(policy, k)) for k in POLICY_COUNTERS if hasattr(policy, k)}
+    """The policy's counters under the records' names. A policy of its own may keep ``calls`` itself."""
+    out = {}
+    for k in POLICY_COUNTERS:
+        name = next((n for n in (ATTRIBUTES.get(k, k), k) if hasattr(policy, n)), None)
+        if name is not None:
+            out[k] = int(getattr(policy, name))
+    return out
+
+
+def chunk_counters(result) -> dict[str, int]:
+    """What one row of ``predict_chunks`` (a ``vla0.policy.stream.ChunkResult``) adds to an episode's
+    counters: the counts ``Policy.predict_chunks`` adds to the policy's own."""
+    out = dict(zip(CHUNK_COUNTERS, (1, int(result.repaired), int(result.failed)), strict=True))
+    if result.stats is not None:
+        out.update({k: int(getattr(result.stats, k)) for k in DECODE_COUNTERS})
+    return out
 
 
 def decode_rates(results: Sequence[EpisodeResult]) -> dict | None:

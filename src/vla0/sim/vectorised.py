@@ -19,13 +19,13 @@ import sys
 import traceback
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from multiprocessing.connection import wait
 from typing import Any
 
 from vla0.errors import UserError
 from vla0.policy.stream import EpisodeStream, refill
-from vla0.sim.counters import POLICY_COUNTERS
+from vla0.sim.counters import POLICY_COUNTERS, chunk_counters
 from vla0.sim.episode import Simulator, VideoRequest, WorkItem, play_item
 
 
@@ -190,12 +190,8 @@ def _receive(slot: _Slot, record, bar) -> None:
 
 def _step(policy, ready: list[_Slot], bar) -> None:
     """Every busy env waits for its action: one decode call for those that need a new chunk."""
-    need = refill(policy, [s.stream for s in ready], [s.obs for s in ready])
-    results = getattr(policy, "last_results", None) or [None] * len(need)
-    for i, result, stats in zip(need, results, policy.last_stats):
-        counts = {"calls": 1, "repaired_calls": int(result.repaired), "failed_calls": int(result.failed),
-                  **asdict(stats)}  # fmt: skip
-        for k, v in counts.items():
+    for i, result in refill(policy, [s.stream for s in ready], [s.obs for s in ready]).items():
+        for k, v in chunk_counters(result).items():
             ready[i].counts[k] += v
     for slot in ready:
         action = slot.stream.act(slot.obs)

@@ -202,7 +202,7 @@ class VLA0Policy(PreTrainedPolicy):
         if self.model is None:
             chunks = self._ask_server(observations, lambda client, obs: client.predict_chunk(obs))
         else:
-            chunks = self.local.predict_chunks(observations)
+            chunks = [row.actions for row in self.local.predict_chunks(observations)]
         return torch.as_tensor(np.stack(chunks), dtype=torch.float32)
 
     @torch.no_grad()
