@@ -272,7 +272,7 @@ def test_zero_policy_fails_and_a_rerun_skips_finished_episodes(tmp_path):
 
     summary = mw.run(again, ["reach-v3", "drawer-open-v3"], 2, **kwargs)
     assert again.resets == 1 and summary["episodes"] == 4
-    with pytest.raises(UserError, match="seed 10000"):
+    with pytest.raises(UserError, match="seed_start was 10000, now 5"):
         mw.run(again, ["reach-v3"], 1, seeds=[5], **kwargs)
 
 
