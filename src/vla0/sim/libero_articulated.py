@@ -70,15 +70,15 @@ class _Joint:
         return self.scene.data.xanchor[self.id].copy()
 
 
-def _joints(scene, name: str) -> tuple[list[_Joint], object]:
-    """The joints of a region site (``open wooden_cabinet_1_top_region``) or a fixture, and the
-    fixture (LIBERO's object, with the range checks)."""
+def _joints(scene, name: str) -> tuple[list[_Joint], object, str]:
+    """The joints of a region site (``open wooden_cabinet_1_top_region``) or a fixture, the fixture
+    (LIBERO's object, with the range checks) and its name."""
     env = scene.env
     if name in env.object_sites_dict and name not in env.obj_body_id:
         site = env.object_sites_dict[name]
-        return [_Joint(scene, j) for j in site.joints], env.get_object(site.parent_name)
+        return [_Joint(scene, j) for j in site.joints], env.get_object(site.parent_name), site.parent_name
     fixture = env.get_object(name)
-    return [_Joint(scene, j) for j in fixture.joints], fixture
+    return [_Joint(scene, j) for j in fixture.joints], fixture, name
 
 
 class _Primitive:
@@ -95,17 +95,17 @@ class _Primitive:
     def _next(self, phase: str) -> None:
         self.phase, self.count = phase, 0
 
-    def _retreat(self, eef, away: np.ndarray, frame, grip):
-        """Back off along ``away`` (horizontal), then up; done after."""
+    def _retreat(self, eef, away: np.ndarray, frame, grip, height: float = 0.0):
+        """Back off along ``away`` (horizontal), then up 8 cm, at least to ``height``; done after."""
         if self.phase == "back":
             if "from" not in self.plan:
                 self.plan["from"] = eef.copy()
             goal = self.plan["from"] + away * 0.08
             if np.linalg.norm(goal - eef) < 0.01 or self.count > 30:
                 self._next("up")
-                self.plan["top"] = eef + np.array([0.0, 0.0, 0.08])
+                self.plan["top"] = np.array([eef[0], eef[1], max(eef[2] + 0.08, height)])
             return goal, frame, grip
-        if np.linalg.norm(self.plan["top"] - eef) < 0.02 or self.count > 25:
+        if np.linalg.norm(self.plan["top"] - eef) < 0.02 or self.count > 40:
             self.done = True
         return self.plan["top"], frame, grip
 
@@ -118,7 +118,7 @@ class Drawer(_Primitive):
 
     def __init__(self, scene, region: str, goal: str):
         super().__init__(scene, region, goal)
-        joints, fixture = _joints(scene, region)
+        joints, fixture, self.fixture = _joints(scene, region)
         slides = [j for j in joints if j.type == 2]
         if not slides:
             raise ValueError(f"{region} has no slide joint: no drawer primitive for it")
@@ -185,7 +185,7 @@ class Drawer(_Primitive):
             if self.count > 8:
                 self._next("back")
             return eef, frame, OPEN
-        return self._retreat(eef, out, frame, grip)
+        return self._retreat(eef, out, frame, grip, self.scene.box(self.fixture)["hi"][2] + 0.06)
 
 
 class Knob(_Primitive):
@@ -198,7 +198,7 @@ class Knob(_Primitive):
 
     def __init__(self, scene, fixture: str, goal: str):
         super().__init__(scene, fixture, goal)
-        joints, obj = _joints(scene, fixture)
+        joints, obj, _ = _joints(scene, fixture)
         hinges = [j for j in joints if j.type == 3]
         if not hinges:
             raise ValueError(f"{fixture} has no hinge joint: no knob primitive for it")
@@ -257,7 +257,10 @@ class Knob(_Primitive):
             needed = abs(self.threshold - plan["q0"]) + self.MARGIN
             spin = _rot_z(plan["sign"] * min(turned + self.LEAD, needed))
             past = abs(self.joint.q - plan["q0"]) >= needed - 0.01 and self.holds()
-            if past or abs(self.joint.q - self.end) < 0.02 or self.count > 120:
+            moving = abs(self.joint.q - plan.get("last", np.inf)) > 1e-3
+            plan["last"], plan["still"] = self.joint.q, 0 if moving else plan.get("still", 0) + 1
+            stuck = plan["still"] >= 8 and self.holds()  # held, and turned as far as it goes
+            if past or stuck or abs(self.joint.q - self.end) < 0.02 or self.count > 120:
                 self._next("release")
             return grasp, spin @ frame, CLOSE
         spin = _rot_z(plan["sign"] * turned)

@@ -5,12 +5,16 @@
     action = expert.act(raw_obs)   # [7]: OSC_POSE delta (position, axis-angle), gripper -1 open / +1 close
 
 The expert reads the task's BDDL goal (``parsed_problem["goal_state"]``) and turns each predicate
-into a primitive: ``on`` / ``in`` a pick-and-place, ``open`` / ``close`` a drawer pull or push,
-``turnon`` a knob turn. A primitive is a list of waypoints computed from the live MuJoCo state
-(bodies' poses, collision geometry, sites), followed by a proportional controller that writes
-LIBERO's own action: robosuite's ``OSC_POSE`` with ``control_delta``, where 1 is 0.05 m of
-position or 0.5 rad of rotation change of the controller's target per step (as in LIBERO's
-datasets, actions stay in [-1, 1]). ``covered(task)`` says which goals it has primitives for.
+into a primitive: ``on`` / ``in`` a pick-and-place (``PickPlace``); ``open`` / ``close`` of a
+cabinet's drawer a grasp of its handle and a pull along the slide joint, or a push of the closed
+fingertips (``libero_articulated.Drawer``); ``turnon`` / ``turnoff`` a grasp of the stove's knob at
+its hinge and a turn of the wrist (``libero_articulated.Knob``). ``plan`` orders them: knobs, drawers
+opened (also a closed drawer that an ``in`` puts something into), pick-and-places, drawers closed.
+A primitive is a list of waypoints computed from the live MuJoCo state (bodies' poses, collision
+geometry, sites, joints), followed by a proportional controller that writes LIBERO's own action:
+robosuite's ``OSC_POSE`` with ``control_delta``, where 1 is 0.05 m of position or 0.5 rad of
+rotation change of the controller's target per step (as in LIBERO's datasets, actions stay in
+[-1, 1]). ``covered(goal)`` says which goals it has primitives for (not the microwave's door).
 
 This module knows LIBERO's simulator, not vla0's models or datasets.
 """
@@ -30,6 +34,7 @@ MAX_GRIP_WIDTH = 0.075  # wider than this along both horizontal axes: grasped by
 NO_TURN_WIDTH = 0.066  # an object at most this wide along the fingers' axis is grasped without turning
 RIM_DEPTH = 0.015  # how far below a rim the fingers close
 RIM_IN = 0.005  # the rim wall this far inside the outer edge
+HAND_HALF = (0.1, 0.035)  # the hand's half extent along the fingers' closing axis / across it
 DROP = 0.025  # the object's bottom this high above its target when released
 SPEED = {"above": 1.0, "descend": 0.8, "lift": 1.0, "carry": 1.0, "lower": 0.5}  # action caps per phase
 PRIMITIVES = ("on", "in", "open", "close", "turnon", "turnoff")
@@ -144,12 +149,44 @@ class Scene:
     def object_names(self) -> list[str]:
         return list(self.env.objects_dict)
 
+    def blocked(self, name: str, centre: np.ndarray, axis: np.ndarray, half, above: float) -> bool:
+        """True when collision geometry other than the robot's and ``name``'s rises above height
+        ``above`` within the horizontal rectangle at ``centre``, half sizes ``half`` along ``axis`` and
+        across it: no room for the hand there."""
+        a = np.asarray(axis, float) / np.linalg.norm(axis)
+        b = np.array([-a[1], a[0]])
+        m, d = self.model, self.data
+        own = self._subtree(self.body_id(name))
+        if not hasattr(self, "_scenery"):  # collision geoms of everything but the robot and the world
+            self._scenery = [g for g in range(m.ngeom) if m.geom_bodyid[g] != 0
+                             and (m.geom_contype[g] or m.geom_conaffinity[g])
+                             and not m.body(m.geom_bodyid[g]).name.startswith(("robot", "gripper", "mount"))]  # fmt: skip
+        for g in self._scenery:
+            if m.geom_bodyid[g] in own:
+                continue
+            rg = d.geom_xmat[g].reshape(3, 3)
+            c = d.geom_xpos[g] + rg @ m.geom_aabb[g][:3]
+            h = np.abs(rg) @ m.geom_aabb[g][3:]
+            if c[2] + h[2] <= above:
+                continue
+            gap = c[:2] - centre  # separating axes: the world's x, y and the rectangle's own two
+            if np.any(np.abs(gap) > h[:2] + np.abs(a) * half[0] + np.abs(b) * half[1]):
+                continue
+            if abs(gap @ a) > half[0] + np.abs(a) @ h[:2] or abs(gap @ b) > half[1] + np.abs(b) @ h[:2]:
+                continue
+            return True
+        return False
+
 
 def _yaw_of(axis: np.ndarray) -> float:
     """The turn about world z that makes the fingers close along ``axis`` (at most 90 degrees either
     way: the gripper is symmetric)."""
     yaw = np.arctan2(axis[1], axis[0]) - np.pi / 2
     return float((yaw + np.pi / 2) % np.pi - np.pi / 2)
+
+
+def _unit(angle: float) -> np.ndarray:
+    return np.array([np.cos(angle), np.sin(angle)])
 
 
 def _ancestor(parents, body: int, root: int) -> bool:
@@ -167,6 +204,7 @@ class PickPlace:
         self.scene, self.obj, self.target, self.relation = scene, obj, target, relation
         self.phase, self.count, self.plan = "above", 0, None
         self.done = False
+        self.transit = False  # after a drawer: over to the object at the height it starts at, then down
 
     def _grasp(self, eef: np.ndarray) -> tuple[np.ndarray, float]:
         """Grasp point (world) and the yaw of the closing axis for the object as it lies now."""
@@ -185,18 +223,29 @@ class PickPlace:
             point = np.array([centre[0], centre[1], z])
         else:  # a bowl: its rim, on the side with most room, fingers closing across the rim
             radius = min(w0, w1) / 2
-            best, axis = -np.inf, None
-            for u in (np.array([1.0, 0]), np.array([-1.0, 0]), np.array([0, 1.0]), np.array([0, -1.0])):
-                p = centre[:2] + u * (radius - RIM_IN)
-                room = min((np.linalg.norm(self.scene.box(o)["centre"][:2] - p) for o in self.scene.object_names()
-                            if o != self.obj), default=1.0)  # fmt: skip
-                # room up to 12 cm counts; then the near side, then no turn of the wrist
-                score = min(room, 0.12) - 0.3 * np.linalg.norm(p - eef[:2]) - 0.03 * abs(_yaw_of(u))
-                if score > best:
-                    best, axis = score, u
-            p = centre[:2] + axis * (radius - RIM_IN)
+            sides = [(u, u) for u in (np.array([1.0, 0]), np.array([-1.0, 0]), np.array([0, 1.0]), np.array([0, -1.0]))]
+            best, p, axis = self._rim(sides, centre, radius, top, eef)
+            if best < -0.5:  # the hand meets something on every side (an open drawer over the bowl):
+                # the diagonals too, and the fingers turned 45 degrees off the radius
+                sides = [(_unit(a), _unit(a + da)) for a in np.arange(8) * np.pi / 4 for da in (0.0, np.pi / 4, -np.pi / 4)]
+                best, p, axis = self._rim(sides, centre, radius, top, eef)
             point = np.array([p[0], p[1], top - RIM_DEPTH])
         return point, _yaw_of(axis)
+
+    def _rim(self, sides, centre, radius, top, eef):
+        """(score, point, closing axis) of the best rim grasp among (direction from the centre,
+        closing axis) pairs: room up to 12 cm counts, then the near side, then no turn of the wrist;
+        -1 where the hand (20 cm along the fingers, 7 across) would meet something above the rim."""
+        best = (-np.inf, None, None)
+        for u, closing in sides:
+            p = centre[:2] + u * (radius - RIM_IN)
+            room = min((np.linalg.norm(self.scene.box(o)["centre"][:2] - p) for o in self.scene.object_names()
+                        if o != self.obj), default=1.0)  # fmt: skip
+            score = min(room, 0.12) - 0.3 * np.linalg.norm(p - eef[:2]) - 0.03 * abs(_yaw_of(closing))
+            score -= 1.0 * self.scene.blocked(self.obj, p, closing, HAND_HALF, top - RIM_DEPTH + 0.015)
+            if score > best[0]:
+                best = (score, p, closing)
+        return best
 
     def _target(self) -> tuple[np.ndarray, float, float]:
         """(x, y) of where the object's centre goes, the height its bottom is released at, and the
@@ -216,13 +265,15 @@ class PickPlace:
         """(target position, target yaw, gripper command) for this step."""
         if self.plan is None:
             point, yaw = self._grasp(eef)
-            self.plan = {"grasp": point, "yaw": yaw}
+            self.plan = {"grasp": point, "yaw": yaw, "start_z": eef[2]}
         plan, self.count = self.plan, self.count + 1
         grasp, yaw = plan["grasp"], plan["yaw"]
         obj_box = self.scene.box(self.obj)
         clear = 0.1
         if self.phase == "above":
             goal = np.array([grasp[0], grasp[1], grasp[2] + clear])
+            if self.transit and np.linalg.norm(goal[:2] - eef[:2]) > 0.02:
+                goal[2] = max(goal[2], plan["start_z"])
             if np.linalg.norm(goal - eef) < 0.01 or self.count > 60:
                 self._next("descend")
             return goal, yaw, OPEN
@@ -293,6 +344,8 @@ def plan(scene: Scene, goal_state) -> list:
                 if not drawer.holds():
                     opens.append(drawer)
             places.append(PickPlace(scene, p[1], p[2], name))
+    for place in places:
+        place.transit = bool(opens)
     return first + opens + places + closes
 
 
