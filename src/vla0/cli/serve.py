@@ -109,7 +109,8 @@ def run(args) -> int:
 
     from vla0.cli.loading import checkpoint_folder, load_checkpoint
     from vla0.model.devices import check_device
-    from vla0.serve.server import PolicyServer, check_bind, check_listen, host_port, listen_host
+    from vla0.serve.hosts import check_bind, check_listen, host_port, listen_host
+    from vla0.serve.server import PolicyServer
 
     args.host = listen_host(args.host)  # --host [::1] as in a URL
     if args.protocol == "vla-eval":
@@ -154,7 +155,7 @@ def run_vla_eval(args) -> int:
 
     from vla0.cli.loading import checkpoint_folder, load_checkpoint
     from vla0.model.devices import check_device
-    from vla0.serve.server import check_listen, host_port, is_loopback
+    from vla0.serve.hosts import check_listen, host_port, is_loopback
 
     given = [f"--{f.replace('_', '-')}" for f in VLA0_ONLY if getattr(args, f) is not None]
     if given:
