@@ -57,7 +57,7 @@ def _files(folder: Path) -> dict:
     (["--suite", SUITE, "--image-size", "0"], "--image-size must be in 16..256"),
     (["--suite", SUITE, "--num-envs", "0"], "--num-envs must be >= 1, got 0"),
     (["--suite", SUITE, "--max-steps", "0"], "--max-steps must be in 1..990, got 0"),
-    (["--suite", "libero_goal", "--tasks", "0"], "the scripted LIBERO expert has no primitive for the goal of libero_goal[0]"),
+    (["--suite", "libero_10", "--tasks", "9"], "the scripted LIBERO expert has no primitive for the goal of libero_10[9]"),
     (["--suite", SUITE, "--noise", "1.5"], "--noise must be in 0..1"),
     (["--suite", SUITE, "--noise", "-0.1"], "--noise must be in 0..1"),
     (["--suite", SUITE, "--noise", "nan"], "--noise must be in 0..1"),
