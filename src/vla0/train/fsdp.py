@@ -11,7 +11,7 @@ What Accelerate's defaults get wrong for vla0:
   inference keeps them in float32: positions would differ between training and serving.
 - ``save_state`` writes the full weights into ``training_state/`` (``pytorch_model_fsdp.bin``)
   before any hook can stop it, though the checkpoint's root holds them already: that is kept out
-  by ``vla0.train.run_folder.save_training_state`` / ``load_training_state``.
+  by ``vla0.train.checkpoints.save_training_state`` / ``load_training_state``.
 
 It knows nothing of datasets or of the training loop.
 """

@@ -1,0 +1,208 @@
+"""A run's checkpoints: write one (weights once, atomically, a full disk reported), find the
+last complete one, prune old ones; the training state beside the weights (``save_training_state``
+/ ``load_training_state``, the FSDP weights kept out of it) and, for LoRA, the adapters.
+
+A checkpoint ``checkpoints/step_NNNNNN`` is a complete policy (weights, processor,
+``vla0_config.json``) plus ``training_state/``: optimizer, scheduler, RNG states and step,
+and for LoRA the adapter weights (the root holds merged weights, which cannot be resumed).
+With several processes (nodes), every rank writes its RNG state into rank 0's folder, and
+every collective here carries a tensor on ``accelerator.device`` (NCCL has no CPU tensors).
+The run folder around them (its configuration, the cross-rank checks, the resume point):
+``vla0.train.run_folder``. It knows nothing of datasets or of the training loop.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import errno
+import json
+import os
+import shutil
+from pathlib import Path
+
+import torch
+
+from vla0.errors import UserError
+
+STATE_DIR = "training_state"
+TRAINER_STATE = "trainer_state.json"
+ADAPTERS = "adapters.safetensors"  # LoRA runs: the trainable adapter weights, for resume
+
+
+def checkpoint_dir(out: Path) -> Path:
+    return out / "checkpoints"
+
+
+def last_checkpoint(out: Path) -> Path | None:
+    """The newest complete checkpoint: the highest ``step_N`` holding its trainer state. Not the
+    ``last`` link alone: a kill between renaming a checkpoint into place and repointing ``last``
+    leaves the link one checkpoint behind (or missing) while the new one is whole."""
+    ckpts = checkpoint_dir(out)
+    if not ckpts.is_dir():
+        return None
+    done = [(int(p.name[5:]), p) for p in ckpts.glob("step_*")
+            if p.name[5:].isdigit() and (p / STATE_DIR / TRAINER_STATE).is_file()]  # fmt: skip
+    return max(done)[1].resolve() if done else None
+
+
+def _publish(tmp: Path, final: Path) -> None:
+    """Rename a fully written checkpoint into place, then repoint ``last`` atomically."""
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    link = final.parent / "last"
+    tmp_link = final.parent / ".last.tmp"
+    if tmp_link.is_symlink() or tmp_link.exists():
+        tmp_link.unlink()
+    tmp_link.symlink_to(final.name)
+    os.replace(tmp_link, link)
+
+
+def _prune(out: Path, keep: int) -> None:
+    if keep <= 0:
+        return
+    steps = sorted(p for p in checkpoint_dir(out).glob("step_*") if p.is_dir())
+    current = last_checkpoint(out)
+    for p in steps[:-keep]:
+        if current is None or p.resolve() != current:
+            shutil.rmtree(p, ignore_errors=True)
+
+
+def save_checkpoint(accelerator, module, model, out: Path, step: int, keep_last: int, lora: bool) -> None:
+    """Write checkpoints/step_NNNNNN: the policy at its root, training_state/ beside it.
+
+    Each weight is stored once: the root holds the policy's weights (merged, for LoRA), which a
+    full fine-tune resumes from; training_state holds the optimizer, scheduler, RNG and data
+    position (and, for LoRA, the adapters). A failed write (a full disk) removes the partial
+    folder and leaves ``last`` on the previous checkpoint.
+    """
+    ckpts = checkpoint_dir(out)
+    final = ckpts / f"step_{step:06d}"
+    tmp = ckpts / f".tmp-step_{step:06d}"
+    main = accelerator.is_main_process
+    error = None
+    try:
+        if main:
+            if tmp.exists():
+                shutil.rmtree(tmp)
+            tmp.mkdir(parents=True)
+    except OSError as e:
+        error = e
+    accelerator.wait_for_everyone()
+    if error is None and not tmp.is_dir():  # save_state would make a local orphan of its own there
+        error = OSError(errno.ENOENT, f"process {accelerator.process_index} does not see the folder rank 0 made")
+    state_dict = accelerator.get_state_dict(module)  # the prepared module: FSDP gathers the full weights
+    if error is None:
+        try:
+            save_training_state(accelerator, tmp / STATE_DIR)  # optimizer, scheduler, RNG states (all ranks)
+            if main:
+                _write_policy(accelerator, module, model, state_dict, tmp, lora)
+                (tmp / STATE_DIR / TRAINER_STATE).write_text(json.dumps({"step": step}))
+        except OSError as e:
+            error = e
+    if _count(accelerator, error is not None):
+        if main:
+            shutil.rmtree(tmp, ignore_errors=True)
+        kept = last_checkpoint(out)
+        intact = f"the last checkpoint {kept} is intact" if kept else "no earlier checkpoint exists"
+        why = (error.strerror or str(error)) if error is not None else "another process failed to write its part"
+        raise UserError(f"cannot write the checkpoint {tmp}: {why}; {intact} (free space, then --resume)")
+    if main:
+        _publish(tmp, final)
+        _prune(out, keep_last)
+    accelerator.wait_for_everyone()
+
+
+def _count(accelerator, flag: bool) -> int:
+    """How many processes raised ``flag``: a sum over a tensor on the accelerator's device."""
+    return int(accelerator.reduce(torch.tensor([int(flag)], device=accelerator.device), reduction="sum").item())
+
+
+def keep_weights_out_of_state(accelerator) -> None:
+    """``accelerator.save_state`` / ``load_state`` leave the model weights out: the checkpoint's root
+    holds them, and a full fine-tune resumes from there. Hooks drop them for DDP and one process;
+    under FSDP ``save_training_state`` / ``load_training_state`` skip them as well."""
+    accelerator.register_save_state_pre_hook(lambda models, weights, folder: weights.clear())
+    accelerator.register_load_state_pre_hook(lambda models, folder: models.clear())
+
+
+def save_training_state(accelerator, folder: Path) -> None:
+    """``accelerator.save_state`` without the model's weights (the checkpoint's root holds them)."""
+    with _without_fsdp_weights(accelerator):
+        accelerator.save_state(str(folder))
+
+
+def load_training_state(accelerator, folder: Path) -> None:
+    """``accelerator.load_state`` of a ``save_training_state`` folder (the weights are loaded already)."""
+    with _without_fsdp_weights(accelerator):
+        accelerator.load_state(str(folder))
+
+
+@contextlib.contextmanager
+def _without_fsdp_weights(accelerator):
+    """Under FSDP, Accelerate's save_state writes the full weights to ``pytorch_model_fsdp.bin``
+    whatever the pre-save hooks leave in its list (and load_state reads them back): a third copy
+    of the model in every checkpoint. Its FSDP model save and load are skipped for the call."""
+    from accelerate import accelerator as accelerate_module
+    from accelerate.utils import DistributedType
+
+    if getattr(accelerator, "distributed_type", None) != DistributedType.FSDP:
+        yield
+        return
+    saved = accelerate_module.save_fsdp_model, accelerate_module.load_fsdp_model
+    accelerate_module.save_fsdp_model = accelerate_module.load_fsdp_model = _skip
+    try:
+        yield
+    finally:
+        accelerate_module.save_fsdp_model, accelerate_module.load_fsdp_model = saved
+
+
+def _skip(*args, **kwargs) -> None:
+    return None
+
+
+def _write_policy(accelerator, module, model, state_dict: dict, folder: Path, lora: bool) -> None:
+    from safetensors.torch import save_file
+
+    vlm = accelerator.unwrap_model(module).vlm
+    prefix = "vlm."
+    weights = {k[len(prefix) :]: v for k, v in state_dict.items() if k.startswith(prefix)}
+    if lora:  # the policy holds merged weights; the adapters (what resume needs) go to training_state
+        trainable = {n for n, p in accelerator.unwrap_model(module).named_parameters() if p.requires_grad}
+        adapters = {k: v.detach().cpu().contiguous() for k, v in state_dict.items() if k in trainable}
+        save_file(adapters, str(folder / STATE_DIR / ADAPTERS))
+        vlm = cpu_copy(vlm, weights).merge_and_unload()
+        weights = None
+    vlm.save_pretrained(folder, state_dict=weights)
+    model.processor.save_pretrained(folder)
+    model.config.save(folder)
+
+
+def cpu_copy(module: torch.nn.Module, tensors: dict) -> torch.nn.Module:
+    """A deep copy of ``module`` whose parameters and buffers are CPU copies of ``tensors`` (named as
+    in ``module.state_dict()``): merging LoRA into it never needs a second model on the GPU, where
+    the small cards LoRA is for have no room for one. A parameter missing from ``tensors`` is copied
+    from the module; non-persistent buffers (rotary frequencies), which no state dict holds, are
+    small and copied where they are."""
+    memo = {}
+    for name, p in module.named_parameters(remove_duplicate=False):
+        if id(p) not in memo:  # a tied weight is one parameter under two names: it stays one
+            host = tensors.get(name, p).detach().to("cpu", copy=True)  # a copy even on a CPU: merging writes into it
+            memo[id(p)] = torch.nn.Parameter(host, requires_grad=False)
+    for name, b in module.named_buffers(remove_duplicate=False):
+        if id(b) not in memo and name in tensors:
+            memo[id(b)] = tensors[name].detach().to("cpu", copy=True)
+    return copy.deepcopy(module, memo)
+
+
+def load_adapters(loss_module, path: Path) -> None:
+    from safetensors.torch import load_file
+
+    if not path.is_file():
+        raise UserError(f"{path} is missing: this checkpoint cannot resume LoRA training (was it a LoRA run?)")
+    state = load_file(str(path))
+    wanted = {n for n, p in loss_module.named_parameters() if p.requires_grad}
+    if set(state) != wanted:
+        raise UserError(f"the adapters in {path} do not match this model's LoRA layers (--train.lora-rank changed?)")
+    loss_module.load_state_dict(state, strict=False)
