@@ -15,10 +15,13 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import dis
 import errno
+import inspect
 import json
 import os
 import shutil
+import sys
 from pathlib import Path
 
 import torch
@@ -122,7 +125,10 @@ def _count(accelerator, flag: bool) -> int:
 def keep_weights_out_of_state(accelerator) -> None:
     """``accelerator.save_state`` / ``load_state`` leave the model weights out: the checkpoint's root
     holds them, and a full fine-tune resumes from there. Hooks drop them for DDP and one process;
-    under FSDP ``save_training_state`` / ``load_training_state`` skip them as well."""
+    under FSDP ``save_training_state`` / ``load_training_state`` skip them as well (checked here, at
+    the start of a run: ``check_fsdp_skip``)."""
+    if _is_fsdp(accelerator):
+        check_fsdp_skip()
     accelerator.register_save_state_pre_hook(lambda models, weights, folder: weights.clear())
     accelerator.register_load_state_pre_hook(lambda models, folder: models.clear())
 
@@ -139,17 +145,53 @@ def load_training_state(accelerator, folder: Path) -> None:
         accelerator.load_state(str(folder))
 
 
-@contextlib.contextmanager
-def _without_fsdp_weights(accelerator):
-    """Under FSDP, Accelerate's save_state writes the full weights to ``pytorch_model_fsdp.bin``
-    whatever the pre-save hooks leave in its list (and load_state reads them back): a third copy
-    of the model in every checkpoint. Its FSDP model save and load are skipped for the call."""
-    from accelerate import accelerator as accelerate_module
+# Under FSDP, Accelerate's save_state writes the full weights to ``pytorch_model_fsdp.bin`` whatever
+# the pre-save hooks leave in their list (FSDP models never enter it), and load_state reads them
+# back: a third copy of the model in every checkpoint. Accelerate has no documented way to leave
+# them out (no flag, no hook: save_state calls ``save_fsdp_model`` for every prepared model), so
+# for the call vla0 replaces the two functions in the module save_state and load_state read them
+# from. That is checked against the releases in ACCELERATE_RANGE (pyproject.toml pins it), and
+# ``check_fsdp_skip`` refuses, in one line, an Accelerate where it would no longer take effect.
+ACCELERATE_RANGE = ">=1.6,<1.17"
+FSDP_SKIPPED = (("save_state", "save_fsdp_model"), ("load_state", "load_fsdp_model"))
+
+
+def check_fsdp_skip(accelerate_module=None) -> None:
+    """Refuse (a ``UserError``) an Accelerate whose ``Accelerator.save_state`` / ``load_state`` no longer
+    call ``save_fsdp_model`` / ``load_fsdp_model`` as globals of ``accelerate.accelerator`` (the module
+    ``_without_fsdp_weights`` replaces them in): the weights would go into ``training_state/`` again."""
+    if accelerate_module is None:
+        from accelerate import accelerator as accelerate_module
+    moved = []
+    for method, name in FSDP_SKIPPED:
+        function = inspect.unwrap(getattr(accelerate_module.Accelerator, method))
+        calls = any(i.opname == "LOAD_GLOBAL" and i.argval == name for i in dis.get_instructions(function))
+        if not (hasattr(accelerate_module, name) and calls and function.__globals__ is vars(accelerate_module)):
+            moved.append(f"Accelerator.{method} no longer calls {accelerate_module.__name__}.{name}")
+    if moved:
+        version = getattr(sys.modules.get("accelerate"), "__version__", "?")
+        raise UserError(
+            f"accelerate {version}: {'; '.join(moved)}, which vla0 replaces under FSDP to keep the weights out of "
+            f"training_state/; install a tested release (pip install 'accelerate{ACCELERATE_RANGE}') or adapt "
+            "vla0.train.checkpoints to it"
+        )
+
+
+def _is_fsdp(accelerator) -> bool:
     from accelerate.utils import DistributedType
 
-    if getattr(accelerator, "distributed_type", None) != DistributedType.FSDP:
+    return getattr(accelerator, "distributed_type", None) == DistributedType.FSDP
+
+
+@contextlib.contextmanager
+def _without_fsdp_weights(accelerator):
+    """Accelerate's FSDP model save and load skipped for the call (the comment above says why)."""
+    if not _is_fsdp(accelerator):
         yield
         return
+    from accelerate import accelerator as accelerate_module
+
+    check_fsdp_skip(accelerate_module)
     saved = accelerate_module.save_fsdp_model, accelerate_module.load_fsdp_model
     accelerate_module.save_fsdp_model = accelerate_module.load_fsdp_model = _skip
     try:
