@@ -137,8 +137,12 @@ def _floors(layers=LAYERS) -> dict[str, int]:
 def _upward(edges: dict[str, set[str]], layers=LAYERS) -> list[str]:
     """Every import of a module on a higher floor than the importer's, as a line naming both."""
     floor = _floors(layers)
-    return [f"{m} (floor {floor[_unit(m)]}, {_unit(m)}) imports {t} (floor {floor[_unit(t)]}, {_unit(t)})"
-            for m in sorted(edges) for t in sorted(edges[m]) if floor[_unit(t)] > floor[_unit(m)]]  # fmt: skip
+    return [
+        f"{m} (floor {floor[_unit(m)]}, {_unit(m)}) imports {t} (floor {floor[_unit(t)]}, {_unit(t)})"
+        for m in sorted(edges)
+        for t in sorted(edges[m])
+        if floor[_unit(t)] > floor[_unit(m)]
+    ]
 
 
 def _folder_edges(edges: dict[str, set[str]]) -> dict[str, set[str]]:
@@ -172,15 +176,22 @@ def test_no_import_cycles_between_files():
 
 def test_no_private_name_is_imported_from_another_module():
     _, _, names = _graph()
-    private = [f"{m}:{line} takes {name} from {t}" for m, t, name, line in names
-               if name.startswith("_") and not name.startswith("__")]  # fmt: skip
+    private = [
+        f"{m}:{line} takes {name} from {t}"
+        for m, t, name, line in names
+        if name.startswith("_") and not name.startswith("__")
+    ]
     assert private == []
 
 
 def test_library_modules_do_not_import_the_command_layer():
     _, edges, _ = _graph()
-    wrong = [f"{m} imports {t}" for m, ts in edges.items() for t in ts
-             if t.startswith("vla0.cli") and not m.startswith("vla0.cli")]  # fmt: skip
+    wrong = [
+        f"{m} imports {t}"
+        for m, ts in edges.items()
+        for t in ts
+        if t.startswith("vla0.cli") and not m.startswith("vla0.cli")
+    ]
     assert wrong == []
 
 
@@ -212,9 +223,14 @@ LOOP_OF_0_1 = {
     "vla0.policy.loading": {"vla0.serve.client", "vla0.sim.identity"},
     "vla0.sim.vectorised": {"vla0.policy.stream"},
     "vla0.serve.client": {"vla0.policy.observations"},
-    "vla0.policy.ensemble": set(), "vla0.policy.stream": set(), "vla0.policy.observations": set(),
-    "vla0.recipe.codec": set(), "vla0.model.families": set(), "vla0.serve.wire": set(), "vla0.sim.identity": set(),
-}  # fmt: skip
+    "vla0.policy.ensemble": set(),
+    "vla0.policy.stream": set(),
+    "vla0.policy.observations": set(),
+    "vla0.recipe.codec": set(),
+    "vla0.model.families": set(),
+    "vla0.serve.wire": set(),
+    "vla0.sim.identity": set(),
+}
 
 
 def test_the_checker_reports_every_upward_import_of_the_old_loop():

@@ -25,7 +25,7 @@ from vla0.errors import UserError
 from vla0.sim import libero as L
 from vla0.sim import libero_demos as ld
 from vla0.sim import libero_env as E
-from vla0.sim import libero_expert
+from vla0.sim import libero_expert, libero_seeds
 from vla0.sim.metaworld import DEMOS_META_FILE, partial_folder
 
 SUITE = "libero_spatial"
@@ -244,7 +244,7 @@ def test_failed_tries_and_evaluation_states_are_listed(tmp_path, monkeypatch, ca
         calls.append(real(state, states, columns, tolerance))
         return 7 if len(calls) == 1 else calls[-1]
 
-    monkeypatch.setattr(ld, "matching_init_state", seed_0_is_eval_state_7)
+    monkeypatch.setattr(libero_seeds, "matching_init_state", seed_0_is_eval_state_7)  # where play_seed reads it
     out = tmp_path / "d"
     with pytest.raises(UserError, match="the expert solved only 0 of 3 seeds of libero_spatial.0. "):
         ld.generate_demos(SUITE, [0], 1, out, image_size=32, max_steps=3, max_tries=3, fast_render=True,

@@ -35,8 +35,10 @@ def check_bins(bins: int, name: str = "action bins B") -> None:
     a command has its own, e.g. quickstart's ``--bins``)."""
     low, high = BINS_RANGE
     if not low <= bins <= high:
-        raise UserError(f"{name} must be {low}..{high} (each action dimension is written as an integer 0..B; the "
-                        f"paper uses B = 1000 and ablates 250 and 4000), got {bins}")  # fmt: skip
+        raise UserError(
+            f"{name} must be {low}..{high} (each action dimension is written as an integer 0..B; the "
+            f"paper uses B = 1000 and ablates 250 and 4000), got {bins}"
+        )
 
 
 @dataclass
@@ -215,9 +217,11 @@ POLICY_PRESETS = {"libero": libero_policy, "debug": debug_policy}
 
 
 # Folders users pass where a checkpoint is wanted, and where its checkpoint is inside them.
-_HOLDS_A_CHECKPOINT = (("checkpoints/last", "a run folder: its last checkpoint is"),
-                       ("vla0", "a LeRobot policy folder: its vla0 checkpoint is"),
-                       ("pretrained_model/vla0", "a LeRobot training checkpoint: its vla0 checkpoint is"))  # fmt: skip
+_HOLDS_A_CHECKPOINT = (
+    ("checkpoints/last", "a run folder: its last checkpoint is"),
+    ("vla0", "a LeRobot policy folder: its vla0 checkpoint is"),
+    ("pretrained_model/vla0", "a LeRobot training checkpoint: its vla0 checkpoint is"),
+)
 
 
 def not_a_checkpoint(folder: str | Path) -> UserError:

@@ -58,8 +58,18 @@ MOVED = {  # old module -> where its names are
     "vla0.recipe.encoder": "vla0.model.encoder",
 } | {
     f"vla0.commands.{name}": f"vla0.cli.{name}"
-    for name in ("ablate", "demos", "eval_libero", "evaluate", "export", "import_authors", "quickstart", "serve",
-                 "tiny", "train")  # fmt: skip
+    for name in (
+        "ablate",
+        "demos",
+        "eval_libero",
+        "evaluate",
+        "export",
+        "import_authors",
+        "quickstart",
+        "serve",
+        "tiny",
+        "train",
+    )
 }
 # old modules whose name is a package now: their old names are found in these modules
 PACKAGES = {"vla0.model": "vla0.model.vlm", "vla0.policy": "vla0.policy.local", "vla0.train": "vla0.train.loop"}
@@ -67,8 +77,9 @@ PUBLIC = {("vla0.policy", "Policy")}  # where users' scripts import it: no warni
 
 
 def warn(old: str, new: str, stacklevel: int = 3) -> None:
-    warnings.warn(f"{old} is now {new}; the old name goes in vla0 {REMOVED_IN}", DeprecationWarning,
-                  stacklevel=stacklevel)  # fmt: skip
+    warnings.warn(
+        f"{old} is now {new}; the old name goes in vla0 {REMOVED_IN}", DeprecationWarning, stacklevel=stacklevel
+    )
 
 
 class MovedModules(importlib.abc.MetaPathFinder, importlib.abc.Loader):
@@ -98,8 +109,10 @@ class MovedModules(importlib.abc.MetaPathFinder, importlib.abc.Loader):
         run = new.removesuffix(".__main__")
         old = name.removesuffix(".__main__")
         note = f"python -m {old}: now python -m {run}; the old name goes in vla0 {REMOVED_IN}"
-        source = (f"import runpy, sys\nprint({note!r}, file=sys.stderr)\n"
-                  f"runpy.run_module({run!r}, run_name='__main__', alter_sys=True)\n")  # fmt: skip
+        source = (
+            f"import runpy, sys\nprint({note!r}, file=sys.stderr)\n"
+            f"runpy.run_module({run!r}, run_name='__main__', alter_sys=True)\n"
+        )
         return compile(source, f"<{name}, moved to {new}>", "exec")
 
 

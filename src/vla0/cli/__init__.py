@@ -42,8 +42,9 @@ class CommandImportError(Exception):
 
 def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(prog="vla0", description=DESCRIPTION)
-    parser.add_argument("--debug", action="store_true",
-                        help="print the full traceback behind an error line (also: VLA0_DEBUG=1)")  # fmt: skip
+    parser.add_argument(
+        "--debug", action="store_true", help="print the full traceback behind an error line (also: VLA0_DEBUG=1)"
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     for command, module in COMMANDS:
         try:

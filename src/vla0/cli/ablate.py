@@ -21,23 +21,38 @@ from vla0.cli.flags import add_config_flags, apply_flags
 def add_parser(sub: argparse._SubParsersAction) -> None:
     from vla0.experiments.ablate import VARIANTS, LiberoAblation, MetaWorldAblation
 
-    p = sub.add_parser("ablate", help="the paper's ablation table: every variant x training seed",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    p = sub.add_parser(
+        "ablate",
+        help="the paper's ablation table: every variant x training seed",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     benchmarks = p.add_subparsers(dest="benchmark", required=True, metavar="BENCHMARK")
     epilog = "variants:\n" + "\n".join(f"  {v.name:12} {v.what} ({v.flags})" for v in VARIANTS.values())
-    m = benchmarks.add_parser("metaworld", help="on Meta-World, on a CPU (tiny model)", epilog=epilog,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    m = benchmarks.add_parser(
+        "metaworld",
+        help="on Meta-World, on a CPU (tiny model)",
+        epilog=epilog,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     add_config_flags(m, MetaWorldAblation, "ablation settings")
     m.set_defaults(func=run_metaworld)
-    lib = benchmarks.add_parser("libero", help="on LIBERO, with `vla0 train --preset libero` (GPUs)", epilog=epilog,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    lib = benchmarks.add_parser(
+        "libero",
+        help="on LIBERO, with `vla0 train --preset libero` (GPUs)",
+        epilog=epilog,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     add_config_flags(lib, LiberoAblation, "ablation settings")
     lib.set_defaults(func=run_libero)
 
 
 def _command(benchmark: str) -> str:
-    return shlex.join(["vla0", "ablate", benchmark, *sys.argv[sys.argv.index(benchmark) + 1 :]]) \
-        if benchmark in sys.argv else f"vla0 ablate {benchmark}"  # fmt: skip
+    return (
+        shlex.join(["vla0", "ablate", benchmark, *sys.argv[sys.argv.index(benchmark) + 1 :]])
+        if benchmark in sys.argv
+        else f"vla0 ablate {benchmark}"
+    )
 
 
 def run_metaworld(args: argparse.Namespace) -> int:

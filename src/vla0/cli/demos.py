@@ -62,28 +62,38 @@ def run_metaworld(args) -> int:
         seeds = entry["seeds"]
         print(f"{task}: {len(seeds)} episodes (seeds {seeds[0]}..{seeds[-1]}), "
               f"{len(entry['rejected_seeds'])} seeds rejected, {sum(entry['steps'])} frames")
-    print(f"dataset already complete in {args.out} (same settings): nothing recorded" if already
-          else f"dataset written to {args.out}")  # fmt: skip
+    print(
+        f"dataset already complete in {args.out} (same settings): nothing recorded"
+        if already
+        else f"dataset written to {args.out}"
+    )
     return 0
 
 
 def add_libero_parser(simulators) -> None:
     from vla0.sim import libero_demos as ld
 
-    p = simulators.add_parser("libero", help="LIBERO scripted experts (vla0.sim.libero_expert)",
-                              description="Successful episodes of vla0's scripted LIBERO experts, placed by seeded "
-                              "resets from the tasks' BDDL regions, in the features of LeRobot's LIBERO datasets "
-                              "(--data.keys lerobot/libero); failed seeds, and seeds that place the objects as an "
-                              "evaluation init state, are skipped and listed in meta/vla0_demos.json.")  # fmt: skip
+    p = simulators.add_parser(
+        "libero",
+        help="LIBERO scripted experts (vla0.sim.libero_expert)",
+        description="Successful episodes of vla0's scripted LIBERO experts, placed by seeded "
+        "resets from the tasks' BDDL regions, in the features of LeRobot's LIBERO datasets "
+        "(--data.keys lerobot/libero); failed seeds, and seeds that place the objects as an "
+        "evaluation init state, are skipped and listed in meta/vla0_demos.json.",
+    )
     p.add_argument("--suite", required=True, help="one LIBERO suite, e.g. libero_spatial")
     p.add_argument("--tasks", default=None, help="comma list of task indices (0-9) or task names; default all")
     p.add_argument("--episodes", type=int, required=True, help="successful episodes per task")
     p.add_argument("--out", required=True, help="dataset folder to create (must not exist or be empty; built in OUT.partial until finished)")
     p.add_argument("--seed-start", type=int, default=ld.DEMO_SEED_START,
                    help="first seed of each task (default %(default)s): env.seed(s); env.reset() places the objects")
-    p.add_argument("--image-size", type=int, default=ld.DEFAULT_IMAGE_SIZE,
-                   help="square image side in pixels (default %(default)s, the protocol's render; smaller sizes "
-                        "are resized from it)")  # fmt: skip
+    p.add_argument(
+        "--image-size",
+        type=int,
+        default=ld.DEFAULT_IMAGE_SIZE,
+        help="square image side in pixels (default %(default)s, the protocol's render; smaller sizes "
+        "are resized from it)",
+    )
     p.add_argument("--max-steps", type=int, default=None,
                    help="steps before an episode counts as failed (default: the suite's step limit, 220-520)")
     p.add_argument("--max-tries", type=int, default=None, help="seeds tried per task (default 2 * episodes + 10)")
@@ -93,9 +103,13 @@ def add_libero_parser(simulators) -> None:
     p.add_argument("--num-envs", type=int, default=1,
                    help="simulator processes playing seeds at once; the same dataset as 1, about N times "
                         "faster on N free cores (default %(default)s)")
-    p.add_argument("--noise", type=float, default=0.0,
-                   help="std of a Gaussian push on each executed action's translation, the expert's own action "
-                        "recorded (DART: demos of coming back to the path; default %(default)s, none)")  # fmt: skip
+    p.add_argument(
+        "--noise",
+        type=float,
+        default=0.0,
+        help="std of a Gaussian push on each executed action's translation, the expert's own action "
+        "recorded (DART: demos of coming back to the path; default %(default)s, none)",
+    )
     p.add_argument("--repo-id", default=ld.REPO_ID, help="dataset name recorded in its metadata (default %(default)s)")
     p.set_defaults(func=run_libero)
 
@@ -109,15 +123,31 @@ def run_libero(args) -> int:
 
     check_named_tasks(args.tasks, demo_tasks(args.suite, args.tasks))
     already = (Path(args.out) / mw.DEMOS_META_FILE).is_file()
-    record = generate_demos(args.suite, args.tasks, args.episodes, args.out, seed_start=args.seed_start,
-                            image_size=args.image_size, video=args.video, max_steps=args.max_steps,
-                            max_tries=args.max_tries, fast_render=args.fast_render, repo_id=args.repo_id,
-                            num_envs=args.num_envs, noise=args.noise)  # fmt: skip
+    record = generate_demos(
+        args.suite,
+        args.tasks,
+        args.episodes,
+        args.out,
+        seed_start=args.seed_start,
+        image_size=args.image_size,
+        video=args.video,
+        max_steps=args.max_steps,
+        max_tries=args.max_tries,
+        fast_render=args.fast_render,
+        repo_id=args.repo_id,
+        num_envs=args.num_envs,
+        noise=args.noise,
+    )
     for name, entry in record["tasks"].items():
         seeds = entry["seeds"]
-        print(f"{entry['suite']}[{entry['task_index']}] {name}: {len(seeds)} episodes (seeds {seeds[0]}..{seeds[-1]}), "
-              f"{len(entry['rejected_seeds'])} seeds rejected, {len(entry['eval_state_seeds'])} at evaluation init "
-              f"states, {sum(entry['steps'])} frames")  # fmt: skip
-    print(f"dataset already complete in {args.out} (same settings): nothing recorded" if already
-          else f"dataset written to {args.out}")  # fmt: skip
+        print(
+            f"{entry['suite']}[{entry['task_index']}] {name}: {len(seeds)} episodes (seeds {seeds[0]}..{seeds[-1]}), "
+            f"{len(entry['rejected_seeds'])} seeds rejected, {len(entry['eval_state_seeds'])} at evaluation init "
+            f"states, {sum(entry['steps'])} frames"
+        )
+    print(
+        f"dataset already complete in {args.out} (same settings): nothing recorded"
+        if already
+        else f"dataset written to {args.out}"
+    )
     return 0

@@ -76,6 +76,8 @@ def check_named_tasks(given: str | None, chosen: list) -> list:
     """``chosen``, the tasks ``--tasks given`` resolved to; a UserError where the flag was given but
     names none (``--tasks ,``: otherwise nothing is played and the command succeeds)."""
     if given is not None and not chosen:
-        raise UserError(f"--tasks {given!r} names no task: give task indices or names, comma-separated, "
-                        "or leave --tasks out for all of them")  # fmt: skip
+        raise UserError(
+            f"--tasks {given!r} names no task: give task indices or names, comma-separated, "
+            "or leave --tasks out for all of them"
+        )
     return chosen

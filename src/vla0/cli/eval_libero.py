@@ -38,10 +38,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--policy", required=True,
                    help="checkpoint folder, ws://HOST:PORT of vla0 serve, or 'zero' (no-op actions: a harness check)")
     add_token_flag(p)
-    p.add_argument("--suites", default=FOUR_SUITES,
-                   help=f"comma list (default {FOUR_SUITES}; also libero_90, the LIBERO-PRO perturbations SUITE_swap, "
-                        "SUITE_object, SUITE_lan, SUITE_task of the four, and 'pro': the four and their 16 "
-                        "perturbations, with a robustness table)")  # fmt: skip
+    p.add_argument(
+        "--suites",
+        default=FOUR_SUITES,
+        help=f"comma list (default {FOUR_SUITES}; also libero_90, the LIBERO-PRO perturbations SUITE_swap, "
+        "SUITE_object, SUITE_lan, SUITE_task of the four, and 'pro': the four and their 16 "
+        "perturbations, with a robustness table)",
+    )
     p.add_argument("--tasks", default=None, help="comma list of task indices (0-9) or task names; default all")
     p.add_argument("--episodes", type=int, default=50, help="episodes per task = init states 0..N-1 (default 50)")
     p.add_argument("--out", default="runs/libero", help="output folder (default %(default)s); rerun the same command to resume")
@@ -58,13 +61,19 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--device", default=None, help="torch device for the model (default cuda if available)")
     p.set_defaults(func=run_libero)
 
-    m = sub.add_parser("merge", help="merge LIBERO or Meta-World output folders (shards) into one table",
-                       description="Join output folders of vla0 eval libero or vla0 eval metaworld: they must hold "
-                                   "the same run.json, no episode may be in two of them, and --out must be new.")  # fmt: skip
+    m = sub.add_parser(
+        "merge",
+        help="merge LIBERO or Meta-World output folders (shards) into one table",
+        description="Join output folders of vla0 eval libero or vla0 eval metaworld: they must hold "
+        "the same run.json, no episode may be in two of them, and --out must be new.",
+    )
     m.add_argument("dirs", nargs="+", help="output folders of vla0 eval libero, or of vla0 eval metaworld")
-    m.add_argument("--out", required=True,
-                   help="a new folder for the merged run.json, episodes.jsonl, results.json, results.md "
-                        "(a folder that holds results is refused)")  # fmt: skip
+    m.add_argument(
+        "--out",
+        required=True,
+        help="a new folder for the merged run.json, episodes.jsonl, results.json, results.md "
+        "(a folder that holds results is refused)",
+    )
     m.set_defaults(func=run_merge)
 
 
@@ -81,8 +90,12 @@ def load_policy(args: argparse.Namespace):
 
     def warn_frames(shape):
         if shape and list(shape) != [RESOLUTION, RESOLUTION]:
-            print(f"warning: {args.policy} was trained on {shape[0]}x{shape[1]} frames; LIBERO's protocol renders "
-                  f"{RESOLUTION}x{RESOLUTION}", file=sys.stderr, flush=True)  # fmt: skip
+            print(
+                f"warning: {args.policy} was trained on {shape[0]}x{shape[1]} frames; LIBERO's protocol renders "
+                f"{RESOLUTION}x{RESOLUTION}",
+                file=sys.stderr,
+                flush=True,
+            )
 
     def check(config):  # refuse a checkpoint that cannot run LIBERO before loading weights
         check_policy(SimpleNamespace(action_dim=config.action.action_dim, cameras=config.images.cameras))

@@ -118,8 +118,11 @@ def run_metaworld(args) -> int:
     trained = (loading.trained_image_size(policy) or demos_size) if checkpoint else None
     image_size = args.image_size if args.image_size is not None else trained or demos_size or mw.DEFAULT_IMAGE_SIZE
     if args.image_size is not None and trained and args.image_size != trained:
-        print(f"warning: rendering at {args.image_size} px, but {args.policy} was trained on {trained} px frames",
-              file=sys.stderr, flush=True)  # fmt: skip
+        print(
+            f"warning: rendering at {args.image_size} px, but {args.policy} was trained on {trained} px frames",
+            file=sys.stderr,
+            flush=True,
+        )
     cameras = mw.camera_names(args.cameras) if args.cameras else None
     if checkpoint and meta["use_state"]:
         trained, dim = meta["state_dim"], mwe.FULL_STATE_DIM if args.state == "full" else mwe.STATE_DIM

@@ -19,8 +19,11 @@ from vla0.storage.folders import blocking_file
 
 
 def add_parser(subparsers) -> None:
-    parser = subparsers.add_parser("export", help="write a vla0 checkpoint in another tool's layout (lerobot)",
-                                   description=__doc__.split("\n")[0].replace("``", ""))  # fmt: skip
+    parser = subparsers.add_parser(
+        "export",
+        help="write a vla0 checkpoint in another tool's layout (lerobot)",
+        description=__doc__.split("\n")[0].replace("``", ""),
+    )
     formats = parser.add_subparsers(dest="format", required=True, metavar="FORMAT")
     p = formats.add_parser("lerobot", help="a LeRobot policy folder (--policy.path of lerobot-eval, lerobot-rollout)")
     p.add_argument("checkpoint", help="vla0 checkpoint folder (e.g. runs/x/checkpoints/last)")
@@ -28,9 +31,12 @@ def add_parser(subparsers) -> None:
     p.add_argument("--server-url", default=None,
                    help="act through this `vla0 serve` server (ws://HOST:PORT); the folder then holds no weights")
     p.add_argument("--server-token", default=None, help="the server's token (stored in DIR/config.json)")
-    p.add_argument("--link", action="store_true",
-                   help="hard-link the checkpoint's files instead of copying them (no extra disk) and make them "
-                        "read-only, the checkpoint's too: a later save into DIR would rewrite the checkpoint")  # fmt: skip
+    p.add_argument(
+        "--link",
+        action="store_true",
+        help="hard-link the checkpoint's files instead of copying them (no extra disk) and make them "
+        "read-only, the checkpoint's too: a later save into DIR would rewrite the checkpoint",
+    )
     p.add_argument("--device", default=None, help="LeRobot's policy.device to store (default: what is available here)")
     p.set_defaults(func=run)
 
@@ -60,8 +66,9 @@ def run(args) -> int:
             check_token(args.server_token, "--server-token")
 
         if not args.server_url.startswith(("ws://", "wss://")):
-            raise UserError(f"--server-url must start with ws:// or wss:// (a vla0 serve address), got "
-                            f"{args.server_url!r}")  # fmt: skip
+            raise UserError(
+                f"--server-url must start with ws:// or wss:// (a vla0 serve address), got {args.server_url!r}"
+            )
         try:
             check_address(args.server_url)
         except UserError as e:
@@ -81,8 +88,14 @@ def run(args) -> int:
         raise UserError(f"the LeRobot plugin is not installed ({e}); install it with "
                         "`pip install --no-deps -e packages/lerobot_policy_vla0` (scripts/setup-venv.sh does)") from e
     try:
-        written = export_checkpoint(args.checkpoint, args.out, server_url=args.server_url,
-                                    server_token=args.server_token, device=args.device, link=args.link)  # fmt: skip
+        written = export_checkpoint(
+            args.checkpoint,
+            args.out,
+            server_url=args.server_url,
+            server_token=args.server_token,
+            device=args.device,
+            link=args.link,
+        )
     except OSError as e:  # a full disk, a folder that cannot be written: no half-made folder stays
         import shutil
 

@@ -56,8 +56,9 @@ def _parser_for(hint):
     return parse
 
 
-def add_config_flags(parser: argparse.ArgumentParser, cls, group_title: str = "config fields",
-                     skip: set[str] = frozenset()) -> list[str]:  # fmt: skip
+def add_config_flags(
+    parser: argparse.ArgumentParser, cls, group_title: str = "config fields", skip: set[str] = frozenset()
+) -> list[str]:
     """Add ``--path.to.field`` for every leaf of ``cls`` not in ``skip``; return the dotted paths.
 
     Each flag's help is the field's type, its default in ``cls`` and the comment written
@@ -74,8 +75,9 @@ def add_config_flags(parser: argparse.ArgumentParser, cls, group_title: str = "c
         if "_" in path:
             names.append(f"--{path.replace('_', '-')}")
         help_text = f"{type_name(hint)}, default {_show(default)}" + (f": {comment}" if comment else "")
-        group.add_argument(*names, dest=f"cfg:{path}", default=argparse.SUPPRESS, metavar="V",
-                           help=help_text.replace("%", "%%"))  # fmt: skip
+        group.add_argument(
+            *names, dest=f"cfg:{path}", default=argparse.SUPPRESS, metavar="V", help=help_text.replace("%", "%%")
+        )
         paths.append(path)
     parser.set_defaults(_config_cls=cls)
     return paths

@@ -42,8 +42,9 @@ def load_served(url: str, args):
 
     for flag in ("ensemble", "execute_steps", "max_chunks"):
         if getattr(args, flag, None) is not None:
-            raise UserError(f"--{flag.replace('_', '-')}: a served policy ensembles on the server; give the flag "
-                            "to vla0 serve")  # fmt: skip
+            raise UserError(
+                f"--{flag.replace('_', '-')}: a served policy ensembles on the server; give the flag to vla0 serve"
+            )
     client = PolicyClient(url, token=getattr(args, "token", None))
     meta = client.metadata
     identity = {"policy": url, "policy_digest": meta.get("policy_digest"), "served_checkpoint": meta.get("checkpoint")}

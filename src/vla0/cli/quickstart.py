@@ -17,8 +17,12 @@ from vla0.errors import UserError
 def add_parser(sub: argparse._SubParsersAction) -> None:
     from vla0.experiments.quickstart import QuickstartConfig
 
-    p = sub.add_parser("quickstart", help="the whole recipe on Meta-World in minutes, on a CPU",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    p = sub.add_parser(
+        "quickstart",
+        help="the whole recipe on Meta-World in minutes, on a CPU",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     from vla0.experiments.quickstart_libero import LiberoQuickstartConfig
 
     p.add_argument("--sim", choices=SIMS, default="metaworld",
@@ -27,8 +31,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     add_config_flags(p, LiberoQuickstartConfig, "settings of --sim libero only", skip=set(shared))
     p.set_defaults(_config_cls=QuickstartConfig)
     # the field's old name, still accepted
-    p.add_argument("--action-horizon", "--action_horizon", dest="cfg:execute_steps", default=argparse.SUPPRESS,
-                   metavar="V", help=argparse.SUPPRESS)  # fmt: skip
+    p.add_argument(
+        "--action-horizon",
+        "--action_horizon",
+        dest="cfg:execute_steps",
+        default=argparse.SUPPRESS,
+        metavar="V",
+        help=argparse.SUPPRESS,
+    )
     p.set_defaults(func=run)
 
 

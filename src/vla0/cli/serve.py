@@ -37,10 +37,13 @@ VLA0_ONLY = ("token", "token_file", "max_connections", "max_pending", "max_messa
 def add_parser(subparsers) -> None:
     from vla0.cli.eval_flags import add_decode_flags, add_ensemble_flags
 
-    p = subparsers.add_parser("serve", help="serve a checkpoint to robots and simulators over a websocket",
-                              description=__doc__.split("\n\n")[0].replace("``", ""),
-                              formatter_class=argparse.RawDescriptionHelpFormatter,
-                              epilog="\n\n".join(__doc__.split("\n\n")[1:]).replace("``", ""))  # fmt: skip
+    p = subparsers.add_parser(
+        "serve",
+        help="serve a checkpoint to robots and simulators over a websocket",
+        description=__doc__.split("\n\n")[0].replace("``", ""),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="\n\n".join(__doc__.split("\n\n")[1:]).replace("``", ""),
+    )
     p.add_argument("--policy", required=True, help="checkpoint folder")
     p.add_argument(
         "--host",
@@ -56,24 +59,46 @@ def add_parser(subparsers) -> None:
     p.add_argument(
         "--max-batch", type=int, default=8, help="requests served by one model call at most (default %(default)s)"
     )
-    p.add_argument("--max-connections", type=int, default=None,
-                   help="connections served at once; one more is refused (code 1013, try again later) and the "
-                        "others are served on (default 64, vla0.serve.server.MAX_CONNECTIONS)")  # fmt: skip
-    p.add_argument("--max-pending", type=int, default=None,
-                   help="requests waiting for the model at most; past it a connection waits before its request "
-                        "is queued (default: twice --max-batch)")  # fmt: skip
-    p.add_argument("--max-message-mb", type=float, default=None,
-                   help="the largest message read, in MiB; a larger one closes its connection (code 1009) "
-                        "(default: every camera at 1024x1024 as float64, plus 1 MiB)")  # fmt: skip
-    p.add_argument("--protocol", choices=PROTOCOLS, default="vla0",
-                   help="vla0 (vla0's own, docs/serving.md) or vla-eval (allenai's vla-eval, docs/vla-eval.md) "
-                        "(default %(default)s)")  # fmt: skip
-    p.add_argument("--camera-map", default=None,
-                   help="with --protocol vla-eval: vla-eval's camera=the checkpoint's camera, comma-separated "
-                        "(default agentview=image,wrist=wrist_image,wrist=image2: LIBERO's)")  # fmt: skip
-    p.add_argument("--state-form", default=None,
-                   help="with --protocol vla-eval: robosuite (vla-eval's LIBERO state turned into the LIBERO "
-                        "data's form) or as-sent (the benchmark's state untouched) (default robosuite)")  # fmt: skip
+    p.add_argument(
+        "--max-connections",
+        type=int,
+        default=None,
+        help="connections served at once; one more is refused (code 1013, try again later) and the "
+        "others are served on (default 64, vla0.serve.server.MAX_CONNECTIONS)",
+    )
+    p.add_argument(
+        "--max-pending",
+        type=int,
+        default=None,
+        help="requests waiting for the model at most; past it a connection waits before its request "
+        "is queued (default: twice --max-batch)",
+    )
+    p.add_argument(
+        "--max-message-mb",
+        type=float,
+        default=None,
+        help="the largest message read, in MiB; a larger one closes its connection (code 1009) "
+        "(default: every camera at 1024x1024 as float64, plus 1 MiB)",
+    )
+    p.add_argument(
+        "--protocol",
+        choices=PROTOCOLS,
+        default="vla0",
+        help="vla0 (vla0's own, docs/serving.md) or vla-eval (allenai's vla-eval, docs/vla-eval.md) "
+        "(default %(default)s)",
+    )
+    p.add_argument(
+        "--camera-map",
+        default=None,
+        help="with --protocol vla-eval: vla-eval's camera=the checkpoint's camera, comma-separated "
+        "(default agentview=image,wrist=wrist_image,wrist=image2: LIBERO's)",
+    )
+    p.add_argument(
+        "--state-form",
+        default=None,
+        help="with --protocol vla-eval: robosuite (vla-eval's LIBERO state turned into the LIBERO "
+        "data's form) or as-sent (the benchmark's state untouched) (default robosuite)",
+    )
     add_ensemble_flags(p)
     add_decode_flags(p)
     p.add_argument("--device", default=None, help="torch device (default cuda if available)")
@@ -139,9 +164,15 @@ def run(args) -> int:
     logging.getLogger("websockets").setLevel(logging.WARNING)  # vla0.serve logs connections itself
     policy, identity = load_checkpoint(policy_dir, args, device=args.device)
     extra = {"checkpoint": identity["policy"], "policy_digest": identity.get("policy_digest")}
-    server = PolicyServer(policy, token=token, max_batch=args.max_batch, extra=extra,
-                          max_connections=args.max_connections, max_pending=args.max_pending,
-                          max_message_bytes=max_message)  # fmt: skip
+    server = PolicyServer(
+        policy,
+        token=token,
+        max_batch=args.max_batch,
+        extra=extra,
+        max_connections=args.max_connections,
+        max_pending=args.max_pending,
+        max_message_bytes=max_message,
+    )
     try:
         asyncio.run(server.serve(args.host, args.port))
     except OSError as e:  # the port was taken meanwhile, the address is not this machine's
@@ -159,12 +190,15 @@ def run_vla_eval(args) -> int:
 
     given = [f"--{f.replace('_', '-')}" for f in VLA0_ONLY if getattr(args, f) is not None]
     if given:
-        raise UserError(f"{', '.join(given)}: only with --protocol vla0 (vla-eval's protocol has no token and no "
-                        "such limits)")  # fmt: skip
+        raise UserError(
+            f"{', '.join(given)}: only with --protocol vla0 (vla-eval's protocol has no token and no such limits)"
+        )
     if not is_loopback(args.host):
-        raise UserError(f"refusing to listen on {args.host} with --protocol vla-eval: its protocol has no token, "
-                        "so anyone who can reach it could use the model; bind 127.0.0.1 (vla-eval's Docker "
-                        "benchmarks share the host's network) or tunnel to it")  # fmt: skip
+        raise UserError(
+            f"refusing to listen on {args.host} with --protocol vla-eval: its protocol has no token, "
+            "so anyone who can reach it could use the model; bind 127.0.0.1 (vla-eval's Docker "
+            "benchmarks share the host's network) or tunnel to it"
+        )
     if args.max_batch < 1:
         raise UserError(f"--max-batch must be >= 1, got {args.max_batch}")
     if not 0 <= args.port <= 65535:

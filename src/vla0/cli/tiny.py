@@ -30,8 +30,9 @@ def check_new_folder(out: Path) -> None:
     if where is not None:
         raise UserError(f"{out} {where}, not a folder: give a new folder for the tiny model")
     if out.is_dir() and any(out.iterdir()):
-        raise UserError(f"{out} is not empty: make-tiny-model writes only into a new or empty folder "
-                        "(nothing there was changed)")  # fmt: skip
+        raise UserError(
+            f"{out} is not empty: make-tiny-model writes only into a new or empty folder (nothing there was changed)"
+        )
 
 
 def run(args: argparse.Namespace) -> int:

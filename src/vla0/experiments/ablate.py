@@ -118,12 +118,23 @@ def _base_model(out: Path, model: str) -> str:
     return str(folder.resolve())
 
 
+def _words(flags: dict) -> list[str]:
+    """A command line's flags from ``{"--flag": value}``, written one flag a line: ``["--flag", "value", ...]``;
+    a value None leaves its flag out, True gives it bare."""
+    words = []
+    for flag, value in flags.items():
+        if value is not None:
+            words += [flag] if value is True else [flag, str(value)]
+    return words
+
+
 def _metaworld_demos(cfg: MetaWorldAblation, out: Path) -> Path:
     from vla0.experiments.quickstart import QuickstartConfig, check_demos_dataset
 
     if cfg.demos_dataset:
-        qs = QuickstartConfig(tasks=cfg.tasks, demos_dataset=cfg.demos_dataset, image_size=cfg.image_size,
-                              cameras=cfg.cameras)  # fmt: skip
+        qs = QuickstartConfig(
+            tasks=cfg.tasks, demos_dataset=cfg.demos_dataset, image_size=cfg.image_size, cameras=cfg.cameras
+        )
         return check_demos_dataset(qs).resolve()
     folder = (out / "demos").resolve()
     from vla0.sim import metaworld as mw
@@ -133,37 +144,68 @@ def _metaworld_demos(cfg: MetaWorldAblation, out: Path) -> Path:
         log_line(f"demonstrations: {folder} (reused)")
         return folder
     log_line(f"recording {cfg.demos} expert demonstrations per task -> {folder}")
-    run_command(vla0_command(["demos", "metaworld", "--tasks", ",".join(cfg.tasks), "--episodes", str(cfg.demos),
-                              "--out", str(folder), "--image-size", str(cfg.image_size),
-                              "--cameras", ",".join(cfg.cameras), "--max-steps", str(cfg.max_steps),
-                              "--num-envs", str(cfg.jobs * cfg.num_envs)]),  # the cores the sweep may use
-                out / "logs" / "demos.log", "recording the demonstrations")  # fmt: skip
+    demos = {
+        "--tasks": ",".join(cfg.tasks),
+        "--episodes": cfg.demos,
+        "--out": folder,
+        "--image-size": cfg.image_size,
+        "--cameras": ",".join(cfg.cameras),
+        "--max-steps": cfg.max_steps,
+        "--num-envs": cfg.jobs * cfg.num_envs,  # the cores the sweep may use
+    }
+    run_command(
+        vla0_command(["demos", "metaworld", *_words(demos)]), out / "logs" / "demos.log", "recording the demonstrations"
+    )
     return folder
 
 
 def metaworld_train_args(cfg: MetaWorldAblation, demos, model: str, run_dir, seed: int, v: Variant) -> list[str]:
     """`vla0 train` for one variant and seed: the quickstart's recipe as flags, then the variant's."""
     cams = ",".join(f"observation.images.{c}" for c in cfg.cameras)
-    return [
-        "train", "--preset", "debug", "--dataset", str(demos), "--model", model, "--out", str(run_dir),
-        "--steps", str(cfg.steps), "--batch-size", str(cfg.batch_size),
-        "--policy.images.size", str(cfg.image_size), "--policy.images.crop-scale", "1.0",
-        "--policy.images.cameras", cams, "--policy.action.horizon", str(cfg.horizon),
-        "--policy.action.bins", str(cfg.bins), "--policy.ensemble.mode", "v1",
-        "--policy.ensemble.execute-steps", str(cfg.execute_steps), "--policy.ensemble.max-chunks", str(cfg.max_chunks),
-        "--train.lr", str(cfg.lr), "--train.schedule", "cosine", "--train.warmup-steps", str(cfg.warmup_steps),
-        "--train.threads", "1", "--train.save-every", str(max(1, cfg.steps // 4)), "--train.keep-last", "1",
-        "--train.log-every", str(max(1, min(25, cfg.steps // 10))), "--train.val-samples", "32",
-        "--train.seed", str(seed), "--data.allow-constant-dims", "true", "--data.num-workers", str(cfg.workers),
-        "--data.val-episodes", str(len(cfg.tasks)), *v.train,
-    ]  # fmt: skip
+    flags = {
+        "--preset": "debug",
+        "--dataset": demos,
+        "--model": model,
+        "--out": run_dir,
+        "--steps": cfg.steps,
+        "--batch-size": cfg.batch_size,
+        "--policy.images.size": cfg.image_size,
+        "--policy.images.crop-scale": "1.0",
+        "--policy.images.cameras": cams,
+        "--policy.action.horizon": cfg.horizon,
+        "--policy.action.bins": cfg.bins,
+        "--policy.ensemble.mode": "v1",
+        "--policy.ensemble.execute-steps": cfg.execute_steps,
+        "--policy.ensemble.max-chunks": cfg.max_chunks,
+        "--train.lr": cfg.lr,
+        "--train.schedule": "cosine",
+        "--train.warmup-steps": cfg.warmup_steps,
+        "--train.threads": 1,
+        "--train.save-every": max(1, cfg.steps // 4),
+        "--train.keep-last": 1,
+        "--train.log-every": max(1, min(25, cfg.steps // 10)),
+        "--train.val-samples": 32,
+        "--train.seed": seed,
+        "--data.allow-constant-dims": "true",
+        "--data.num-workers": cfg.workers,
+        "--data.val-episodes": len(cfg.tasks),
+    }
+    return ["train", *_words(flags), *v.train]
 
 
 def metaworld_eval_args(cfg: MetaWorldAblation, tasks, demos, ckpt, eval_dir, v: Variant) -> list[str]:
-    return ["eval", "metaworld", "--policy", str(ckpt), "--tasks", ",".join(tasks), "--episodes", str(cfg.episodes),
-            "--out", str(eval_dir), "--demos", str(demos), "--max-steps", str(cfg.max_steps),
-            "--decode", cfg.decode, "--num-envs", str(cfg.num_envs),
-            "--shard", "0/1", *v.eval]  # every episode here, even under torchrun or a SLURM array  # fmt: skip
+    flags = {
+        "--policy": ckpt,
+        "--tasks": ",".join(tasks),
+        "--episodes": cfg.episodes,
+        "--out": eval_dir,
+        "--demos": demos,
+        "--max-steps": cfg.max_steps,
+        "--decode": cfg.decode,
+        "--num-envs": cfg.num_envs,
+        "--shard": "0/1",  # every episode here, even under torchrun or a SLURM array
+    }
+    return ["eval", "metaworld", *_words(flags), *v.eval]
 
 
 def ablate_metaworld(cfg: MetaWorldAblation, command: str = "vla0 ablate metaworld") -> str:
@@ -178,8 +220,16 @@ def ablate_metaworld(cfg: MetaWorldAblation, command: str = "vla0 ablate metawor
     title = f"VLA-0 ablations on Meta-World ({', '.join(tasks)}), tiny Qwen2.5-VL, CPU"
     if cfg.report_only:  # no lock: it only reads finished evaluations, beside a running driver
         claim(out, {"benchmark": "metaworld", **settings_of(cfg)}, create=False)
-        return write_report(out, variants, seeds, title, command, baselines=(GOAL_BLIND,), finished_only=True,
-                            episodes=cfg.episodes * len(tasks))  # fmt: skip
+        return write_report(
+            out,
+            variants,
+            seeds,
+            title,
+            command,
+            baselines=(GOAL_BLIND,),
+            finished_only=True,
+            episodes=cfg.episodes * len(tasks),
+        )
     with FolderLock(out, "vla0 ablate metaworld"):
         claim(out, {"benchmark": "metaworld", **settings_of(cfg)})
         t0 = time.time()
@@ -248,18 +298,30 @@ def ablate_libero(cfg: LiberoAblation, command: str = "vla0 ablate libero") -> s
         t0 = time.time()
 
         def train_cmd(v: Variant, seed: int, run_dir: Path) -> list[str]:
-            args = ["train", "--preset", "libero", "--dataset", cfg.dataset, "--out", str(run_dir),
-                    *(["--model", cfg.model] if cfg.model else []), *(["--steps", str(cfg.steps)] if cfg.steps else []),
-                    "--train.seed", str(seed), *extra, *v.train]  # fmt: skip
+            flags = {
+                "--preset": "libero",
+                "--dataset": cfg.dataset,
+                "--out": run_dir,
+                "--model": cfg.model or None,
+                "--steps": cfg.steps or None,
+                "--train.seed": seed,
+            }
+            args = ["train", *_words(flags), *extra, *v.train]
             return [*launcher, "-m", "vla0.cli", *args] if launcher else vla0_command(args)
 
         def eval_cmd(v: Variant, ckpt: Path, eval_dir: Path) -> list[str]:
-            return vla0_command(["eval", "libero", "--policy", str(ckpt), "--out", str(eval_dir), "--shard", "0/1",
-                                 "--suites", cfg.suites,
-                                 "--episodes", str(cfg.episodes), *(["--tasks", cfg.tasks] if cfg.tasks else []),
-                                 *(["--max-steps", str(cfg.max_steps)] if cfg.max_steps else []),
-                                 *(["--fast-render"] if cfg.fast_render else []),
-                                 *(["--device", cfg.device] if cfg.device else []), *v.eval])  # fmt: skip
+            flags = {
+                "--policy": ckpt,
+                "--out": eval_dir,
+                "--shard": "0/1",
+                "--suites": cfg.suites,
+                "--episodes": cfg.episodes,
+                "--tasks": cfg.tasks or None,
+                "--max-steps": cfg.max_steps or None,
+                "--fast-render": cfg.fast_render or None,
+                "--device": cfg.device or None,
+            }
+            return vla0_command(["eval", "libero", *_words(flags), *v.eval])
 
         jobs = plan(variants, seeds, out, cfg.steps or None, train_cmd, eval_cmd)
         run_jobs(jobs, out, None, cfg.jobs)

@@ -117,8 +117,10 @@ def run_jobs(jobs: list[Job], out: Path, episodes_total: int, parallel: int) -> 
                 failures.append(str(e))
                 log_line(str(e))
     if failures:
-        raise UserError(f"{len(failures)} of {len(jobs)} runs failed; finished ones are kept, run the same command "
-                        f"again to resume. First: {failures[0]}")  # fmt: skip
+        raise UserError(
+            f"{len(failures)} of {len(jobs)} runs failed; finished ones are kept, run the same command "
+            f"again to resume. First: {failures[0]}"
+        )
 
 
 def plan(variants: list[Variant], seeds: list[int], out: Path, steps: int, train_cmd, eval_cmd) -> list[Job]:

@@ -24,8 +24,14 @@ def _counts(per_seed: list[dict]) -> dict:
     return {"keys": keys, "counts": np.array([[[r[k]["successes"], r[k]["episodes"]] for k in keys] for r in per_seed])}
 
 
-def collect(variants: list[Variant], seeds: list[int], out: Path, baselines: tuple[Variant, ...] = (),
-            finished_only: bool = False, episodes: int | None = None) -> dict:  # fmt: skip
+def collect(
+    variants: list[Variant],
+    seeds: list[int],
+    out: Path,
+    baselines: tuple[Variant, ...] = (),
+    finished_only: bool = False,
+    episodes: int | None = None,
+) -> dict:
     """Per variant (and baseline, evaluated once): ``counts [S, T, 2]`` from the evaluation folders,
     the tasks, and the seeds counted. ``finished_only``: the seeds whose evaluation has finished
     (``episodes`` of them, or written results when unknown); variants with none are left out."""
@@ -37,16 +43,25 @@ def collect(variants: list[Variant], seeds: list[int], out: Path, baselines: tup
     for v in variants:
         counted = [s for s in seeds if not finished_only or done(out / "evals" / f"{v.name}-seed{s}")]
         if counted:
-            table[v.name] = {**_counts([_eval_rows(out / "evals" / f"{v.name}-seed{s}") for s in counted]),
-                             "seeds": counted}  # fmt: skip
+            table[v.name] = {
+                **_counts([_eval_rows(out / "evals" / f"{v.name}-seed{s}") for s in counted]),
+                "seeds": counted,
+            }
     for b in baselines:
         if not finished_only or done(out / "evals" / b.name):
             table[b.name] = {**_counts([_eval_rows(out / "evals" / b.name)]), "seeds": []}
     return table
 
 
-def report(variants: list[Variant], seeds: list[int], table: dict, title: str, command: str,
-           group_by_suite: bool = False, baselines: tuple[Variant, ...] = ()) -> tuple[str, dict]:  # fmt: skip
+def report(
+    variants: list[Variant],
+    seeds: list[int],
+    table: dict,
+    title: str,
+    command: str,
+    group_by_suite: bool = False,
+    baselines: tuple[Variant, ...] = (),
+) -> tuple[str, dict]:
     """The markdown table (the paper's layout) and the JSON record; baselines (evaluated once,
     no training) are rows below the variants, and decide whether the benchmark can show anything.
     A table that lacks some variant x seed (``collect(finished_only=True)``) is marked partial,
@@ -63,16 +78,25 @@ def report(variants: list[Variant], seeds: list[int], table: dict, title: str, c
     columns = first
     header = [k[1] if not group_by_suite else f"{k[0]}/{k[1]}" for k in columns]
     n_episodes = int(table[variants[0].name]["counts"][0, 0, 1])
-    over = (f"mean over the training seeds named in each row, of {len(seeds)}: PARTIAL, only the evaluations that "
-            "have finished; vs full: against full on the same seeds" if partial else
-            f"mean over {len(seeds)} training seed(s): {', '.join(map(str, seeds))}")  # fmt: skip
-    lines = [f"# {title}", "", f"`{command}`", "",
-             f"Success % per task ({over}; {n_episodes} episodes per task and seed), the mean over tasks with "
-             "its 95% interval over training seeds and episodes (hierarchical bootstrap), and the paper's LIBERO "
-             "average (Table 2) for reference.", "",
-             "| variant | differs from full by (flags) | " + " | ".join(header) + " | mean [95% interval] | "
-             "vs full | paper (LIBERO avg) | paper vs full |",
-             "|---|---|" + "---|" * len(header) + "---|---|---|---|"]  # fmt: skip
+    over = (
+        f"mean over the training seeds named in each row, of {len(seeds)}: PARTIAL, only the evaluations that "
+        "have finished; vs full: against full on the same seeds"
+        if partial
+        else f"mean over {len(seeds)} training seed(s): {', '.join(map(str, seeds))}"
+    )
+    lines = [
+        f"# {title}",
+        "",
+        f"`{command}`",
+        "",
+        f"Success % per task ({over}; {n_episodes} episodes per task and seed), the mean over tasks with "
+        "its 95% interval over training seeds and episodes (hierarchical bootstrap), and the paper's LIBERO "
+        "average (Table 2) for reference.",
+        "",
+        "| variant | differs from full by (flags) | " + " | ".join(header) + " | mean [95% interval] | "
+        "vs full | paper (LIBERO avg) | paper vs full |",
+        "|---|---|" + "---|" * len(header) + "---|---|---|---|",
+    ]
     record = {"title": title, "command": command, "seeds": seeds, "partial": partial, "variants": {}}
     full_mean = None
     for v, baseline in [(v, False) for v in variants] + [(b, True) for b in baselines]:
@@ -87,21 +111,33 @@ def report(variants: list[Variant], seeds: list[int], table: dict, title: str, c
         ref = None if full_mean is None or v.name == "full" else full_mean if baseline else _full_on(table, v.name)
         delta = "" if ref is None else f"{100 * (mean - ref):+.1f}"
         cells = " | ".join(f"{100 * r:.1f}" for r in per_task)
-        entry = {"what": v.what, "mean": mean, "interval95": [lo, hi],
-                 "tasks": {"/".join(k): float(r) for k, r in zip(first, per_task)},
-                 "counts": {"/".join(k): counts[:, i].tolist() for i, k in enumerate(first)}}  # fmt: skip
+        entry = {
+            "what": v.what,
+            "mean": mean,
+            "interval95": [lo, hi],
+            "tasks": {"/".join(k): float(r) for k, r in zip(first, per_task)},
+            "counts": {"/".join(k): counts[:, i].tolist() for i, k in enumerate(first)},
+        }
         if baseline:
-            lines.append(f"| *{v.name}* (baseline) | {v.what} | {cells} | {100 * mean:.1f} [{100 * lo:.1f}, "
-                         f"{100 * hi:.1f}] | {delta} | | |")  # fmt: skip
+            lines.append(
+                f"| *{v.name}* (baseline) | {v.what} | {cells} | {100 * mean:.1f} [{100 * lo:.1f}, "
+                f"{100 * hi:.1f}] | {delta} | | |"
+            )
             record.setdefault("baselines", {})[v.name] = entry
             continue
         paper_delta = "" if v.paper is None or v.name == "full" else f"{v.paper - PAPER_FULL:+.1f}"
         entry["seeds"] = counted[v.name]
         name = v.name if not partial else f"{v.name} ({_seed_list(counted[v.name])})"
-        lines.append(f"| {name} | {v.flags} | {cells} | **{100 * mean:.1f}** [{100 * lo:.1f}, {100 * hi:.1f}] | "
-                     f"{delta} | {v.paper if v.paper is not None else ''} | {paper_delta} |")  # fmt: skip
-        record["variants"][v.name] = {"train_flags": list(v.train), "eval_flags": list(v.eval), "paper": v.paper,
-                                      **entry}  # fmt: skip
+        lines.append(
+            f"| {name} | {v.flags} | {cells} | **{100 * mean:.1f}** [{100 * lo:.1f}, {100 * hi:.1f}] | "
+            f"{delta} | {v.paper if v.paper is not None else ''} | {paper_delta} |"
+        )
+        record["variants"][v.name] = {
+            "train_flags": list(v.train),
+            "eval_flags": list(v.eval),
+            "paper": v.paper,
+            **entry,
+        }
     lines += ["", "Rows differ from `full` in exactly one setting; `no-ensemble` evaluates the `full` models."]
     if partial:
         lines += ["", "Not finished yet: " + "; ".join(f"{name} ({_seed_list(m)})" for name, m in missing.items()) + "."]
@@ -136,8 +172,10 @@ def headroom(record: dict) -> str:
     parts = []
     for name, b in record.get("baselines", {}).items():
         clear = lo > b["interval95"][1]
-        parts.append(f"{'clearly above' if clear else 'NOT clearly above'} {name} ({100 * b['mean']:.1f}%, "
-                     f"intervals {'apart' if clear else 'overlap'})")  # fmt: skip
+        parts.append(
+            f"{'clearly above' if clear else 'NOT clearly above'} {name} ({100 * b['mean']:.1f}%, "
+            f"intervals {'apart' if clear else 'overlap'})"
+        )
     top = hi < 1.0
     parts.append("below 100%" if top else "NOT below 100% (its interval reaches 100%)")
     ok = top and all(lo > b["interval95"][1] for b in record.get("baselines", {}).values())
@@ -166,9 +204,17 @@ def plot(record: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def write_report(out: Path, variants: list[Variant], seeds: list[int], title: str, command: str,
-                 group_by_suite: bool = False, baselines: tuple[Variant, ...] = (), finished_only: bool = False,
-                 episodes: int | None = None) -> str:  # fmt: skip
+def write_report(
+    out: Path,
+    variants: list[Variant],
+    seeds: list[int],
+    title: str,
+    command: str,
+    group_by_suite: bool = False,
+    baselines: tuple[Variant, ...] = (),
+    finished_only: bool = False,
+    episodes: int | None = None,
+) -> str:
     table = collect(variants, seeds, out, baselines, finished_only, episodes)
     text, record = report(variants, seeds, table, title, command, group_by_suite, baselines)
     (out / "ablations.md").write_text(text)

@@ -5,7 +5,8 @@
 3. train with the VLA-0 recipe (integer action text, masked augmentation),
 4. evaluate closed loop on held-out seeds: the trained policy, the same model untrained,
    a goal-blind replay of a training demo, and the scripted expert,
-5. print one table per task and save results, rollout videos and a PNG plot.
+5. print one table per task and save results, rollout videos and a PNG plot
+   (``vla0.experiments.quickstart_report``).
 
 Everything lands in ``out``; a finished step is not redone when the command is run again.
 """
@@ -20,18 +21,26 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from vla0.config import ActionConfig, MaskingConfig, PolicyConfig, check_bins
 from vla0.errors import UserError, check_choice, check_flags
+from vla0.experiments.quickstart_report import plot, tables, validation_metrics
 from vla0.recipe.ensemble import EnsembleConfig, check_execute_steps
 from vla0.recipe.images import ImageConfig
 from vla0.sim.demos import end_with_parent
 from vla0.storage.folders import claim
 
-TINY = {"vocab_size": 512, "hidden_size": 128, "num_layers": 3, "num_heads": 4, "num_kv_heads": 2,
-        "intermediate_size": 256, "vision_hidden_size": 96, "vision_depth": 2, "vision_heads": 4,
-        "vision_intermediate_size": 192}  # fmt: skip
+TINY = {
+    "vocab_size": 512,
+    "hidden_size": 128,
+    "num_layers": 3,
+    "num_heads": 4,
+    "num_kv_heads": 2,
+    "intermediate_size": 256,
+    "vision_hidden_size": 96,
+    "vision_depth": 2,
+    "vision_heads": 4,
+    "vision_intermediate_size": 192,
+}
 
 
 @dataclass
@@ -121,11 +130,14 @@ def check_demos_dataset(cfg: QuickstartConfig) -> Path:
     meta = mw.load_demos_meta(folder)
     missing = [t for t in cfg.tasks if t not in meta["tasks"]]
     if missing:
-        raise UserError(f"--demos-dataset {folder} has no demos of {', '.join(missing)} "
-                        f"(it holds {', '.join(meta['tasks'])})")  # fmt: skip
+        raise UserError(
+            f"--demos-dataset {folder} has no demos of {', '.join(missing)} (it holds {', '.join(meta['tasks'])})"
+        )
     if meta["image_size"] != cfg.image_size:
-        raise UserError(f"--demos-dataset {folder} was rendered at {meta['image_size']} px but --image-size is "
-                        f"{cfg.image_size}: evaluation renders at --image-size, so give the same")  # fmt: skip
+        raise UserError(
+            f"--demos-dataset {folder} was rendered at {meta['image_size']} px but --image-size is "
+            f"{cfg.image_size}: evaluation renders at --image-size, so give the same"
+        )
     cams = [c for c in cfg.cameras if c not in meta["cameras"]]
     if cams:
         raise UserError(f"--demos-dataset {folder} has no camera {', '.join(cams)} (it has {', '.join(meta['cameras'])})")
@@ -142,8 +154,13 @@ def run_config(cfg: QuickstartConfig, model: str, demos: Path, out: Path):
     policy = PolicyConfig(
         model=model,
         action=ActionConfig(horizon=cfg.horizon, bins=cfg.bins),
-        images=ImageConfig(cameras=[f"observation.images.{c}" for c in cfg.cameras], size=cfg.image_size,
-                           crop_scale=cfg.crop_scale, jitter=cfg.jitter, tile=cfg.tile),  # fmt: skip
+        images=ImageConfig(
+            cameras=[f"observation.images.{c}" for c in cfg.cameras],
+            size=cfg.image_size,
+            crop_scale=cfg.crop_scale,
+            jitter=cfg.jitter,
+            tile=cfg.tile,
+        ),
         masking=MaskingConfig(),
         ensemble=EnsembleConfig(mode=cfg.ensemble, execute_steps=cfg.execute_steps),
     )
@@ -151,12 +168,23 @@ def run_config(cfg: QuickstartConfig, model: str, demos: Path, out: Path):
     return RunConfig(
         policy=policy,
         # Some experts never move a dimension (button-press keeps the gripper closed).
-        data=DataConfig(dataset=str(demos), val_episodes=len(cfg.tasks), num_workers=cfg.num_workers,
-                        allow_constant_dims=True),  # fmt: skip
-        train=TrainConfig(out=str(run_dir), steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr,
-                          schedule="cosine", warmup_steps=cfg.warmup_steps, save_every=max(1, cfg.steps // 4),
-                          keep_last=1, log_every=max(1, min(25, cfg.steps // 10)), val_samples=32,
-                          threads=cfg.threads, seed=cfg.seed),  # fmt: skip
+        data=DataConfig(
+            dataset=str(demos), val_episodes=len(cfg.tasks), num_workers=cfg.num_workers, allow_constant_dims=True
+        ),
+        train=TrainConfig(
+            out=str(run_dir),
+            steps=cfg.steps,
+            batch_size=cfg.batch_size,
+            lr=cfg.lr,
+            schedule="cosine",
+            warmup_steps=cfg.warmup_steps,
+            save_every=max(1, cfg.steps // 4),
+            keep_last=1,
+            log_every=max(1, min(25, cfg.steps // 10)),
+            val_samples=32,
+            threads=cfg.threads,
+            seed=cfg.seed,
+        ),
     )
 
 
@@ -211,14 +239,28 @@ def evaluate(cfg: QuickstartConfig, name: str, policy, identity: dict, demos: Pa
     log(f"evaluating {name} on {n} held-out seeds per task")
     cams = cfg.cameras if isinstance(policy, Policy) else ()  # the baselines need no images
     videos = name == "trained" and cfg.videos > 0  # of its first episodes, recorded as they are played
-    return mw.run(policy, tasks=cfg.tasks, episodes=n, max_steps=cfg.max_steps, image_size=cfg.image_size,
-                  cameras=cams, demos=demos, out_dir=out / "eval" / name, meta=identity, num_envs=num_envs,
-                  progress=progress, video=videos, video_dir=out / "videos", video_episodes=cfg.videos,
-                  policy_per_env=not cfg.model)  # fmt: skip
+    return mw.run(
+        policy,
+        tasks=cfg.tasks,
+        episodes=n,
+        max_steps=cfg.max_steps,
+        image_size=cfg.image_size,
+        cameras=cams,
+        demos=demos,
+        out_dir=out / "eval" / name,
+        meta=identity,
+        num_envs=num_envs,
+        progress=progress,
+        video=videos,
+        video_dir=out / "videos",
+        video_episodes=cfg.videos,
+        policy_per_env=not cfg.model,
+    )
 
 
-def play_baselines(cfg: QuickstartConfig, model: str, demos: Path, out: Path, policy_config: dict,
-                   log_file: Path) -> None:  # fmt: skip
+def play_baselines(
+    cfg: QuickstartConfig, model: str, demos: Path, out: Path, policy_config: dict, log_file: Path
+) -> None:
     """The baseline rows, in a process of their own beside the training (``start_baselines``):
     lowest CPU priority, so that training keeps its core and they take what it leaves idle
     (one thread, one simulator; the same episodes as --num-envs N). Output goes to ``log``."""
@@ -276,69 +318,16 @@ def evaluate_all(cfg: QuickstartConfig, ckpt: Path, model: str, demos: Path, out
             log("waiting for the baselines' process to finish")
         helper.join()
         if helper.exitcode != 0:
-            log(f"the baselines' process exited with {helper.exitcode} (see {out / 'eval' / 'baselines.log'}); "
-                 "playing what it left here")  # fmt: skip
+            log(
+                f"the baselines' process exited with {helper.exitcode} (see {out / 'eval' / 'baselines.log'}); "
+                "playing what it left here"
+            )
     rows = {"trained": (trained, checkpoint_identity(ckpt))}
     rows.update(baselines(cfg, model, demos, PolicyConfig.from_dict(trained.config.to_dict())))
-    return {name: evaluate(cfg, name, policy, identity, demos, out, num_envs=cfg.num_envs)
-            for name, (policy, identity) in rows.items()}  # fmt: skip
-
-
-def validation_metrics(run_dir: Path) -> dict:
-    rows = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
-    val = [r for r in rows if "val/l1" in r]
-    return val[-1] if val else {}
-
-
-def tables(cfg: QuickstartConfig, summaries: dict[str, dict], val: dict, out: Path) -> str:
-    from vla0.sim import metaworld as mw
-
-    lines = []
-    for task in cfg.tasks:
-        lines += [f"\n### {task} (held-out seeds from {mw.EVAL_SEED_START})\n", "| policy | success | mean steps | repaired outputs |",
-                  "|---|---|---|---|"]  # fmt: skip
-        for name, s in summaries.items():
-            t = s["suites"]["metaworld"]["tasks"][task]
-            repaired = "-"
-            if name in ("trained", "untrained"):
-                eps = [json.loads(x) for x in (out / "eval" / name / "episodes.jsonl").read_text().splitlines()]
-                calls = sum(e["extra"].get("calls", 0) for e in eps if e["task"] == task)
-                rep = sum(e["extra"].get("repaired_calls", 0) for e in eps if e["task"] == task)
-                repaired = f"{100 * rep / max(1, calls):.1f}% of {calls}"
-            lines.append(f"| {name} | {t['successes']}/{t['episodes']} ({100 * t['success_rate']:.0f}%) | "
-                         f"{t['mean_steps']:.0f} | {repaired} |")  # fmt: skip
-        if "untrained" not in summaries:
-            lines.append("| untrained | not played (--untrained-episodes 0) | - | - |")
-    if val:
-        lines.append(f"\nHeld-out demo frames ({val['val/samples']}): action L1 {val['val/l1']:.4f} "
-                     f"({val['val/l1_bins']:.2f} bins), repaired outputs {100 * val['val/repair_rate']:.1f}%, "
-                     f"failed {100 * val['val/failure_rate']:.1f}%.")  # fmt: skip
-    return "\n".join(lines) + "\n"
-
-
-def plot(cfg: QuickstartConfig, summaries: dict[str, dict], run_dir: Path, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
-    losses = sorted({r["step"]: r["loss"] for r in rows if "loss" in r}.items())
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
-    ax1.plot([s for s, _ in losses], [v for _, v in losses])
-    ax1.set(xlabel="step", ylabel="training loss", yscale="log", title="VLA-0 training loss")
-    names = list(summaries)
-    width = 0.8 / len(names)
-    for i, name in enumerate(names):
-        rates = [100 * summaries[name]["suites"]["metaworld"]["tasks"][t]["success_rate"] for t in cfg.tasks]
-        ax2.bar(np.arange(len(cfg.tasks)) + i * width, rates, width, label=name)
-    ax2.set_xticks(np.arange(len(cfg.tasks)) + width * (len(names) - 1) / 2, cfg.tasks, fontsize=8)
-    untrained = f", untrained {min(cfg.episodes, cfg.untrained_episodes)}" if "untrained" in summaries else ""
-    ax2.set(ylabel="success %", ylim=(0, 125), title=f"held-out seeds ({cfg.episodes} per task{untrained})")
-    ax2.legend(fontsize=8, ncol=len(names), loc="upper center")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    return {
+        name: evaluate(cfg, name, policy, identity, demos, out, num_envs=cfg.num_envs)
+        for name, (policy, identity) in rows.items()
+    }
 
 
 SPEED_ONLY = ("out", "num_workers", "num_envs", "baselines_beside_training", "videos")  # change no number
@@ -357,8 +346,16 @@ def claim_folder(cfg, out: Path, speed_only: tuple[str, ...] = SPEED_ONLY) -> No
         diffs = ", ".join(f"--{k.replace('_', '-')} {saved[k]} -> {mine[k]}" for k in changed)
         return f"--out {out} holds a quickstart made with other settings ({diffs}): give another --out, or its settings to resume it"
 
-    claim(out, mine, "quickstart_config.json", refuse=refuse, rewrite=True, ignore=speed_only, missing_ok=True,
-          fix="give another --out")  # fmt: skip
+    claim(
+        out,
+        mine,
+        "quickstart_config.json",
+        refuse=refuse,
+        rewrite=True,
+        ignore=speed_only,
+        missing_ok=True,
+        fix="give another --out",
+    )
 
 
 def quickstart(cfg: QuickstartConfig) -> str:
@@ -384,8 +381,10 @@ def quickstart(cfg: QuickstartConfig) -> str:
             helper.terminate()
     t_eval = time.time()
     text = tables(cfg, summaries, validation_metrics(out / "train"), out)
-    text += (f"\nTimes: setup + demos {t_demo - t0:.0f} s, training {t_train - t_demo:.0f} s, "
-             f"evaluation {t_eval - t_train:.0f} s, total {t_eval - t0:.0f} s. Checkpoint: {ckpt}\n")  # fmt: skip
+    text += (
+        f"\nTimes: setup + demos {t_demo - t0:.0f} s, training {t_train - t_demo:.0f} s, "
+        f"evaluation {t_eval - t_train:.0f} s, total {t_eval - t0:.0f} s. Checkpoint: {ckpt}\n"
+    )
     (out / "results.md").write_text("# vla0 quickstart\n" + text)
     plot(cfg, summaries, out / "train", out / "quickstart.png")
     return text

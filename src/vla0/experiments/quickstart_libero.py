@@ -78,11 +78,24 @@ class LiberoQuickstartConfig:
     def __post_init__(self):
         if self.demos < 2:
             raise UserError("--demos must be at least 2 (one is held out for validation)")
-        check_flags(self, at_least={1: ("episodes", "steps", "num_envs", "batch_size", "horizon", "bins",
-                                        "execute_steps", "image_size", "threads"),
-                                    0: ("untrained_episodes", "videos", "warmup_steps", "num_workers", "max_steps",
-                                        "robustness_episodes")},
-                    positive=("lr",))  # fmt: skip
+        check_flags(
+            self,
+            at_least={
+                1: (
+                    "episodes",
+                    "steps",
+                    "num_envs",
+                    "batch_size",
+                    "horizon",
+                    "bins",
+                    "execute_steps",
+                    "image_size",
+                    "threads",
+                ),
+                0: ("untrained_episodes", "videos", "warmup_steps", "num_workers", "max_steps", "robustness_episodes"),
+            },
+            positive=("lr",),
+        )
         if not 0 <= self.noise <= 1:
             raise UserError(f"--noise must be in 0..1 (a fraction of the action's range), got {self.noise}")
         check_execute_steps(self.execute_steps, self.horizon, ("--execute-steps", "--horizon"))
@@ -116,8 +129,16 @@ def make_demos(cfg: LiberoQuickstartConfig, out: Path) -> Path:
     folder = out / "demos"
     if not (folder / "meta" / "info.json").is_file():
         log(f"recording {cfg.demos} expert demonstrations per task of {cfg.suite}: {', '.join(cfg.tasks)}")
-    generate_demos(cfg.suite, [t.index for t in chosen_tasks(cfg)], cfg.demos, folder, image_size=cfg.image_size,
-                   fast_render=cfg.fast_render, num_envs=cfg.num_envs, noise=cfg.noise)  # fmt: skip
+    generate_demos(
+        cfg.suite,
+        [t.index for t in chosen_tasks(cfg)],
+        cfg.demos,
+        folder,
+        image_size=cfg.image_size,
+        fast_render=cfg.fast_render,
+        num_envs=cfg.num_envs,
+        noise=cfg.noise,
+    )
     return folder
 
 
@@ -129,20 +150,36 @@ def run_config(cfg: LiberoQuickstartConfig, model: str, demos: Path, out: Path):
     policy = PolicyConfig(
         model=model,
         action=ActionConfig(horizon=cfg.horizon, bins=cfg.bins),
-        images=ImageConfig(cameras=list(CAMERAS), size=cfg.image_size, crop_scale=cfg.crop_scale, jitter=cfg.jitter,
-                           tile=cfg.tile),  # fmt: skip
+        images=ImageConfig(
+            cameras=list(CAMERAS), size=cfg.image_size, crop_scale=cfg.crop_scale, jitter=cfg.jitter, tile=cfg.tile
+        ),
         masking=MaskingConfig(),
         ensemble=EnsembleConfig(mode=cfg.ensemble, execute_steps=cfg.execute_steps),
     )
     policy.prompt.use_state = cfg.use_state
     return RunConfig(
         policy=policy,
-        data=DataConfig(dataset=str(demos), keys="lerobot/libero", val_episodes=len(cfg.tasks),
-                        num_workers=cfg.num_workers, allow_constant_dims=True),  # fmt: skip
-        train=TrainConfig(out=str(out / "train"), steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr,
-                          schedule="cosine", warmup_steps=cfg.warmup_steps, save_every=max(1, cfg.steps // 4),
-                          keep_last=1, log_every=max(1, min(25, cfg.steps // 10)), val_samples=32,
-                          threads=cfg.threads, seed=cfg.seed),  # fmt: skip
+        data=DataConfig(
+            dataset=str(demos),
+            keys="lerobot/libero",
+            val_episodes=len(cfg.tasks),
+            num_workers=cfg.num_workers,
+            allow_constant_dims=True,
+        ),
+        train=TrainConfig(
+            out=str(out / "train"),
+            steps=cfg.steps,
+            batch_size=cfg.batch_size,
+            lr=cfg.lr,
+            schedule="cosine",
+            warmup_steps=cfg.warmup_steps,
+            save_every=max(1, cfg.steps // 4),
+            keep_last=1,
+            log_every=max(1, min(25, cfg.steps // 10)),
+            val_samples=32,
+            threads=cfg.threads,
+            seed=cfg.seed,
+        ),
     )
 
 
@@ -177,15 +214,28 @@ def evaluate(cfg: LiberoQuickstartConfig, name: str, policy, identity: dict, out
     log(f"evaluating {name} on {n} init states per task")
     model = isinstance(policy, Policy)
     videos = name == "trained" and cfg.videos > 0 and suites is None
-    return libero.run(policy, suites or [cfg.suite], tasks=[t.index for t in chosen_tasks(cfg)], episodes=n,
-                      out_dir=folder or out / "eval" / name, fast_render=cfg.fast_render,
-                      max_steps=cfg.max_steps or None, meta=identity, num_envs=num_envs, progress=progress,
-                      video=videos, video_dir=out / "videos", video_episodes=cfg.videos, cameras=model,
-                      policy_per_env=model and not cfg.model)  # fmt: skip
+    return libero.run(
+        policy,
+        suites or [cfg.suite],
+        tasks=[t.index for t in chosen_tasks(cfg)],
+        episodes=n,
+        out_dir=folder or out / "eval" / name,
+        fast_render=cfg.fast_render,
+        max_steps=cfg.max_steps or None,
+        meta=identity,
+        num_envs=num_envs,
+        progress=progress,
+        video=videos,
+        video_dir=out / "videos",
+        video_episodes=cfg.videos,
+        cameras=model,
+        policy_per_env=model and not cfg.model,
+    )
 
 
-def play_baselines(cfg: LiberoQuickstartConfig, model: str, demos: Path, out: Path, policy_config: dict,
-                   log_file: Path) -> None:  # fmt: skip
+def play_baselines(
+    cfg: LiberoQuickstartConfig, model: str, demos: Path, out: Path, policy_config: dict, log_file: Path
+) -> None:
     """The baseline rows in a process of their own beside the training, at the lowest priority."""
     import torch
 
@@ -212,8 +262,9 @@ def start_baselines(cfg: LiberoQuickstartConfig, model: str, demos: Path, out: P
     return process
 
 
-def evaluate_all(cfg: LiberoQuickstartConfig, ckpt: Path, model: str, demos: Path, out: Path,
-                 helper=None) -> dict[str, dict]:  # fmt: skip
+def evaluate_all(
+    cfg: LiberoQuickstartConfig, ckpt: Path, model: str, demos: Path, out: Path, helper=None
+) -> dict[str, dict]:
     from vla0.policy.local import Policy
     from vla0.sim.identity import checkpoint_identity
 
@@ -238,8 +289,17 @@ def evaluate_robustness(cfg: LiberoQuickstartConfig, ckpt: Path, out: Path) -> d
     trained = Policy.from_pretrained(ckpt, device="cpu", decode=cfg.decode)
     suites = [cfg.suite] + [f"{cfg.suite}_{p}" for p in cfg.perturbations]
     log(f"the trained policy under LIBERO-PRO's {', '.join(cfg.perturbations)} ({cfg.robustness_episodes} per task each)")
-    return evaluate(cfg, "trained", trained, checkpoint_identity(ckpt), out, num_envs=cfg.num_envs, suites=suites,
-                    episodes=cfg.robustness_episodes, folder=out / "eval" / "robustness")  # fmt: skip
+    return evaluate(
+        cfg,
+        "trained",
+        trained,
+        checkpoint_identity(ckpt),
+        out,
+        num_envs=cfg.num_envs,
+        suites=suites,
+        episodes=cfg.robustness_episodes,
+        folder=out / "eval" / "robustness",
+    )
 
 
 def tables(cfg: LiberoQuickstartConfig, summaries: dict[str, dict], val: dict, out: Path) -> str:
@@ -247,8 +307,11 @@ def tables(cfg: LiberoQuickstartConfig, summaries: dict[str, dict], val: dict, o
 
     lines = []
     for task in chosen_tasks(cfg):
-        lines += [f"\n### {cfg.suite} task {task.index}: {task.instruction}\n",
-                  "| policy | success | mean steps | repaired outputs |", "|---|---|---|---|"]  # fmt: skip
+        lines += [
+            f"\n### {cfg.suite} task {task.index}: {task.instruction}\n",
+            "| policy | success | mean steps | repaired outputs |",
+            "|---|---|---|---|",
+        ]
         for name, s in summaries.items():
             if name == "robustness":
                 continue
@@ -259,8 +322,10 @@ def tables(cfg: LiberoQuickstartConfig, summaries: dict[str, dict], val: dict, o
                 calls = sum(e["extra"].get("calls", 0) for e in eps if e["task"] == task.name)
                 rep = sum(e["extra"].get("repaired_calls", 0) for e in eps if e["task"] == task.name)
                 repaired = f"{100 * rep / max(1, calls):.1f}% of {calls}"
-            lines.append(f"| {name} | {t['successes']}/{t['episodes']} ({100 * t['success_rate']:.0f}%) | "
-                         f"{t['mean_steps']:.0f} | {repaired} |")  # fmt: skip
+            lines.append(
+                f"| {name} | {t['successes']}/{t['episodes']} ({100 * t['success_rate']:.0f}%) | "
+                f"{t['mean_steps']:.0f} | {repaired} |"
+            )
     if val:
         lines.append(f"\nHeld-out demo frames ({val['val/samples']}): action L1 {val['val/l1']:.4f} "
                      f"({val['val/l1_bins']:.2f} bins), repaired outputs {100 * val['val/repair_rate']:.1f}%.")
@@ -268,8 +333,11 @@ def tables(cfg: LiberoQuickstartConfig, summaries: dict[str, dict], val: dict, o
         from vla0.sim.libero_env import SUITES
 
         table = robustness_table(robustness(summaries["robustness"]), {s: v[0] for s, v in SUITES.items()})
-        lines += [f"\n### Robustness: the trained policy under LIBERO-PRO's perturbations "
-                  f"({cfg.robustness_episodes} init states per task and column)\n", table]  # fmt: skip
+        lines += [
+            f"\n### Robustness: the trained policy under LIBERO-PRO's perturbations "
+            f"({cfg.robustness_episodes} init states per task and column)\n",
+            table,
+        ]
     return "\n".join(lines) + "\n"
 
 
@@ -323,9 +391,11 @@ def quickstart(cfg: LiberoQuickstartConfig) -> str:
         summaries["robustness"] = evaluate_robustness(cfg, ckpt, out)
     t_pro = time.time()
     text = tables(cfg, summaries, validation_metrics(out / "train"), out)
-    text += (f"\nTimes: setup + demos {t_demo - t0:.0f} s, training {t_train - t_demo:.0f} s, "
-             f"evaluation {t_eval - t_train:.0f} s, total {t_eval - t0:.0f} s; the robustness table "
-             f"{t_pro - t_eval:.0f} s more. Checkpoint: {ckpt}\n")  # fmt: skip
+    text += (
+        f"\nTimes: setup + demos {t_demo - t0:.0f} s, training {t_train - t_demo:.0f} s, "
+        f"evaluation {t_eval - t_train:.0f} s, total {t_eval - t0:.0f} s; the robustness table "
+        f"{t_pro - t_eval:.0f} s more. Checkpoint: {ckpt}\n"
+    )
     (out / "results.md").write_text("# vla0 quickstart on LIBERO\n" + text)
     plot(cfg, summaries, out / "train", out / "quickstart.png")
     return text

@@ -52,8 +52,11 @@ from vla0.storage.folders import blocking_file
 from vla0.storage.lock import partial_path, remove_stale_partials
 
 HUB_RELEASE = "ankgoyal/vla0-libero"
-PARTS = {MODEL_DIR: "model_last/ (the VLM weights and processor)", STATS_FILE: "dataset_stats.pkl (the action "
-         "statistics)", CONFIG_YAML: "config.yaml (the training config)"}  # fmt: skip
+PARTS = {
+    MODEL_DIR: "model_last/ (the VLM weights and processor)",
+    STATS_FILE: "dataset_stats.pkl (the action statistics)",
+    CONFIG_YAML: "config.yaml (the training config)",
+}
 # snapshot_download patterns: the three parts at the root or in any subfolder ("*" spans "/")
 HUB_PATTERNS = [f"{MODEL_DIR}/*", f"*/{MODEL_DIR}/*", STATS_FILE, f"*/{STATS_FILE}", CONFIG_YAML, f"*/{CONFIG_YAML}"]
 PROVENANCE_FILE = "authors_release.json"  # in the output: where it came from and a digest of the parts
@@ -108,8 +111,10 @@ def safe_unpickle(data: bytes, where: str):
     try:
         return _StatsUnpickler(io.BytesIO(data)).load()
     except _Refused as e:
-        raise UserError(f"{where} was refused: {e}, and only numpy arrays, dtypes and builtin containers "
-                        "are admitted (nothing in it was run)") from None  # fmt: skip
+        raise UserError(
+            f"{where} was refused: {e}, and only numpy arrays, dtypes and builtin containers "
+            "are admitted (nothing in it was run)"
+        ) from None
     except Exception as e:  # truncated or corrupt streams raise anything from EOFError to IndexError
         raise UserError(f"{where} is not a readable pickle ({type(e).__name__}: {one_line(e)})") from None
 
@@ -286,8 +291,9 @@ def _check_processor(folder: Path, config: PolicyConfig, shown: Path) -> None:
         raise UserError(str(e).replace(str(folder), str(shown))) from None
 
 
-def import_release(src: str, out: str | Path, copy: bool = False, cache_dir: str | Path | None = None,
-                   link: bool = False) -> ImportResult:  # fmt: skip
+def import_release(
+    src: str, out: str | Path, copy: bool = False, cache_dir: str | Path | None = None, link: bool = False
+) -> ImportResult:
     """Convert the release at ``src`` (folder or hub id) into the vla0 checkpoint ``out``, atomically.
 
     The weights are copied (reflinked where the file system can: ``vla0.storage.filecopy``), so a later save
@@ -298,8 +304,9 @@ def import_release(src: str, out: str | Path, copy: bool = False, cache_dir: str
     release = find_release(resolve_source(src, cache_dir))
     out = Path(out).expanduser()
     if out.resolve().is_relative_to(release.model.resolve()):  # its files would join the weights they link to
-        raise UserError(f"--out {out} is inside the release's {MODEL_DIR}/ ({release.model}): choose a folder "
-                        "outside it")  # fmt: skip
+        raise UserError(
+            f"--out {out} is inside the release's {MODEL_DIR}/ ({release.model}): choose a folder outside it"
+        )
     check_model_folder(release.model)
     low, high = read_stats(release.stats)
     config = policy_config(read_config(release.config), low, high)
@@ -327,8 +334,12 @@ def import_release(src: str, out: str | Path, copy: bool = False, cache_dir: str
             result.reflinked += how == REFLINKED
         config.save(tmp)
         shutil.copyfile(release.config, tmp / "authors_config.yaml")  # the original, for the record
-        (tmp / PROVENANCE_FILE).write_text(json.dumps({"source": src, "release": str(release.folder), "digest": digest,
-                                                       "stats": {"min": low, "max": high}}, indent=2))  # fmt: skip
+        (tmp / PROVENANCE_FILE).write_text(
+            json.dumps(
+                {"source": src, "release": str(release.folder), "digest": digest, "stats": {"min": low, "max": high}},
+                indent=2,
+            )
+        )
         _check_processor(tmp, config, shown=release.model)
         if out.is_dir():
             out.rmdir()  # an empty folder given as --out
@@ -346,12 +357,16 @@ def import_release(src: str, out: str | Path, copy: bool = False, cache_dir: str
         result.notes.append(f"{result.linked} file(s) of {out} are {LINKED} to {release.model}: {LINK_RISK}")
     penalty = _repetition_penalty(release.model)
     if penalty is not None:
-        result.notes.append(f"{MODEL_DIR}/generation_config.json sets repetition_penalty {penalty}: the authors' "
-                            "transformers generate applied it to their greedy decoding")  # fmt: skip
+        result.notes.append(
+            f"{MODEL_DIR}/generation_config.json sets repetition_penalty {penalty}: the authors' "
+            "transformers generate applied it to their greedy decoding"
+        )
     frame = config.images.camera_shape
     if frame and round(frame[0] * config.images.crop_scale) != config.images.size:
-        result.notes.append("the crop is resized to the model's image size with antialiasing (the authors' "
-                            "bilinear resize has none): pixels differ slightly")  # fmt: skip
+        result.notes.append(
+            "the crop is resized to the model's image size with antialiasing (the authors' "
+            "bilinear resize has none): pixels differ slightly"
+        )
     return result
 
 
@@ -376,6 +391,8 @@ def describe(result: ImportResult) -> str:
     )
     reflinked = f" ({result.reflinked} as reflinks)" if result.reflinked else ""
     files = "" if result.already else f"; {result.linked} file(s) hard-linked, {result.copied} copied{reflinked}"
-    return (f"{head}: H {c.action.horizon}, D {c.action.action_dim}, B {c.action.bins}, cameras {cams} at "
-            f"{c.images.size}px, crop {c.images.crop_scale}, 'Picture N:' labels {label}, ensembling "
-            f"{c.ensemble.mode} every {c.ensemble.execute_steps} step(s) over {c.ensemble.max_chunks} chunks{files}")  # fmt: skip
+    return (
+        f"{head}: H {c.action.horizon}, D {c.action.action_dim}, B {c.action.bins}, cameras {cams} at "
+        f"{c.images.size}px, crop {c.images.crop_scale}, 'Picture N:' labels {label}, ensembling "
+        f"{c.ensemble.mode} every {c.ensemble.execute_steps} step(s) over {c.ensemble.max_chunks} chunks{files}"
+    )

@@ -22,31 +22,66 @@ MODEL_DIR, STATS_FILE, CONFIG_YAML = "model_last", "dataset_stats.pkl", "config.
 # -- the authors' settings, as facts -------------------------------------------------------
 # rv_train/configs.py defaults of the keys that shape the policy (a dump has them all)
 QWEN_DEFAULTS = {
-    "action_type": "original", "original_action_dim": 4, "horizon": 8, "history": 1,
-    "qwen_model_id": "Qwen/Qwen2.5-VL-3B-Instruct", "use_lora": True, "num_cam": 1, "rgb_input": True,
-    "rgb_img_size": [84, 84], "add_vision_id": False, "tiled_rgb_imgs": False, "num_bins_actions": 1000,
+    "action_type": "original",
+    "original_action_dim": 4,
+    "horizon": 8,
+    "history": 1,
+    "qwen_model_id": "Qwen/Qwen2.5-VL-3B-Instruct",
+    "use_lora": True,
+    "num_cam": 1,
+    "rgb_input": True,
+    "rgb_img_size": [84, 84],
+    "add_vision_id": False,
+    "tiled_rgb_imgs": False,
+    "num_bins_actions": 1000,
     "action_mask_aug_per": 0.1,
-}  # fmt: skip
+}
 QWEN_IGNORED = {"use_qlora", "lora_config", "lora_rank", "use_flash_attention_2", "attention_dropout"}  # no effect
 # roboverse/configs.py defaults, flattened
 ROBOVERSE_DEFAULTS = {
-    "unifier": "image", "datasets": ["lerobot"], "history": 5, "horizon": 5, "load_depth": False,
-    "load_original_action": False, "IMAGE.cam_list": ["3p1"], "IMAGE.return_ee": False,
-    "IMAGE.return_ori_act": False, "IMAGE.return_proprio": False, "IMAGE.crop_img": 1.0, "IMAGE.img_size": 0,
-    "IMAGE.brightness_aug": 0.0, "IMAGE.contrast_aug": 0.0, "IMAGE.saturation_aug": 0.0, "IMAGE.hue_aug": 0.0,
-    "LEROBOT.repo_id": "danaaubakirova/koch_test", "LEROBOT.le_cam_list": None, "LEROBOT.rv_cam_list": None,
-    "LEROBOT.action_key": "action", "LEROBOT.state_key": "observation.state",
-    "LEROBOT.convert_ori_act_to_delta_act": False, "LEROBOT.remove_noop_actions": False, "LEROBOT.fps": -1,
-}  # fmt: skip
+    "unifier": "image",
+    "datasets": ["lerobot"],
+    "history": 5,
+    "horizon": 5,
+    "load_depth": False,
+    "load_original_action": False,
+    "IMAGE.cam_list": ["3p1"],
+    "IMAGE.return_ee": False,
+    "IMAGE.return_ori_act": False,
+    "IMAGE.return_proprio": False,
+    "IMAGE.crop_img": 1.0,
+    "IMAGE.img_size": 0,
+    "IMAGE.brightness_aug": 0.0,
+    "IMAGE.contrast_aug": 0.0,
+    "IMAGE.saturation_aug": 0.0,
+    "IMAGE.hue_aug": 0.0,
+    "LEROBOT.repo_id": "danaaubakirova/koch_test",
+    "LEROBOT.le_cam_list": None,
+    "LEROBOT.rv_cam_list": None,
+    "LEROBOT.action_key": "action",
+    "LEROBOT.state_key": "observation.state",
+    "LEROBOT.convert_ori_act_to_delta_act": False,
+    "LEROBOT.remove_noop_actions": False,
+    "LEROBOT.fps": -1,
+}
 # the dataset configs of the authors' repository that a release may name, by file name
 DATASET_CONFIGS = {
     "img_libero_aug.yaml": {
-        "unifier": "image", "history": 1, "horizon": 8, "datasets": ["lerobot"],
-        "LEROBOT.repo_id": "physical-intelligence/libero", "LEROBOT.action_key": "actions",
-        "LEROBOT.state_key": "state", "IMAGE.crop_img": 1.0, "IMAGE.brightness_aug": 0.2,
-        "IMAGE.contrast_aug": 0.2, "IMAGE.saturation_aug": 0.2, "IMAGE.hue_aug": 0.05, "IMAGE.return_ori_act": True,
+        "unifier": "image",
+        "history": 1,
+        "horizon": 8,
+        "datasets": ["lerobot"],
+        "LEROBOT.repo_id": "physical-intelligence/libero",
+        "LEROBOT.action_key": "actions",
+        "LEROBOT.state_key": "state",
+        "IMAGE.crop_img": 1.0,
+        "IMAGE.brightness_aug": 0.2,
+        "IMAGE.contrast_aug": 0.2,
+        "IMAGE.saturation_aug": 0.2,
+        "IMAGE.hue_aug": 0.05,
+        "IMAGE.return_ori_act": True,
     },
-}  # fmt: skip
+}
 ROBOVERSE_CAMERAS = ["3p1", "3p2", "3p3", "wrist_left1", "wrist_right1"]  # LeRobot cameras are named these, in order
 # LeRobot camera keys (meta/info.json order) and frame size of the datasets a release may be trained on
 DATASET_CAMERAS = {"physical-intelligence/libero": (["image", "wrist_image"], [256, 256])}
@@ -65,8 +100,9 @@ def read_config(path: Path) -> dict:
         raise UserError(f"{path} is not a text file ({e})") from None
     except yaml.constructor.ConstructorError as e:
         line = f", line {e.problem_mark.line + 1}" if e.problem_mark else ""
-        raise UserError(f"{path}{line}: {e.problem} (read with yaml.safe_load: Python tags are refused, "
-                        "nothing in the file runs)") from None  # fmt: skip
+        raise UserError(
+            f"{path}{line}: {e.problem} (read with yaml.safe_load: Python tags are refused, nothing in the file runs)"
+        ) from None
     except yaml.YAMLError as e:
         raise UserError(f"{path} is not valid YAML: {one_line(e)}") from None
     if not isinstance(data, dict):
@@ -76,9 +112,13 @@ def read_config(path: Path) -> dict:
 
 def _check(value, kind: str, key: str):
     """A config value of the expected kind, or a UserError naming the key and the value."""
-    ok = {"int": isinstance(value, int) and not isinstance(value, bool), "bool": isinstance(value, bool),
-          "str": isinstance(value, str), "number": isinstance(value, (int, float)) and not isinstance(value, bool),
-          "list": isinstance(value, (list, tuple))}[kind]  # fmt: skip
+    ok = {
+        "int": isinstance(value, int) and not isinstance(value, bool),
+        "bool": isinstance(value, bool),
+        "str": isinstance(value, str),
+        "number": isinstance(value, (int, float)) and not isinstance(value, bool),
+        "list": isinstance(value, (list, tuple)),
+    }[kind]
     if not ok:
         what = {"int": "an integer", "bool": "true or false", "str": "a string", "number": "a number", "list": "a list"}
         raise UserError(f"config.yaml: {key} must be {what[kind]}, got {value!r}")
@@ -113,8 +153,12 @@ def roboverse_settings(cfg: dict) -> dict:
     cfg_path = _check(rv.get("cfg_path", ""), "str", "DATALOADER.ROBOVERSE.cfg_path")
     name = cfg_path.replace("\\", "/").rsplit("/", 1)[-1]
     if name not in DATASET_CONFIGS:
-        raise _unsupported("DATALOADER.ROBOVERSE.cfg_path", cfg_path, "it names a file of the authors' repository "
-                           f"whose values vla0 does not know (known: {', '.join(DATASET_CONFIGS)})")  # fmt: skip
+        raise _unsupported(
+            "DATALOADER.ROBOVERSE.cfg_path",
+            cfg_path,
+            "it names a file of the authors' repository "
+            f"whose values vla0 does not know (known: {', '.join(DATASET_CONFIGS)})",
+        )
     settings = {**ROBOVERSE_DEFAULTS, **DATASET_CONFIGS[name]}
     opts = _check(rv.get("cfg_opts", ""), "str", "DATALOADER.ROBOVERSE.cfg_opts")
     items = opts.split(":") if opts else []
@@ -173,14 +217,19 @@ def policy_config(cfg: dict, low: list[float], high: list[float]) -> PolicyConfi
     given = _section(cfg, "MODEL", "QWEN")
     unknown = sorted(set(given) - set(QWEN_DEFAULTS) - QWEN_IGNORED)
     if unknown:
-        raise _unsupported(f"MODEL.QWEN.{unknown[0]}", given[unknown[0]], "an option this import does not know; it "
-                           "may change what the model sees")  # fmt: skip
+        raise _unsupported(
+            f"MODEL.QWEN.{unknown[0]}",
+            given[unknown[0]],
+            "an option this import does not know; it may change what the model sees",
+        )
     q = {**QWEN_DEFAULTS, **given}
     key = "MODEL.QWEN."
-    for name, want, why in (("action_type", "original", "only the dataset's own actions are supported"),
-                            ("history", 1, "vla0 feeds the current frame only"),
-                            ("rgb_input", True, "a VLA-0 policy reads camera images"),
-                            ("use_lora", False, "model_last then holds LoRA adapters, not the full weights")):  # fmt: skip
+    for name, want, why in (
+        ("action_type", "original", "only the dataset's own actions are supported"),
+        ("history", 1, "vla0 feeds the current frame only"),
+        ("rgb_input", True, "a VLA-0 policy reads camera images"),
+        ("use_lora", False, "model_last then holds LoRA adapters, not the full weights"),
+    ):
         if q[name] != want:
             raise _unsupported(key + name, q[name], why)
     horizon = _check(q["horizon"], "int", key + "horizon")
@@ -188,23 +237,35 @@ def policy_config(cfg: dict, low: list[float], high: list[float]) -> PolicyConfi
         raise _unsupported(key + "horizon", horizon, "the action horizon H must be >= 1")
     bins = _check(q["num_bins_actions"], "int", key + "num_bins_actions")
     if not BINS_RANGE[0] <= bins <= BINS_RANGE[1]:
-        raise _unsupported(key + "num_bins_actions", bins, f"the action bins B must be {BINS_RANGE[0]}..{BINS_RANGE[1]} "
-                           "(each action dimension is written as an integer 0..B; the authors' release uses 1000)")  # fmt: skip
+        raise _unsupported(
+            key + "num_bins_actions",
+            bins,
+            f"the action bins B must be {BINS_RANGE[0]}..{BINS_RANGE[1]} "
+            "(each action dimension is written as an integer 0..B; the authors' release uses 1000)",
+        )
     dims = _check(q["original_action_dim"], "int", key + "original_action_dim")
     if dims != len(low):
-        raise UserError(f"config.yaml: MODEL.QWEN.original_action_dim = {dims}, but {STATS_FILE} has statistics "
-                        f"for {len(low)} action dimensions")  # fmt: skip
+        raise UserError(
+            f"config.yaml: MODEL.QWEN.original_action_dim = {dims}, but {STATS_FILE} has statistics "
+            f"for {len(low)} action dimensions"
+        )
     size = _image_size(q["rgb_img_size"])
     rv = roboverse_settings(cfg)
-    for name, want, why in (("unifier", "image", "the authors' image unifier"), ("history", 1, "one frame only"),
-                            ("IMAGE.return_ee", False, "end-effector targets are not the dataset's actions"),
-                            ("LEROBOT.convert_ori_act_to_delta_act", False,
-                             "the model then writes actions relative to the last one")):  # fmt: skip
+    for name, want, why in (
+        ("unifier", "image", "the authors' image unifier"),
+        ("history", 1, "one frame only"),
+        ("IMAGE.return_ee", False, "end-effector targets are not the dataset's actions"),
+        ("LEROBOT.convert_ori_act_to_delta_act", False, "the model then writes actions relative to the last one"),
+    ):
         if rv[name] != want:
             raise _unsupported(f"roboverse {name}", rv[name], why)
     if rv["horizon"] != horizon:
-        raise _unsupported("roboverse horizon", rv["horizon"], f"the dataset's horizon must equal MODEL.QWEN.horizon "
-                           f"{horizon} (set horizon:{horizon} in DATALOADER.ROBOVERSE.cfg_opts)")  # fmt: skip
+        raise _unsupported(
+            "roboverse horizon",
+            rv["horizon"],
+            f"the dataset's horizon must equal MODEL.QWEN.horizon "
+            f"{horizon} (set horizon:{horizon} in DATALOADER.ROBOVERSE.cfg_opts)",
+        )
     cameras, frame = _cameras(rv)
     num_cam = _check(q["num_cam"], "int", key + "num_cam")
     if num_cam != len(cameras):
@@ -217,10 +278,19 @@ def policy_config(cfg: dict, low: list[float], high: list[float]) -> PolicyConfi
         raise _unsupported(
             "roboverse IMAGE.crop_img", crop, f"its crop of a {frame[0]}-pixel frame is not a whole number"
         )
-    jitter = {k: float(_check(rv[f"IMAGE.{k}_aug"], "number", f"IMAGE.{k}_aug"))
-              for k in ("brightness", "contrast", "saturation", "hue")}  # fmt: skip
-    images = ImageConfig(cameras=cameras, size=size, crop_scale=crop, tile=_check(q["tiled_rgb_imgs"], "bool",
-                         key + "tiled_rgb_imgs"), jitter=any(jitter.values()), camera_shape=frame, **jitter)  # fmt: skip
+    jitter = {
+        k: float(_check(rv[f"IMAGE.{k}_aug"], "number", f"IMAGE.{k}_aug"))
+        for k in ("brightness", "contrast", "saturation", "hue")
+    }
+    images = ImageConfig(
+        cameras=cameras,
+        size=size,
+        crop_scale=crop,
+        tile=_check(q["tiled_rgb_imgs"], "bool", key + "tiled_rgb_imgs"),
+        jitter=any(jitter.values()),
+        camera_shape=frame,
+        **jitter,
+    )
     masking = MaskingConfig(
         enabled=True,
         p_unmasked=AUTHORS_P_UNMASKED,

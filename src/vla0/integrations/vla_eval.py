@@ -93,8 +93,10 @@ def libero_state(state) -> np.ndarray:  # [8] -> [8]
     """vla-eval's LIBERO state -> the LeRobot LIBERO data's: the rotation in robosuite's form."""
     state = check_state(state).copy()
     if state.shape != (LIBERO_STATE_DIM,):
-        raise UserError(f"a LIBERO state has {LIBERO_STATE_DIM} values (eef position, eef axis-angle, gripper "
-                        f"joints), the benchmark sent {state.size}: give state_form='as-sent' for another")  # fmt: skip
+        raise UserError(
+            f"a LIBERO state has {LIBERO_STATE_DIM} values (eef position, eef axis-angle, gripper "
+            f"joints), the benchmark sent {state.size}: give state_form='as-sent' for another"
+        )
     state[3:6] = robosuite_axis_angle(state[3:6])
     return state
 
@@ -114,8 +116,10 @@ def parse_camera_map(text: str | dict | None) -> dict[str, tuple[str, ...]]:
         for item in str(text).split(","):
             key, eq, camera = item.strip().partition("=")
             if not eq or not key.strip() or not camera.strip():
-                raise UserError(f"--camera-map takes vla-eval's camera=the checkpoint's camera, comma-separated "
-                                f"(agentview=image,wrist=wrist_image), got {item.strip()!r}")  # fmt: skip
+                raise UserError(
+                    f"--camera-map takes vla-eval's camera=the checkpoint's camera, comma-separated "
+                    f"(agentview=image,wrist=wrist_image), got {item.strip()!r}"
+                )
             pairs.append((key.strip(), camera.strip()))
     out: dict[str, tuple[str, ...]] = {}
     for key, camera in pairs:
@@ -141,8 +145,10 @@ def camera_sources(cameras: list[str], camera_map: dict[str, tuple[str, ...]]) -
             missing.append(camera)
     if missing:
         named = ", ".join(f"{k}={c}" for k, cams in camera_map.items() for c in cams)
-        raise UserError(f"this checkpoint reads camera(s) {missing}, which the camera map ({named}) does not fill "
-                        "from vla-eval's images: give --camera-map VLA_EVAL_CAMERA=CHECKPOINT_CAMERA,...")  # fmt: skip
+        raise UserError(
+            f"this checkpoint reads camera(s) {missing}, which the camera map ({named}) does not fill "
+            "from vla-eval's images: give --camera-map VLA_EVAL_CAMERA=CHECKPOINT_CAMERA,..."
+        )
     return sources
 
 
@@ -167,8 +173,17 @@ class VLA0ModelServer(PredictModelServer):
     observation reaches ``predict_batch``, which returns one action (``[D]``, so vla-eval buffers no
     chunk), and the checkpoint's ensembling and ``execute_steps`` run in the episode's stream."""
 
-    def __init__(self, policy, *, camera_map=None, state_form: str = "robosuite", action_spec: dict | None = None,
-                 max_batch_size: int = 8, max_wait_time: float = 0.01, log_every: int = 100):  # fmt: skip
+    def __init__(
+        self,
+        policy,
+        *,
+        camera_map=None,
+        state_form: str = "robosuite",
+        action_spec: dict | None = None,
+        max_batch_size: int = 8,
+        max_wait_time: float = 0.01,
+        log_every: int = 100,
+    ):
         check_choice("state_form", state_form, STATE_FORMS)
         if isinstance(max_batch_size, bool) or not isinstance(max_batch_size, int) or max_batch_size < 1:
             raise UserError(f"max_batch_size must be >= 1, got {max_batch_size!r}")
@@ -184,8 +199,10 @@ class VLA0ModelServer(PredictModelServer):
         if action_spec is None:
             action_spec = dict(LIBERO_ACTION_SPEC) if self.action_dim == LIBERO_ACTION_DIM else {}
         if sum(spec.dims for spec in action_spec.values()) not in (0, self.action_dim):
-            raise UserError(f"the action spec has {sum(s.dims for s in action_spec.values())} dimensions, this "
-                            f"checkpoint writes {self.action_dim}")  # fmt: skip
+            raise UserError(
+                f"the action spec has {sum(s.dims for s in action_spec.values())} dimensions, this "
+                f"checkpoint writes {self.action_dim}"
+            )
         self.action_spec = action_spec
         gripper = action_spec.get("gripper")
         self.snap_gripper = gripper is not None and gripper.format in BINARY_GRIPPERS and gripper.dims == 1
@@ -196,13 +213,23 @@ class VLA0ModelServer(PredictModelServer):
         _one_line_user_errors()
 
     @classmethod
-    def from_pretrained(cls, folder: str | Path, *, ensemble=None, device=None, dtype=None, decode: str = "greedy",
-                        constraint: str | None = None, **kwargs) -> VLA0ModelServer:  # fmt: skip
+    def from_pretrained(
+        cls,
+        folder: str | Path,
+        *,
+        ensemble=None,
+        device=None,
+        dtype=None,
+        decode: str = "greedy",
+        constraint: str | None = None,
+        **kwargs,
+    ) -> VLA0ModelServer:
         """A checkpoint folder (``Policy.from_pretrained``'s arguments) as a model server (``__init__``'s)."""
         from vla0.policy.local import Policy  # the model stack
 
-        policy = Policy.from_pretrained(folder, ensemble=ensemble, device=device, dtype=dtype, decode=decode,
-                                        constraint=constraint)  # fmt: skip
+        policy = Policy.from_pretrained(
+            folder, ensemble=ensemble, device=device, dtype=dtype, decode=decode, constraint=constraint
+        )
         return cls(policy, **kwargs)
 
     # -- what the benchmark is asked for and told
@@ -231,9 +258,11 @@ class VLA0ModelServer(PredictModelServer):
         missing = sorted({k for k in self.sources.values() if k not in images})
         if missing:
             hint = "; vla-eval's LIBERO sends 'wrist' with send_wrist_image" if "wrist" in missing else ""
-            raise UserError(f"this checkpoint reads cameras {list(self.sources)} from vla-eval's "
-                            f"{sorted(set(self.sources.values()))}, the benchmark sent {sorted(images)}: "
-                            f"{missing} missing (--camera-map maps other names){hint}")  # fmt: skip
+            raise UserError(
+                f"this checkpoint reads cameras {list(self.sources)} from vla-eval's "
+                f"{sorted(set(self.sources.values()))}, the benchmark sent {sorted(images)}: "
+                f"{missing} missing (--camera-map maps other names){hint}"
+            )
         instruction = obs.get("task_description")
         if not isinstance(instruction, str):
             raise UserError("the benchmark sent no 'task_description' string: vla0 needs the instruction")
@@ -243,8 +272,9 @@ class VLA0ModelServer(PredictModelServer):
             out[STATE] = libero_state(state) if self.state_form == "robosuite" else check_state(state)
         if self.state_dim is not None and (state is None or out[STATE].size != self.state_dim):
             got = "none (vla-eval's LIBERO: send_state)" if state is None else f"{out[STATE].size} values"
-            raise UserError(f"this checkpoint was trained with a {self.state_dim}-D state in its prompt: the "
-                            f"benchmark sent {got}")  # fmt: skip
+            raise UserError(
+                f"this checkpoint was trained with a {self.state_dim}-D state in its prompt: the benchmark sent {got}"
+            )
         return out
 
     # -- vla-eval's callbacks
@@ -263,15 +293,20 @@ class VLA0ModelServer(PredictModelServer):
     def predict_batch(self, obs_batch: list[dict], ctx_batch: list) -> list[dict]:
         """In vla-eval's inference thread: one model call for the episodes that need a chunk, then
         every episode's action (its own ensembling)."""
-        streams = [self.streams.setdefault((c.session_id, c.episode_id), EpisodeStream(self.ensemble))
-                   for c in ctx_batch]  # fmt: skip
+        streams = [
+            self.streams.setdefault((c.session_id, c.episode_id), EpisodeStream(self.ensemble)) for c in ctx_batch
+        ]
         refilled = refill(self.policy, streams, obs_batch)
         if refilled:
             self.batch_sizes[len(refilled)] = self.batch_sizes.get(len(refilled), 0) + 1
             calls = sum(self.batch_sizes.values())
             if self.log_every and calls % self.log_every == 0:
-                log.info("%d model calls by batch size: %s (max batch %d)", calls,
-                         ", ".join(f"{k}={v}" for k, v in sorted(self.batch_sizes.items())), self.max_batch_size)  # fmt: skip
+                log.info(
+                    "%d model calls by batch size: %s (max batch %d)",
+                    calls,
+                    ", ".join(f"{k}={v}" for k, v in sorted(self.batch_sizes.items())),
+                    self.max_batch_size,
+                )
         return [{"actions": self.action(stream.act(obs))} for stream, obs in zip(streams, obs_batch)]
 
     def action(self, action) -> np.ndarray:
@@ -289,8 +324,13 @@ def serve(server: VLA0ModelServer, host: str = "127.0.0.1", port: int = 8000, na
         async with anyio.create_task_group() as tg:
             bound = await tg.start(serve_async, server, host, port)
             url = f"ws://[{host}]:{bound}" if ":" in host else f"ws://{host}:{bound}"
-            log.info("serving %s to vla-eval on %s (max batch %d; cameras %s)", name, url, server.max_batch_size,
-                     ", ".join(f"{k}->{c}" for c, k in server.sources.items()))  # fmt: skip
+            log.info(
+                "serving %s to vla-eval on %s (max batch %d; cameras %s)",
+                name,
+                url,
+                server.max_batch_size,
+                ", ".join(f"{k}->{c}" for c, k in server.sources.items()),
+            )
 
     anyio.run(main)
 

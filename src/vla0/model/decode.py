@@ -207,9 +207,17 @@ class _Row:
 
 
 @torch.no_grad()
-def decode(vlm, batch: dict, vocab: ActionTokens, constraint: Constraint, *, max_new: int,
-           stop_numbers: int | None = None, drafts: list[list[str]] | None = None,
-           use_cache: bool = True) -> tuple[list[list[int]], list[DecodeStats]]:  # fmt: skip
+def decode(
+    vlm,
+    batch: dict,
+    vocab: ActionTokens,
+    constraint: Constraint,
+    *,
+    max_new: int,
+    stop_numbers: int | None = None,
+    drafts: list[list[str]] | None = None,
+    use_cache: bool = True,
+) -> tuple[list[list[int]], list[DecodeStats]]:
     """Greedy decoding of a left-padded batch under ``constraint``, speculating from ``drafts``
     (draft numbers per row, see ``shifted_draft``; None or empty: plain greedy).
 
@@ -229,15 +237,16 @@ def decode(vlm, batch: dict, vocab: ActionTokens, constraint: Constraint, *, max
         row.seen = {ids[i] for i in seen}
     active, drafted = rows, [[] for _ in rows]
     while True:
-        valid = [r.accept([ids[c] for c in cs], d, vocab, max_new, stop)
-                 for r, cs, d in zip(active, choice, drafted)]  # fmt: skip
+        valid = [r.accept([ids[c] for c in cs], d, vocab, max_new, stop) for r, cs, d in zip(active, choice, drafted)]
         run.settle(valid, [r.finished for r in active])
         active = [r for r in active if not r.finished]
         if not active:
             break
         # each row its pending token and its draft, as far as its token budget goes
-        fed = [[r.pending, *draft_tokens(r.state, r.draft, vocab, constraint.numbers, stop)][: r.budget(max_new)]
-               for r in active]  # fmt: skip
+        fed = [
+            [r.pending, *draft_tokens(r.state, r.draft, vocab, constraint.numbers, stop)][: r.budget(max_new)]
+            for r in active
+        ]
         drafted = [f[1:] for f in fed]
         states = (
             None if constraint.free else [_state_ids(constraint, r.state, d, vocab) for r, d in zip(active, drafted)]
@@ -248,8 +257,17 @@ def decode(vlm, batch: dict, vocab: ActionTokens, constraint: Constraint, *, max
 
 
 # generation_config settings that make generate's greedy choice differ from the plain argmax
-_UNSUPPORTED = ("no_repeat_ngram_size", "bad_words_ids", "suppress_tokens", "begin_suppress_tokens", "sequence_bias",
-                "min_new_tokens", "min_length", "exponential_decay_length_penalty", "forced_eos_token_id")  # fmt: skip
+_UNSUPPORTED = (
+    "no_repeat_ngram_size",
+    "bad_words_ids",
+    "suppress_tokens",
+    "begin_suppress_tokens",
+    "sequence_bias",
+    "min_new_tokens",
+    "min_length",
+    "exponential_decay_length_penalty",
+    "forced_eos_token_id",
+)
 
 
 def _repetition_penalty(vlm) -> float:

@@ -97,10 +97,12 @@ class DeviceBatch:
         self.ids = input_ids  # [B, S]
         self.given_mask = batch.get("attention_mask") is not None
         self.attn = batch["attention_mask"] if self.given_mask else torch.ones_like(input_ids)
-        self.token_extras = {k: v for k, v in batch.items()
-                             if k not in ("input_ids", "attention_mask") and v.shape == input_ids.shape}  # fmt: skip
-        self.vision = {k: v for k, v in batch.items()
-                       if k not in ("input_ids", "attention_mask") and k not in self.token_extras}  # fmt: skip
+        self.token_extras = {
+            k: v for k, v in batch.items() if k not in ("input_ids", "attention_mask") and v.shape == input_ids.shape
+        }
+        self.vision = {
+            k: v for k, v in batch.items() if k not in ("input_ids", "attention_mask") and k not in self.token_extras
+        }
         kwargs = {"attention_mask": self.attn, **self.token_extras, **self.vision, "use_cache": use_cache}
         self.pos = self.core._prepare_position_ids_for_generation(input_ids, kwargs)  # [B, S] or [P, B, S]
         self.next_pos = self.pos[..., -1] + 1  # [B] or [P, B]: the position of each row's next token
@@ -122,11 +124,24 @@ class DeviceBatch:
         if self.cache is not None and k is not None:
             extras = {n: v[:, -k:] for n, v in self.token_extras.items()}
             return self.core.prepare_inputs_for_generation(
-                self.ids[:, -k:], past_key_values=self.cache, attention_mask=mask, position_ids=self.pos[..., -k:],
-                use_cache=True, is_first_iteration=False, **extras)  # fmt: skip
+                self.ids[:, -k:],
+                past_key_values=self.cache,
+                attention_mask=mask,
+                position_ids=self.pos[..., -k:],
+                use_cache=True,
+                is_first_iteration=False,
+                **extras,
+            )
         return self.core.prepare_inputs_for_generation(
-            self.ids, past_key_values=self.cache, attention_mask=mask, position_ids=self.pos,
-            use_cache=self.cache is not None, is_first_iteration=True, **self.token_extras, **self.vision)  # fmt: skip
+            self.ids,
+            past_key_values=self.cache,
+            attention_mask=mask,
+            position_ids=self.pos,
+            use_cache=self.cache is not None,
+            is_first_iteration=True,
+            **self.token_extras,
+            **self.vision,
+        )
 
     def prefill(self, state: int) -> tuple[list[list[int]], list[set[int]] | None]:
         """Feed the prompts -> per row, the index into the output vocabulary of the greedy choice
@@ -149,8 +164,9 @@ class DeviceBatch:
         hits = [found[0][r * v : (r + 1) * v] for r in range(len(choice))]
         return [[c] for c in choice], [{i for i, h in enumerate(row) if h} for row in hits]
 
-    def forward(self, fed: list[list[int]], states: list[list[int]] | None,
-                seen: list[list[int]] | None) -> list[list[int]]:  # fmt: skip
+    def forward(
+        self, fed: list[list[int]], states: list[list[int]] | None, seen: list[list[int]] | None
+    ) -> list[list[int]]:
         """Feed each active row its tokens -> per active row, the index into the output vocabulary
         of the greedy choice after each fed token: the repetition penalty on the output tokens
         set in ``seen`` (a bit field per fed token), then the constraint at ``states`` (a row of

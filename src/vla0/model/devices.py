@@ -48,8 +48,10 @@ def auto_precision(device: str | torch.device | None = None) -> str:
     # including_emulation=False: the default also answers True on GPUs that only emulate bf16
     if torch.cuda.is_bf16_supported(including_emulation=False):
         return "bf16"
-    _say_once(f"this GPU ({_gpu_name()}) has no native bf16: running in fp16 (pass a dtype or "
-              "--train.mixed-precision to choose another)")  # fmt: skip
+    _say_once(
+        f"this GPU ({_gpu_name()}) has no native bf16: running in fp16 (pass a dtype or "
+        "--train.mixed-precision to choose another)"
+    )
     return "fp16"
 
 

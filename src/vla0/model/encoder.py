@@ -41,8 +41,10 @@ class SampleEncoder:
         vid = config.prompt.add_vision_id
         has_ids = family_of(processor).has_vision_ids(processor)  # Qwen's templates know "Picture N:"; SmolVLM's not
         if vid and not has_ids:
-            raise UserError(f"the chat template of {type(processor).__name__} has no vision ids (\"Picture N:\"); "
-                            "set policy.prompt.add_vision_id false")  # fmt: skip
+            raise UserError(
+                f'the chat template of {type(processor).__name__} has no vision ids ("Picture N:"); '
+                "set policy.prompt.add_vision_id false"
+            )
         self.add_vision_id = (config.images.num_images > 1 and has_ids) if vid is None else vid
         self.state_codec = None
         if config.prompt.use_state:
@@ -77,8 +79,10 @@ class SampleEncoder:
         enc.pop("attention_mask", None)
         n = len(prompt_ids)
         if n + self.max_new_tokens > self.max_tokens:
-            raise UserError(f"the prompt is {n} tokens (instruction of {len(sample[INSTRUCTION])} characters); with "
-                            f"{self.max_new_tokens} action tokens that exceeds the limit of {self.max_tokens}")  # fmt: skip
+            raise UserError(
+                f"the prompt is {n} tokens (instruction of {len(sample[INSTRUCTION])} characters); with "
+                f"{self.max_new_tokens} action tokens that exceeds the limit of {self.max_tokens}"
+            )
         token_extras = {k: v[0] for k, v in enc.items() if v.ndim == 2 and v.shape == (1, n)}
         feat = {"vision": {k: v for k, v in enc.items() if k not in token_extras}, "token_extras": token_extras}
         if sample.get("actions") is None:

@@ -39,8 +39,11 @@ class PixelBudget:
 
     def applies(self, processor) -> bool:
         ip = getattr(processor, "image_processor", None)
-        return (_edge(getattr(ip, "size", None), "shortest_edge") is not None and hasattr(ip, "merge_size")
-                and hasattr(ip, "patch_size"))  # fmt: skip
+        return (
+            _edge(getattr(ip, "size", None), "shortest_edge") is not None
+            and hasattr(ip, "merge_size")
+            and hasattr(ip, "patch_size")
+        )
 
     def multiple(self, processor) -> int:
         ip = processor.image_processor
@@ -55,8 +58,10 @@ class PixelBudget:
         ip, name = processor.image_processor, type(processor).__name__
         m = self.multiple(processor)
         if height % m or width % m:
-            raise UserError(f"image size {height}x{width} does not fit {name}: sides must be multiples of {m} "
-                            f"(patch {ip.patch_size} x merge {ip.merge_size}); set policy.images.size")  # fmt: skip
+            raise UserError(
+                f"image size {height}x{width} does not fit {name}: sides must be multiples of {m} "
+                f"(patch {ip.patch_size} x merge {ip.merge_size}); set policy.images.size"
+            )
         ip.size = {"shortest_edge": height * width, "longest_edge": height * width}
         for attr in ("min_pixels", "max_pixels"):
             if hasattr(ip, attr):
@@ -72,8 +77,9 @@ class SquareImages:
 
     def applies(self, processor) -> bool:
         ip = getattr(processor, "image_processor", None)
-        return (hasattr(processor, "image_seq_len") and hasattr(ip, "max_image_size")
-                and hasattr(ip, "do_image_splitting"))  # fmt: skip
+        return (
+            hasattr(processor, "image_seq_len") and hasattr(ip, "max_image_size") and hasattr(ip, "do_image_splitting")
+        )
 
     def cell(self, processor) -> int | None:
         """Pixels per image-token row: native side / sqrt(image_seq_len), when that is exact."""
@@ -93,8 +99,10 @@ class SquareImages:
     def pin(self, processor, height: int, width: int) -> None:
         ip, name = processor.image_processor, type(processor).__name__
         if height != width:
-            raise UserError(f"{name} resizes every image to a square, so a {height}x{width} image (cameras tiled side "
-                            "by side) cannot be pinned: set policy.images.tile false (one image per camera)")  # fmt: skip
+            raise UserError(
+                f"{name} resizes every image to a square, so a {height}x{width} image (cameras tiled side "
+                "by side) cannot be pinned: set policy.images.tile false (one image per camera)"
+            )
         native = _edge(ip.max_image_size, "longest_edge")
         if height != native:
             cell = self.cell(processor)
@@ -192,8 +200,10 @@ def pin_image_size(processor, height: int, width: int) -> None:
         raise UserError(f"{name} has no image processor: vla0 needs a vision-language processor")
     family = family_of(processor)
     if family is None:
-        raise UserError(f"vla0 cannot pin the image size of {name} ({type(ip).__name__}): it knows the Qwen2-VL and "
-                        "SmolVLM/Idefics3 processor families")  # fmt: skip
+        raise UserError(
+            f"vla0 cannot pin the image size of {name} ({type(ip).__name__}): it knows the Qwen2-VL and "
+            "SmolVLM/Idefics3 processor families"
+        )
     family.images.pin(processor, height, width)
 
 

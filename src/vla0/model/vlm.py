@@ -77,20 +77,34 @@ def _check_model_type(path: Path, config: dict) -> None:
     if not isinstance(model_type, str) or not model_type:
         raise UserError(f"{path} has no model_type: not a transformers model config")
     if model_type not in VLMS:
-        what = "not a vision-language (image-text-to-text) model" if model_type in CONFIG_MAPPING_NAMES else (
-            "a model type this transformers does not know")  # fmt: skip
-        raise UserError(f"{path}: model_type {model_type!r} is {what}; vla0 needs a chat VLM (e.g. qwen2_5_vl, "
-                        "qwen3_vl, smolvlm)")  # fmt: skip
+        what = (
+            "not a vision-language (image-text-to-text) model"
+            if model_type in CONFIG_MAPPING_NAMES
+            else ("a model type this transformers does not know")
+        )
+        raise UserError(
+            f"{path}: model_type {model_type!r} is {what}; vla0 needs a chat VLM (e.g. qwen2_5_vl, qwen3_vl, smolvlm)"
+        )
     saved = config.get("architectures")
     others = [a for a in saved if a in VLMS.values() and a != VLMS[model_type]] if isinstance(saved, list) else []
     if others:
-        raise UserError(f"{path}: model_type {model_type!r} is transformers' {VLMS[model_type]}, but its weights were "
-                        f"saved from {others[0]} (its architectures): was model_type edited?")  # fmt: skip
+        raise UserError(
+            f"{path}: model_type {model_type!r} is transformers' {VLMS[model_type]}, but its weights were "
+            f"saved from {others[0]} (its architectures): was model_type edited?"
+        )
 
 
-PROCESSOR_JSON = ("tokenizer.json", "tokenizer_config.json", "special_tokens_map.json", "added_tokens.json",
-                  "vocab.json", "preprocessor_config.json", "processor_config.json", "chat_template.json",
-                  "generation_config.json")  # fmt: skip
+PROCESSOR_JSON = (
+    "tokenizer.json",
+    "tokenizer_config.json",
+    "special_tokens_map.json",
+    "added_tokens.json",
+    "vocab.json",
+    "preprocessor_config.json",
+    "processor_config.json",
+    "chat_template.json",
+    "generation_config.json",
+)
 
 
 def _check_processor_files(folder: Path) -> None:
@@ -105,8 +119,11 @@ def _check_processor_files(folder: Path) -> None:
 def _check_loading_info(name: str, info: dict) -> None:
     """Every weight of the model came from the checkpoint and every checkpoint weight was used."""
     problems = []
-    for key, what in (("missing_keys", "missing from the weights"), ("unexpected_keys", "not used by the model"),
-                      ("mismatched_keys", "of the wrong shape")):  # fmt: skip
+    for key, what in (
+        ("missing_keys", "missing from the weights"),
+        ("unexpected_keys", "not used by the model"),
+        ("mismatched_keys", "of the wrong shape"),
+    ):
         keys = sorted(str(k if isinstance(k, str) else k[0]) for k in info.get(key) or [])
         if keys:
             problems.append(f"{len(keys)} weight(s) {what} (e.g. {keys[0]})")
@@ -234,8 +251,14 @@ class VLA0Model:
         """Cross-entropy on the supervised (assistant) tokens. ``reduction="sum"`` for accumulation."""
         return self.loss_module(reduction=reduction, **self._to_device(batch))
 
-    def decode_ids(self, batch: dict, steps: int | None = None, drafts: list[list[str]] | None = None,
-                   use_cache: bool = True, max_new_tokens: int | None = None) -> tuple[list[list[int]], list[DecodeStats]]:  # fmt: skip
+    def decode_ids(
+        self,
+        batch: dict,
+        steps: int | None = None,
+        drafts: list[list[str]] | None = None,
+        use_cache: bool = True,
+        max_new_tokens: int | None = None,
+    ) -> tuple[list[list[int]], list[DecodeStats]]:
         """Greedy decoding of a left-padded batch under the config's constraint -> (new token ids
         per sample, ``DecodeStats`` per sample). ``steps`` < H stops after that many timesteps
         (``steps * D`` numbers); ``drafts`` (draft numbers per sample) make it speculative."""
@@ -247,15 +270,28 @@ class VLA0Model:
         batch.pop("labels", None)
         constraint = make_constraint(self.config.constraint, self.action_tokens, horizon * dims, self.codec.bins)
         max_new = max_new_tokens or self.codec.max_text_tokens(steps) + len(self.chat.end_ids)
-        return decode_batch(self.vlm, batch, self.action_tokens, constraint, max_new=max_new, drafts=drafts,
-                            stop_numbers=steps * dims if steps < horizon else None, use_cache=use_cache)  # fmt: skip
+        return decode_batch(
+            self.vlm,
+            batch,
+            self.action_tokens,
+            constraint,
+            max_new=max_new,
+            drafts=drafts,
+            stop_numbers=steps * dims if steps < horizon else None,
+            use_cache=use_cache,
+        )
 
     def generate_ids(self, batch: dict, use_cache: bool = True, max_new_tokens: int | None = None) -> list[list[int]]:
         """Greedy, constrained generation of whole chunks for a left-padded batch -> new token ids per sample."""
         return self.decode_ids(batch, use_cache=use_cache, max_new_tokens=max_new_tokens)[0]
 
-    def predict_chunks(self, samples: list[dict], steps: int | None = None, decode: str = "greedy",
-                       previous: list[tuple[str | None, int]] | None = None) -> list[Prediction]:  # fmt: skip
+    def predict_chunks(
+        self,
+        samples: list[dict],
+        steps: int | None = None,
+        decode: str = "greedy",
+        previous: list[tuple[str | None, int]] | None = None,
+    ) -> list[Prediction]:
         """Observations -> one ``Prediction`` each (``steps`` timesteps, default H). Under
         ``decode="speculative"``, ``previous[i]`` = (the text of sample i's previous chunk, the
         timesteps executed since) is the draft; the output is the same as greedy's."""

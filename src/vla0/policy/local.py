@@ -109,13 +109,23 @@ class Policy(ChunkPolicy):
     def metadata(self) -> dict:
         """What a caller needs to drive this policy; ``vla0 serve`` sends it on connect (``docs/serving.md``)."""
         c = self.config
-        return {"schema": SCHEMA_VERSION, "model": c.model, "horizon": self.horizon, "action_dim": self.action_dim,
-                "cameras": self.cameras, "image_size": c.images.size, "tile": c.images.tile,
-                "camera_shape": list(c.images.camera_shape) if c.images.camera_shape else None,
-                "use_instruction": True, "use_state": c.prompt.use_state,
-                "state_dim": len(c.prompt.state_low) if c.prompt.use_state and c.prompt.state_low else None,
-                "ensemble": dataclasses.asdict(self.ensembler.config),
-                "decode": self.decode, "constraint": c.constraint, **placement(self.model)}  # fmt: skip
+        return {
+            "schema": SCHEMA_VERSION,
+            "model": c.model,
+            "horizon": self.horizon,
+            "action_dim": self.action_dim,
+            "cameras": self.cameras,
+            "image_size": c.images.size,
+            "tile": c.images.tile,
+            "camera_shape": list(c.images.camera_shape) if c.images.camera_shape else None,
+            "use_instruction": True,
+            "use_state": c.prompt.use_state,
+            "state_dim": len(c.prompt.state_low) if c.prompt.use_state and c.prompt.state_low else None,
+            "ensemble": dataclasses.asdict(self.ensembler.config),
+            "decode": self.decode,
+            "constraint": c.constraint,
+            **placement(self.model),
+        }
 
     def with_ensemble(self, **changes) -> Policy:
         """The same model with other ensembling settings (shares the weights)."""
@@ -125,15 +135,17 @@ class Policy(ChunkPolicy):
             raise UserError(f"ensemble settings {changes}: {e}") from e
         return Policy(self.model, ensemble, decode=self.decode)
 
-    def predict_chunks(self, observations: list[dict], steps: int | None = None,
-                       previous: list[tuple[str | None, int]] | None = None) -> list[ChunkResult]:  # fmt: skip
+    def predict_chunks(
+        self, observations: list[dict], steps: int | None = None, previous: list[tuple[str | None, int]] | None = None
+    ) -> list[ChunkResult]:
         """Batched, one decode call: a ``ChunkResult`` per observation, in order: its ``[steps, D]``
         chunk (default ``[H, D]``), the text the model wrote, its ``DecodeStats`` and the codec's
         reading (``decoded``: repairs). An observation is vla0's dict or LeRobot's flat form
         (``vla0.policy.observations``). ``previous[i]`` (observation i's previous chunk text, timesteps
         executed since) drafts speculative decoding: a caller keeps each row's ``text`` for its next call."""
-        preds = self.model.predict_chunks([as_observation(o) for o in observations], steps=steps,
-                                          decode=self.decode, previous=previous)  # fmt: skip
+        preds = self.model.predict_chunks(
+            [as_observation(o) for o in observations], steps=steps, decode=self.decode, previous=previous
+        )
         results = [ChunkResult(p.decoded.actions, p.text, p.stats, p.decoded) for p in preds]
         for r in results:
             self.chunks += 1
@@ -191,11 +203,14 @@ class Policy(ChunkPolicy):
 
     @property
     def last_text(self) -> str | None:
-        _renamed("Policy.last_text", "the .text of the ChunkResult predict_chunks returns (after act or "
-                 "predict_chunk: policy.previous_text)")  # fmt: skip
+        _renamed(
+            "Policy.last_text",
+            "the .text of the ChunkResult predict_chunks returns (after act or predict_chunk: policy.previous_text)",
+        )
         return self._last[-1].text if self._last else None
 
 
 def _renamed(old: str, new: str) -> None:
-    warnings.warn(f"{old} is deprecated: use {new}; the old name goes in vla0 {REMOVED_IN}", DeprecationWarning,
-                  stacklevel=3)  # fmt: skip
+    warnings.warn(
+        f"{old} is deprecated: use {new}; the old name goes in vla0 {REMOVED_IN}", DeprecationWarning, stacklevel=3
+    )

@@ -36,10 +36,16 @@ def as_observation(obs) -> dict:
     if is_lerobot(obs):
         if IMAGES in obs:
             raise UserError(f"the observation mixes vla0's {IMAGES!r} with LeRobot's observation.image* keys")
-        out = {k: v for k, v in obs.items()
-               if not (k == LEROBOT_IMAGE or k.startswith(LEROBOT_IMAGES) or k in (LEROBOT_STATE, LEROBOT_TASK))}  # fmt: skip
-        out[IMAGES] = {("image" if k == LEROBOT_IMAGE else k.removeprefix(LEROBOT_IMAGES)): v
-                       for k, v in obs.items() if k == LEROBOT_IMAGE or k.startswith(LEROBOT_IMAGES)}  # fmt: skip
+        out = {
+            k: v
+            for k, v in obs.items()
+            if not (k == LEROBOT_IMAGE or k.startswith(LEROBOT_IMAGES) or k in (LEROBOT_STATE, LEROBOT_TASK))
+        }
+        out[IMAGES] = {
+            ("image" if k == LEROBOT_IMAGE else k.removeprefix(LEROBOT_IMAGES)): v
+            for k, v in obs.items()
+            if k == LEROBOT_IMAGE or k.startswith(LEROBOT_IMAGES)
+        }
         if LEROBOT_TASK in obs:
             out[INSTRUCTION] = obs[LEROBOT_TASK]
         if LEROBOT_STATE in obs:

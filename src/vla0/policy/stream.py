@@ -141,8 +141,9 @@ def refill(policy, streams: list[EpisodeStream], observations: list[dict]) -> di
     need = [i for i, stream in enumerate(streams) if stream.needs_chunk]
     if not need:
         return {}
-    rows = policy.predict_chunks([observations[i] for i in need], steps=policy.act_steps(),
-                                 previous=[streams[i].previous() for i in need])  # fmt: skip
+    rows = policy.predict_chunks(
+        [observations[i] for i in need], steps=policy.act_steps(), previous=[streams[i].previous() for i in need]
+    )
     results = {i: as_result(row) for i, row in zip(need, rows, strict=True)}
     for i, result in results.items():
         streams[i].give(result.actions, result.text)

@@ -84,8 +84,15 @@ class ChatFormat:
                 "(digits and spaces split before BPE)"
             )
         pad = tok.pad_token_id if tok.pad_token_id is not None else after_ids[ends[0]]
-        fmt = cls(ids(lead), after_ids[:k], after_ids[k:], after_ids[ends[0]], {c: char_ids[c] for c in _ACTION_CHARS},
-                  char_ids["?"], pad)  # fmt: skip
+        fmt = cls(
+            ids(lead),
+            after_ids[:k],
+            after_ids[k:],
+            after_ids[ends[0]],
+            {c: char_ids[c] for c in _ACTION_CHARS},
+            char_ids["?"],
+            pad,
+        )
         # The pieces must tokenize as the whole does, or the labels would be misaligned.
         probe = "12 0 345"
         whole = ids(prefix + lead + probe + after)

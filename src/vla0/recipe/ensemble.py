@@ -40,8 +40,10 @@ class EnsembleConfig:
         if not 0 < self.decay <= 1:
             raise ValueError(f"decay must be in (0, 1], got {self.decay}")
         if not 0 <= self.act_k < float("inf"):  # NaN too: weights exp(-k i) of NaN divide by zero mid-episode
-            raise ValueError(f"act_k must be a finite number >= 0 (ACT's weights exp(-k i) are largest for the "
-                             f"oldest chunk), got {self.act_k}")  # fmt: skip
+            raise ValueError(
+                f"act_k must be a finite number >= 0 (ACT's weights exp(-k i) are largest for the "
+                f"oldest chunk), got {self.act_k}"
+            )
 
 
 def check_execute_steps(execute_steps: int, horizon: int, names: tuple[str, str] = ("execute_steps", "horizon")) -> None:

@@ -51,11 +51,15 @@ class ImageConfig:
         # [-x, x] (torchvision: at most half the colour circle)
         for name in ("brightness", "contrast", "saturation"):
             if not 0 <= getattr(self, name) <= 1:
-                raise UserError(f"images.{name} must be in [0, 1] (the jitter's factor is drawn from [1 - x, 1 + x]), "
-                                f"got {getattr(self, name)}")  # fmt: skip
+                raise UserError(
+                    f"images.{name} must be in [0, 1] (the jitter's factor is drawn from [1 - x, 1 + x]), "
+                    f"got {getattr(self, name)}"
+                )
         if not 0 <= self.hue <= 0.5:
-            raise UserError(f"images.hue (the jitter's hue shift, a fraction of the colour circle) must be in "
-                            f"[0, 0.5], got {self.hue}")  # fmt: skip
+            raise UserError(
+                f"images.hue (the jitter's hue shift, a fraction of the colour circle) must be in "
+                f"[0, 0.5], got {self.hue}"
+            )
 
     @property
     def num_images(self) -> int:
@@ -121,8 +125,10 @@ def _to_tensor(img, camera: str = "image") -> torch.Tensor:
         raise UserError(f"camera {camera!r}: the float image holds NaN or infinite values")
     lo, hi = f.min().item(), f.max().item()
     if lo < -_FLOAT_TOLERANCE or hi > 1 + _FLOAT_TOLERANCE:
-        raise UserError(f"camera {camera!r}: float images must hold values in [0, 1], got {lo:g}..{hi:g} "
-                        "(give 0-255 images as uint8)")  # fmt: skip
+        raise UserError(
+            f"camera {camera!r}: float images must hold values in [0, 1], got {lo:g}..{hi:g} "
+            "(give 0-255 images as uint8)"
+        )
     return (f.clamp(0, 1) * 255).round().to(torch.uint8).contiguous()
 
 

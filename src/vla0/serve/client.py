@@ -148,8 +148,12 @@ class PolicyClient:
     @property
     def calls(self) -> int:
         """Deprecated: ``chunks`` (the chunks the server predicted for this client), as ``Policy.calls``."""
-        warnings.warn("PolicyClient.calls is deprecated: use PolicyClient.chunks (the number of chunks predicted); "
-                      f"the old name goes in vla0 {REMOVED_IN}", DeprecationWarning, stacklevel=2)  # fmt: skip
+        warnings.warn(
+            "PolicyClient.calls is deprecated: use PolicyClient.chunks (the number of chunks predicted); "
+            f"the old name goes in vla0 {REMOVED_IN}",
+            DeprecationWarning,
+            stacklevel=2,
+        )
         return self.chunks
 
     def reset(self) -> None:
@@ -211,8 +215,16 @@ class PolicyClient:
         (refused, reset, a server closing while it accepts), ``ServerUnavailable`` when it is not."""
         headers = {"Authorization": f"Bearer {self.token}"} if self.token is not None else None
         try:
-            ws = self._open.enter_context(connect(self.url, additional_headers=headers, compression=None,
-                                                  open_timeout=self.connect_timeout, proxy=None, max_size=MAX_REPLY))  # fmt: skip
+            ws = self._open.enter_context(
+                connect(
+                    self.url,
+                    additional_headers=headers,
+                    compression=None,
+                    open_timeout=self.connect_timeout,
+                    proxy=None,
+                    max_size=MAX_REPLY,
+                )
+            )
         except InvalidStatus as e:
             code = e.response.status_code
             if code == 401:
@@ -242,13 +254,17 @@ class PolicyClient:
             raise ServerUnavailable(f"{self.url} is not a vla0 server: its first message is {hello.get('kind')!r}")
         if meta.get("schema") != SCHEMA_VERSION:
             self._drop()
-            raise ServerUnavailable(f"{self.url} speaks wire schema {meta.get('schema')}; this client speaks "
-                                    f"{SCHEMA_VERSION}: install the same vla0 version on both sides")  # fmt: skip
+            raise ServerUnavailable(
+                f"{self.url} speaks wire schema {meta.get('schema')}; this client speaks "
+                f"{SCHEMA_VERSION}: install the same vla0 version on both sides"
+            )
         old = self.metadata.get("policy_digest")
         if old is not None and meta.get("policy_digest") != old:
             self._drop()
-            raise ServerUnavailable(f"{self.url} now serves another checkpoint ({meta.get('checkpoint')}, digest "
-                                    f"{meta.get('policy_digest')}; it served {old}): make a new PolicyClient")  # fmt: skip
+            raise ServerUnavailable(
+                f"{self.url} now serves another checkpoint ({meta.get('checkpoint')}, digest "
+                f"{meta.get('policy_digest')}; it served {old}): make a new PolicyClient"
+            )
         self.metadata = meta
 
     def _drop(self, why: str | None = None) -> None:
@@ -262,16 +278,20 @@ class PolicyClient:
             pass  # closing a connection that is already broken
 
     def _episode_lost(self, kind: str) -> EpisodeLost:
-        return EpisodeLost(f"{kind!r} refused: the connection to {self.url} was lost mid-episode ({self._lost}), and "
-                           "with it the server's state of this episode (its ensembling queue and the previous chunk "
-                           "that drafts the next); call reset() to start a new episode (it reconnects)")  # fmt: skip
+        return EpisodeLost(
+            f"{kind!r} refused: the connection to {self.url} was lost mid-episode ({self._lost}), and "
+            "with it the server's state of this episode (its ensembling queue and the previous chunk "
+            "that drafts the next); call reset() to start a new episode (it reconnects)"
+        )
 
     def _check_size(self, data: bytes, kind: str) -> None:
         limit = self.metadata.get("limits", {}).get("max_message_bytes")
         if limit is not None and len(data) > limit:
-            raise RequestTooLarge(f"this {kind!r} request is {len(data)} bytes, over the limit of {limit} bytes of "
-                                  f"{self.url} (max_message_bytes): send smaller or fewer images (uint8 frames are "
-                                  "8x smaller than float64)")  # fmt: skip
+            raise RequestTooLarge(
+                f"this {kind!r} request is {len(data)} bytes, over the limit of {limit} bytes of "
+                f"{self.url} (max_message_bytes): send smaller or fewer images (uint8 frames are "
+                "8x smaller than float64)"
+            )
 
     def _request(self, message: dict) -> dict:
         kind = message["kind"]
@@ -326,8 +346,10 @@ class PolicyClient:
             raise ServerError(f"{self.url}: {reply.get('error')}")
         if reply.get("id") != message["id"] or reply["kind"] != message["kind"]:
             self._drop("a reply out of step")
-            raise ServerError(f"{self.url} answered {reply['kind']!r} request {reply.get('id')} to "
-                              f"{message['kind']!r} request {message['id']}")  # fmt: skip
+            raise ServerError(
+                f"{self.url} answered {reply['kind']!r} request {reply.get('id')} to "
+                f"{message['kind']!r} request {message['id']}"
+            )
         return reply
 
 

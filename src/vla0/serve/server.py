@@ -66,15 +66,26 @@ MAX_QUEUE = 1  # messages a connection buffers beyond the one being answered: a 
 class PolicyServer:
     """A policy (anything with ``predict_chunks`` and ``metadata``) behind a websocket."""
 
-    def __init__(self, policy, *, token: str | None = None, max_batch: int = 8, extra: dict | None = None,
-                 max_connections: int | None = None, max_pending: int | None = None,
-                 max_message_bytes: int | None = None):  # fmt: skip
+    def __init__(
+        self,
+        policy,
+        *,
+        token: str | None = None,
+        max_batch: int = 8,
+        extra: dict | None = None,
+        max_connections: int | None = None,
+        max_pending: int | None = None,
+        max_message_bytes: int | None = None,
+    ):
         """The limits, when None: ``MAX_CONNECTIONS``; two batches (``2 * max_batch``) pending; every
         camera at ``MAX_IMAGE_SIDE`` as float64 plus 1 MiB a message."""
         max_connections = MAX_CONNECTIONS if max_connections is None else max_connections
         max_pending = 2 * max_batch if max_pending is None else max_pending
-        for flag, value in (("--max-batch", max_batch), ("--max-connections", max_connections),
-                            ("--max-pending", max_pending)):  # fmt: skip
+        for flag, value in (
+            ("--max-batch", max_batch),
+            ("--max-connections", max_connections),
+            ("--max-pending", max_pending),
+        ):
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise UserError(f"{flag} must be >= 1, got {value!r}")
         if token is not None:
@@ -91,10 +102,19 @@ class PolicyServer:
         elif isinstance(max_message_bytes, bool) or not isinstance(max_message_bytes, int) or max_message_bytes < 1:
             raise UserError(f"the message size limit must be a positive number of bytes, got {max_message_bytes!r}")
         self.max_message = max_message_bytes
-        self.metadata = {**policy.metadata, **(extra or {}), "max_batch": max_batch,
-                         "limits": {"max_image_side": MAX_IMAGE_SIDE, "max_state": MAX_STATE,
-                                    "max_instruction": MAX_INSTRUCTION, "max_message_bytes": self.max_message,
-                                    "max_connections": max_connections, "max_pending": max_pending}}  # fmt: skip
+        self.metadata = {
+            **policy.metadata,
+            **(extra or {}),
+            "max_batch": max_batch,
+            "limits": {
+                "max_image_side": MAX_IMAGE_SIDE,
+                "max_state": MAX_STATE,
+                "max_instruction": MAX_INSTRUCTION,
+                "max_message_bytes": self.max_message,
+                "max_connections": max_connections,
+                "max_pending": max_pending,
+            },
+        }
         self.connections = 0
         self.refused = 0  # connections closed at the --max-connections limit
         self.requests = 0
@@ -111,23 +131,30 @@ class PolicyServer:
         if self.token is not None:
             got = request.headers.get("Authorization")
             if not authorized(got, self.token):
-                log.warning("refused a connection from %s: %s token", _peer(connection),
-                            "missing" if got is None else "wrong")  # fmt: skip
+                log.warning(
+                    "refused a connection from %s: %s token", _peer(connection), "missing" if got is None else "wrong"
+                )
                 return connection.respond(HTTPStatus.UNAUTHORIZED, "vla0 serve: missing or wrong token\n")
         return None
 
     def health(self) -> dict:
-        return {"status": "ok", "connections": self.connections, "refused_connections": self.refused,
-                "requests": self.requests, "errors": self.errors,
-                "batches": {str(k): v for k, v in sorted(self.batcher.batch_sizes.items())},
-                "uptime_s": round(time.time() - self.started, 1)}  # fmt: skip
+        return {
+            "status": "ok",
+            "connections": self.connections,
+            "refused_connections": self.refused,
+            "requests": self.requests,
+            "errors": self.errors,
+            "batches": {str(k): v for k, v in sorted(self.batcher.batch_sizes.items())},
+            "uptime_s": round(time.time() - self.started, 1),
+        }
 
     # -- one connection = one episode stream
     async def handle(self, ws: ServerConnection) -> None:
         if self.connections >= self.max_connections:  # checked and counted with no await between: no race
             self.refused += 1
-            log.warning("refused a connection from %s: %d connections already (--max-connections)", _peer(ws),
-                        self.connections)  # fmt: skip
+            log.warning(
+                "refused a connection from %s: %d connections already (--max-connections)", _peer(ws), self.connections
+            )
             reason = f"vla0 serve is at its --max-connections limit ({self.max_connections}): try again later"
             await ws.close(CloseCode.TRY_AGAIN_LATER, reason)
             return
@@ -197,15 +224,31 @@ class PolicyServer:
         check_bind(host, self.token)
         worker = asyncio.create_task(self.batcher.run())
         try:
-            async with serve(self.handle, host, port, process_request=self.process_request, compression=None,
-                             max_size=self.max_message, max_queue=MAX_QUEUE) as server:  # fmt: skip
+            async with serve(
+                self.handle,
+                host,
+                port,
+                process_request=self.process_request,
+                compression=None,
+                max_size=self.max_message,
+                max_queue=MAX_QUEUE,
+            ) as server:
                 address = server.sockets[0].getsockname()[:2]
                 if bound is not None:
                     bound.append(address)
-                log.info("serving %s on %s (max batch %d, %s)", self.metadata.get("model"), ws_url(*address),
-                         self.batcher.max_batch, "token required" if self.token else "no token")  # fmt: skip
-                log.info("at most %d connections, %d requests waiting for the model, %d bytes a message",
-                         self.max_connections, self.batcher.max_pending, self.max_message)  # fmt: skip
+                log.info(
+                    "serving %s on %s (max batch %d, %s)",
+                    self.metadata.get("model"),
+                    ws_url(*address),
+                    self.batcher.max_batch,
+                    "token required" if self.token else "no token",
+                )
+                log.info(
+                    "at most %d connections, %d requests waiting for the model, %d bytes a message",
+                    self.max_connections,
+                    self.batcher.max_pending,
+                    self.max_message,
+                )
                 if ready is not None:
                     ready.set()
                 await asyncio.Future()  # until cancelled

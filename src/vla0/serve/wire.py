@@ -103,8 +103,9 @@ def _array(m: dict, limits: Limits, where: str) -> np.ndarray:
     for n in shape:
         count *= n
     if count > limits.max_array_elements:
-        raise WireError(f"{where}: an array of shape {shape} has {count} elements, over the limit of "
-                        f"{limits.max_array_elements}")  # fmt: skip
+        raise WireError(
+            f"{where}: an array of shape {shape} has {count} elements, over the limit of {limits.max_array_elements}"
+        )
     if not isinstance(data, bytes):
         raise WireError(f"{where}: an array's data must be bytes, got {type(data).__name__}")
     want = count * np.dtype(dtype).itemsize
@@ -137,10 +138,16 @@ def unpack(raw, limits: Limits = Limits()) -> dict:
         raise WireError("text frames are not vla0 messages: send msgpack as a binary frame")
     try:
         value = msgpack.unpackb(
-            raw, raw=False, strict_map_key=True, use_list=True, max_str_len=limits.max_str_len,
-            max_bin_len=limits.max_array_elements * 8, max_array_len=limits.max_list_len,
-            max_map_len=limits.max_map_len, max_ext_len=0,
-        )  # fmt: skip
+            raw,
+            raw=False,
+            strict_map_key=True,
+            use_list=True,
+            max_str_len=limits.max_str_len,
+            max_bin_len=limits.max_array_elements * 8,
+            max_array_len=limits.max_list_len,
+            max_map_len=limits.max_map_len,
+            max_ext_len=0,
+        )
     except (ValueError, TypeError, msgpack.UnpackException) as e:  # ExtraData, FormatError, StackError, limits
         raise WireError(f"not a msgpack message: {type(e).__name__}: {str(e)[:200]}") from None
     if not isinstance(value, dict):

@@ -49,13 +49,20 @@ def decode_rates(results: Sequence[EpisodeResult]) -> dict | None:
         return None
     repaired = sum(e.get("repaired_calls", 0) for e in logged)
     failed = sum(e.get("failed_calls", 0) for e in logged)
-    return {"calls": calls, "repaired_calls": repaired, "failed_calls": failed,
-            "repair_rate": repaired / calls, "failure_rate": failed / calls}  # fmt: skip
+    return {
+        "calls": calls,
+        "repaired_calls": repaired,
+        "failed_calls": failed,
+        "repair_rate": repaired / calls,
+        "failure_rate": failed / calls,
+    }
 
 
 def rates_line(rates: dict) -> str:
-    line = (f"model outputs: {rates['calls']} calls, {100 * rates['repair_rate']:.1f}% repaired, "
-            f"{100 * rates['failure_rate']:.1f}% failed to decode")  # fmt: skip
+    line = (
+        f"model outputs: {rates['calls']} calls, {100 * rates['repair_rate']:.1f}% repaired, "
+        f"{100 * rates['failure_rate']:.1f}% failed to decode"
+    )
     if rates["failure_rate"] > WARN_FAILED:
         line += (f"\nwarning: {rates['failed_calls']} of {rates['calls']} model outputs failed to decode into "
                  "actions: the checkpoint is not writing action text (untrained, or another prompt/codec?)")

@@ -89,9 +89,11 @@ def unfinished_record(staging: Path, settings: dict) -> dict | None:
     old = None if found is None else found.get("settings", {})
     difference = old is not None and identity_difference(old, settings)
     if difference:
-        raise UserError(f"{staging.parent} holds an unfinished demo dataset recorded with other settings: "
-                        f"{difference}; rerun with its settings, or delete "
-                        f"{staging.parent} to start over")  # fmt: skip
+        raise UserError(
+            f"{staging.parent} holds an unfinished demo dataset recorded with other settings: "
+            f"{difference}; rerun with its settings, or delete "
+            f"{staging.parent} to start over"
+        )
     if old is None and not (staging / "meta" / "info.json").is_file():
         raise UserError(f"{staging} is not an unfinished vla0 demo dataset; delete it or choose another --out")
     return found
@@ -132,8 +134,9 @@ def end_with_parent() -> None:
         ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
-def played_in_order(pool: ProcessPoolExecutor | None, ahead_n: int, play: Callable,
-                    calls: Iterable[tuple]) -> Iterator[tuple]:  # fmt: skip
+def played_in_order(
+    pool: ProcessPoolExecutor | None, ahead_n: int, play: Callable, calls: Iterable[tuple]
+) -> Iterator[tuple]:
     """(args, play(*args)) for each argument tuple of ``calls``, in order. With a pool,
     ``ahead_n`` calls run at once while the caller consumes the one before; calls made but not
     consumed (the caller stopped) are dropped."""
@@ -160,8 +163,11 @@ def played_in_order(pool: ProcessPoolExecutor | None, ahead_n: int, play: Callab
 
 
 def _files(root: Path) -> dict[str, list[int]]:
-    return {p.relative_to(root).as_posix(): [p.stat().st_size, p.stat().st_mtime_ns]
-            for p in sorted(root.rglob("*")) if p.is_file()}  # fmt: skip
+    return {
+        p.relative_to(root).as_posix(): [p.stat().st_size, p.stat().st_mtime_ns]
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
 
 
 def save_checkpoint(staging: Path, where: Path, record: dict) -> None:

@@ -77,6 +77,11 @@ def claim_folder(out: Path, identity: dict) -> None:
     def refuse(old: dict, changed: list[str]) -> str:
         return f"{out} holds episodes made by another run: {identity_difference(old, identity, changed)}; use another --out"
 
-    claim(out, identity, IDENTITY_FILE, refuse=refuse, empty=lambda folder: not EpisodeLog(folder).read(),
-          missing=f"{out} holds episodes but no {IDENTITY_FILE}, so nothing "
-                  "says what produced them; use another --out")  # fmt: skip
+    claim(
+        out,
+        identity,
+        IDENTITY_FILE,
+        refuse=refuse,
+        empty=lambda folder: not EpisodeLog(folder).read(),
+        missing=f"{out} holds episodes but no {IDENTITY_FILE}, so nothing says what produced them; use another --out",
+    )

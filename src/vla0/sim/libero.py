@@ -123,8 +123,9 @@ def expand_suites(suites) -> list[str]:
     return list(dict.fromkeys(x for s in names for x in (pro_suites() if s == PRO else [s])))
 
 
-def work_items(tasks: list[LiberoTask], episodes: int, shard=(0, 1),
-               whole_tasks: bool = True) -> list[tuple[LiberoTask, int]]:  # fmt: skip
+def work_items(
+    tasks: list[LiberoTask], episodes: int, shard=(0, 1), whole_tasks: bool = True
+) -> list[tuple[LiberoTask, int]]:
     """The (task, episode) list in a fixed order. Shard i of n takes every n-th task from i with
     all its episodes, in order (``whole_tasks``, the layout ``tasks``: with the env seeded once per
     task an episode follows the ones before it in that env, so a shard plays each task's history
@@ -246,8 +247,9 @@ class LiberoSim:
         if (task.suite, task.index) not in self._states:
             self._states = {(task.suite, task.index): init_states(task)}  # one task at a time
         state = self._states[(task.suite, task.index)][item.episode]
-        success, steps = run_episode(env, policy, task, state, item.max_steps, self.fast, frames,
-                                     self.seed_every_episode, on_step)  # fmt: skip
+        success, steps = run_episode(
+            env, policy, task, state, item.max_steps, self.fast, frames, self.seed_every_episode, on_step
+        )
         return success, steps, {"task_index": task.index, "instruction": task.instruction, "max_steps": item.max_steps}
 
     def video_name(self, item: WorkItem, success: bool) -> str:
@@ -255,11 +257,19 @@ class LiberoSim:
         return f"{task.suite}/{task.index:02d}_{item.episode:02d}_{'ok' if success else 'fail'}.mp4"
 
 
-def _settings(fast: bool, max_steps: int | None, seed_every_episode: bool, meta: dict | None,
-              cameras: bool = True) -> dict:  # fmt: skip
+def _settings(
+    fast: bool, max_steps: int | None, seed_every_episode: bool, meta: dict | None, cameras: bool = True
+) -> dict:
     """The folder identity: the policy (``meta``) first, then the protocol settings."""
-    settings = {**(meta or {}), "seed": SEED, "seed_every_episode": seed_every_episode, "settle_steps": SETTLE_STEPS,
-                "fast_render": fast, "max_steps": max_steps, "shard_layout": shard_layout(seed_every_episode)}  # fmt: skip
+    settings = {
+        **(meta or {}),
+        "seed": SEED,
+        "seed_every_episode": seed_every_episode,
+        "settle_steps": SETTLE_STEPS,
+        "fast_render": fast,
+        "max_steps": max_steps,
+        "shard_layout": shard_layout(seed_every_episode),
+    }
     if not cameras:  # recorded only when off: folders from before the option keep their identity
         settings["cameras"] = False
     return settings
@@ -304,20 +314,37 @@ def run(
     chosen = resolve_tasks(suites, tasks)
     pairs = work_items(chosen, episodes, shard, whole_tasks=not seed_every_episode)
     if not pairs:
-        print(f"note: shard {shard[0]}/{shard[1]} has nothing to play: a shard plays whole tasks, and "
-              f"there are {len(chosen)}", flush=True)  # fmt: skip
-    items = [WorkItem(t.suite, t.name, e, SEED, max_steps or step_limit(t.suite), (t.suite, t.index), t)
-             for t, e in pairs]  # fmt: skip
+        print(
+            f"note: shard {shard[0]}/{shard[1]} has nothing to play: a shard plays whole tasks, and "
+            f"there are {len(chosen)}",
+            flush=True,
+        )
+    items = [
+        WorkItem(t.suite, t.name, e, SEED, max_steps or step_limit(t.suite), (t.suite, t.index), t) for t, e in pairs
+    ]
     if not cameras and (video or getattr(policy, "cameras", None)):
         raise UserError("this run needs the cameras (videos, or a policy that reads images): give cameras=True")
-    settings = _settings(fast_render, max_steps, seed_every_episode, {**policy_identity(policy), **(meta or {})},
-                         cameras)  # fmt: skip
+    settings = _settings(
+        fast_render, max_steps, seed_every_episode, {**policy_identity(policy), **(meta or {})}, cameras
+    )
     out = Path(out_dir)
     what = f"vla0 eval libero (shard {shard[0]}/{shard[1]})"
     sim = LiberoSim(fast_render, seed_every_episode, env_factory, cameras)
-    return run_episodes(sim, policy, items, out, settings, what=what, video=video, progress=progress,
-                        write=lambda results: write_libero_results(out, results, settings), num_envs=num_envs,
-                        policy_per_env=policy_per_env, video_dir=video_dir, video_episodes=video_episodes)  # fmt: skip
+    return run_episodes(
+        sim,
+        policy,
+        items,
+        out,
+        settings,
+        what=what,
+        video=video,
+        progress=progress,
+        write=lambda results: write_libero_results(out, results, settings),
+        num_envs=num_envs,
+        policy_per_env=policy_per_env,
+        video_dir=video_dir,
+        video_episodes=video_episodes,
+    )
 
 
 # ---------------------------------------------------------------- results
@@ -360,8 +387,13 @@ def write_libero_results(out_dir: str | Path, results: list[EpisodeResult], sett
     """results.json (settings, summary, the paper-layout row, the robustness table of the LIBERO-PRO
     suites (``vla0.sim.libero_pro.robustness``), every episode) and results.md."""
     summary = summarize(results)
-    meta = {"settings": settings, "table": paper_row(summary), "paper": PAPER_ROW,
-            "robustness": robustness(summary), "decode": decode_rates(results)}  # fmt: skip
+    meta = {
+        "settings": settings,
+        "table": paper_row(summary),
+        "paper": PAPER_ROW,
+        "robustness": robustness(summary),
+        "decode": decode_rates(results),
+    }
     summary = write_results(out_dir, results, meta)
     (Path(out_dir) / "results.md").write_text(libero_table(summary, settings))
     return summary
@@ -379,6 +411,8 @@ def _check_mergeable(folder: Path, settings: dict) -> None:
     if settings.get("suite") == "metaworld" or not {"seed", "settle_steps"} <= settings.keys():
         raise UserError(f"{folder} is not a LIBERO output folder (its {RUN_FILE} has no LIBERO settings)")
     if "shard_layout" not in settings and not settings.get("seed_every_episode"):
-        raise UserError(f"{folder} has no shard_layout in its {RUN_FILE}, so its shards may hold single episodes "
-                        "of a task: its episodes may follow other episodes than the protocol's in their env; run "
-                        "it again into a new folder")  # fmt: skip
+        raise UserError(
+            f"{folder} has no shard_layout in its {RUN_FILE}, so its shards may hold single episodes "
+            "of a task: its episodes may follow other episodes than the protocol's in their env; run "
+            "it again into a new folder"
+        )

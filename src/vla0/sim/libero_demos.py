@@ -12,7 +12,8 @@ new one (and the same episode, frame for frame): a dataset is reproducible. Then
 ``rejected_seeds``. A seed whose placement is one of the task's 50 evaluation init states (every
 object within 1 mm, ``matching_init_state``) is not played: it is listed in ``eval_state_seeds``
 with the init state's index, and said so, so no training episode starts where an evaluation
-episode does. ``max_tries`` seeds per task (default 2 * episodes + 10), then UserError.
+episode does. ``max_tries`` seeds per task (default 2 * episodes + 10), then UserError. Playing one
+seed: ``vla0.sim.libero_seeds`` (its names are importable from here too).
 
 Frames: the keys of the ``lerobot/libero`` preset (``vla0.train.dataset.KEY_PRESETS``), so that
 ``vla0 train --data.keys lerobot/libero`` (and ``--preset libero``) reads the dataset as it is:
@@ -48,16 +49,12 @@ processes play seeds ahead; the dataset is the one process's.
 
 from __future__ import annotations
 
-import atexit
 import shutil
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-import numpy as np
-
 from vla0.errors import UserError
-from vla0.keys import IMAGES, STATE
 from vla0.sim import libero_expert
 from vla0.sim.demos import (
     WRITER_THREADS,
@@ -70,25 +67,24 @@ from vla0.sim.demos import (
     simulator_pool,
     unfinished_record,
 )
-from vla0.sim.libero import (
-    ENV_HORIZON,
-    FPS,
-    NOOP,
-    SETTLE_STEPS,
-    env_action,
-    observation,
-    resolve_tasks,
-)
-from vla0.sim.libero_env import (
-    RESOLUTION,
-    LiberoTask,
-    fast_render,
-    init_states,
-    make_env,
-    reset_env,
-    step_limit,
-)
+from vla0.sim.libero import ENV_HORIZON, FPS, NOOP, SETTLE_STEPS, resolve_tasks
+from vla0.sim.libero_env import RESOLUTION, LiberoTask, step_limit
 from vla0.sim.libero_pro import PRO
+from vla0.sim.libero_seeds import (  # noqa: F401  (one seed's names, importable from here too)
+    EVAL_STATE,
+    FAILED,
+    MATCH_TOLERANCE,
+    NOISE_DIMS,
+    OK,
+    ROBOT_JOINTS,
+    Player,
+    matching_init_state,
+    object_columns,
+    place,
+    play_in_worker,
+    play_seed,
+    resize,
+)
 from vla0.sim.metaworld import DEMOS_META_FILE
 from vla0.storage.records import write_record
 
@@ -97,21 +93,20 @@ DEFAULT_IMAGE_SIZE = RESOLUTION
 MIN_IMAGE_SIZE = 16
 DEMO_SEED_START = 0
 CHECKPOINT_EVERY = 5  # episodes between checkpoints: at most this many are played again after a kill
-MATCH_TOLERANCE = 1e-3  # m (rad for hinges): a placement this close to an init state is that state
 REPO_ID = "vla0/libero-demos"
 ROBOT_TYPE = "panda"
-ROBOT_JOINTS = ("robot0_", "gripper0_")  # robosuite's prefixes of the arm's and the gripper's joints
 CHECKPOINTS = "checkpoint"  # OUT.partial/checkpoint
-NOISE_DIMS = slice(0, 3)  # --noise pushes the executed action's translation; rotation and gripper as the expert's
 STATE_NAMES = ["x", "y", "z", "axis_angle1", "axis_angle2", "axis_angle3", "gripper", "gripper"]
 ACTION_NAMES = ["x", "y", "z", "axis_angle1", "axis_angle2", "axis_angle3", "gripper"]
 CAMERAS = {"observation.images.image": "image", "observation.images.image2": "wrist_image"}
-OK, FAILED, EVAL_STATE = "ok", "failed", "eval_state"
 
 
 def features(image_size: int, video: bool) -> dict:
-    image = {"dtype": "video" if video else "image", "shape": (image_size, image_size, 3),
-             "names": ["height", "width", "channel"]}  # fmt: skip
+    image = {
+        "dtype": "video" if video else "image",
+        "shape": (image_size, image_size, 3),
+        "names": ["height", "width", "channel"],
+    }
     out = {key: dict(image) for key in CAMERAS}
     out["observation.state"] = {"dtype": "float32", "shape": (8,), "names": {"motors": STATE_NAMES}}
     out["action"] = {"dtype": "float32", "shape": (7,), "names": {"motors": ACTION_NAMES}}
@@ -135,8 +130,10 @@ def generate_demos(suite: str, tasks: str | Sequence | None, episodes: int, out_
     if not 0 <= noise <= 1:
         raise UserError(f"--noise must be in 0..1 (a fraction of the action's range), got {noise}")
     if not MIN_IMAGE_SIZE <= image_size <= RESOLUTION:
-        raise UserError(f"--image-size must be in {MIN_IMAGE_SIZE}..{RESOLUTION} (LIBERO renders "
-                        f"{RESOLUTION}x{RESOLUTION}; smaller frames are resized from it), got {image_size}")  # fmt: skip
+        raise UserError(
+            f"--image-size must be in {MIN_IMAGE_SIZE}..{RESOLUTION} (LIBERO renders "
+            f"{RESOLUTION}x{RESOLUTION}; smaller frames are resized from it), got {image_size}"
+        )
     if max_tries is not None and max_tries < 1:
         raise UserError(f"--max-tries must be >= 1, got {max_tries}")
     max_tries = max_tries or 2 * episodes + 10
@@ -148,9 +145,18 @@ def generate_demos(suite: str, tasks: str | Sequence | None, episodes: int, out_
     limit = step_limit(suite) if max_steps is None else max_steps
     if not 1 <= limit <= ENV_HORIZON - SETTLE_STEPS:
         raise UserError(f"--max-steps must be in 1..{ENV_HORIZON - SETTLE_STEPS}, got {limit}")
-    settings = {"suite": suite, "tasks": [t.index for t in chosen], "episodes": episodes, "seed_start": seed_start,
-                "image_size": image_size, "video": video, "max_steps": limit, "max_tries": max_tries,
-                "fast_render": fast_render, "repo_id": repo_id}  # fmt: skip
+    settings = {
+        "suite": suite,
+        "tasks": [t.index for t in chosen],
+        "episodes": episodes,
+        "seed_start": seed_start,
+        "image_size": image_size,
+        "video": video,
+        "max_steps": limit,
+        "max_tries": max_tries,
+        "fast_render": fast_render,
+        "repo_id": repo_id,
+    }
     if noise:  # absent when off: the folders recorded before it stay the same settings
         settings["noise"] = noise
     return build_demos(Path(out_dir), settings, "vla0 demos libero",
@@ -172,115 +178,10 @@ def check_expert(tasks: Sequence[LiberoTask]) -> None:
     missing = [t for t, goal in goals.items() if not libero_expert.covered(goal)]
     if missing:
         names = ", ".join(f"{t.suite}[{t.index}] {t.name}" for t in missing)
-        raise UserError(f"the scripted LIBERO expert has no primitive for the goal of {names} "
-                        f"(it covers {', '.join(libero_expert.PRIMITIVES)} goals)")  # fmt: skip
-
-
-# ---------------------------------------------------------------- one seed
-
-
-def object_columns(model) -> list[int]:
-    """Where the objects' positions are in a flattened MuJoCo state ([time, qpos, qvel]): x, y, z
-    of each free joint and the coordinate of each other joint (drawers, doors, knobs), the
-    robot's own joints left out."""
-    import mujoco
-
-    columns = []
-    for j in range(model.njnt):
-        if model.joint_id2name(j).startswith(ROBOT_JOINTS):
-            continue
-        start = 1 + int(model.jnt_qposadr[j])
-        columns += [start, start + 1, start + 2] if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE else [start]
-    return columns
-
-
-def matching_init_state(state: np.ndarray, states: np.ndarray, columns: Sequence[int],
-                        tolerance: float = MATCH_TOLERANCE) -> int | None:  # fmt: skip
-    """The index of the first of ``states`` (a task's init states) whose ``columns`` are all within
-    ``tolerance`` of ``state``'s, or None."""
-    if not len(columns) or len(states) == 0:
-        return None
-    columns = np.asarray(columns)
-    close = np.abs(np.asarray(states)[:, columns] - np.asarray(state)[columns]).max(axis=1) <= tolerance
-    hits = np.flatnonzero(close)
-    return int(hits[0]) if len(hits) else None
-
-
-def place(env, seed: int, fast: bool = False) -> dict:
-    """``env.seed(seed); env.reset()``: the raw observation of the seed's placement."""
-    env.seed(seed)
-    raw = reset_env(env)  # a Ctrl-C in LIBERO's reset stops the run
-    if fast:
-        fast_render(env)  # after every reset: a hard reset makes a new render context
-    return raw
-
-
-def resize(img: np.ndarray, size: int) -> np.ndarray:
-    """An HxWx3 uint8 frame at size x size, resized as the policy resizes (antialiased bilinear)."""
-    if img.shape[:2] == (size, size):
-        return img
-    import torch
-    from torchvision.transforms.v2 import functional as F
-
-    t = F.resize(torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1), [size, size], antialias=True)
-    return t.permute(1, 2, 0).contiguous().numpy()
-
-
-def play_seed(env, task: LiberoTask, seed: int, states: np.ndarray, s: dict) -> tuple:
-    """One demo seed: (outcome, steps, frames, init state index); frames are (agentview, wrist,
-    state, action) of every step of a successful episode, none otherwise."""
-    raw = place(env, seed, s["fast_render"])
-    index = matching_init_state(env.get_sim_state(), states, object_columns(env.sim.model))
-    if index is not None:
-        return EVAL_STATE, 0, [], index
-    for _ in range(SETTLE_STEPS):
-        raw, _, _, _ = env.step(NOOP)
-    expert = libero_expert.LiberoExpert(env)  # looked up here: tests replace it
-    expert.reset()
-    frames, size = [], s["image_size"]
-    noise, rng = s.get("noise", 0.0), np.random.default_rng(seed)  # the seed's own pushes: reproducible
-    for step in range(1, s["max_steps"] + 1):
-        obs = observation(raw, task.instruction)
-        action = env_action(expert.act(raw))
-        frames.append((resize(obs[IMAGES]["image"], size), resize(obs[IMAGES]["wrist_image"], size),
-                       obs[STATE].astype(np.float32), np.asarray(action, dtype=np.float32)))  # fmt: skip
-        if noise:
-            action = np.array(action, dtype=np.float64)
-            action[NOISE_DIMS] = np.clip(action[NOISE_DIMS] + rng.normal(0.0, noise, 3), -1.0, 1.0)
-        raw, _, done, _ = env.step(action)
-        if done or env.check_success():
-            return OK, step, frames, None
-    return FAILED, s["max_steps"], [], None
-
-
-class Player:
-    """Plays seeds, keeping the last task's env (built in seconds); its resets keep the loaded model
-    (``hard_reset=False``: a seed's placement is the same, the reset seconds faster)."""
-
-    def __init__(self):
-        self.task, self.env, self.states = None, None, None
-
-    def play(self, task: LiberoTask, seed: int, s: dict) -> tuple:
-        if task != self.task:
-            self.close()
-            self.env, self.states, self.task = make_env(task, hard_reset=False), init_states(task), task
-        return play_seed(self.env, task, seed, self.states, s)
-
-    def close(self) -> None:
-        if self.env is not None:
-            self.env.close()  # EGL's contexts freed now, not in noisy destructors at exit
-        self.task, self.env, self.states = None, None, None
-
-
-_WORKER: Player | None = None  # a simulator process's own
-
-
-def play_in_worker(task: LiberoTask, seed: int, s: dict) -> tuple:
-    global _WORKER
-    if _WORKER is None:
-        _WORKER = Player()
-        atexit.register(_WORKER.close)
-    return _WORKER.play(task, seed, s)
+        raise UserError(
+            f"the scripted LIBERO expert has no primitive for the goal of {names} "
+            f"(it covers {', '.join(libero_expert.PRIMITIVES)} goals)"
+        )
 
 
 # ---------------------------------------------------------------- the dataset
@@ -318,23 +219,50 @@ def _open(staging: Path, where: Path, settings: dict):
         print(f"starting {staging.parent} over: {why or 'no checkpoint'}", flush=True)
         shutil.rmtree(staging)
     shutil.rmtree(where, ignore_errors=True)
-    dataset = LeRobotDataset.create(s["repo_id"], fps=DATASET_FPS, features=features(s["image_size"], s["video"]),
-                                    root=staging, robot_type=ROBOT_TYPE, use_videos=s["video"],
-                                    image_writer_threads=WRITER_THREADS, video_backend="pyav")  # fmt: skip
-    record = {"suite": s["suite"], "fps": DATASET_FPS, "control_hz": FPS, "image_size": s["image_size"],
-              "render_size": RESOLUTION, "cameras": {"observation.images.image": "agentview, upright",
-                                                     "observation.images.image2": "robot0_eye_in_hand, upright"},
-              "max_steps": s["max_steps"], "settle_steps": SETTLE_STEPS, "settle_action": NOOP,
-              "eval_state_tolerance_m": MATCH_TOLERANCE, "settings": settings, "complete": False,
-              "tasks": {}}  # fmt: skip
+    dataset = LeRobotDataset.create(
+        s["repo_id"],
+        fps=DATASET_FPS,
+        features=features(s["image_size"], s["video"]),
+        root=staging,
+        robot_type=ROBOT_TYPE,
+        use_videos=s["video"],
+        image_writer_threads=WRITER_THREADS,
+        video_backend="pyav",
+    )
+    record = {
+        "suite": s["suite"],
+        "fps": DATASET_FPS,
+        "control_hz": FPS,
+        "image_size": s["image_size"],
+        "render_size": RESOLUTION,
+        "cameras": {
+            "observation.images.image": "agentview, upright",
+            "observation.images.image2": "robot0_eye_in_hand, upright",
+        },
+        "max_steps": s["max_steps"],
+        "settle_steps": SETTLE_STEPS,
+        "settle_action": NOOP,
+        "eval_state_tolerance_m": MATCH_TOLERANCE,
+        "settings": settings,
+        "complete": False,
+        "tasks": {},
+    }
     write_record(staging / DEMOS_META_FILE, record)
     return dataset, record
 
 
 def _entry(task: LiberoTask) -> dict:
-    return {"suite": task.suite, "task_index": task.index, "bddl": Path(task.bddl_file).name,
-            "instruction": task.instruction, "seeds": [], "episode_index": [], "steps": [], "rejected_seeds": [],
-            "eval_state_seeds": []}  # fmt: skip
+    return {
+        "suite": task.suite,
+        "task_index": task.index,
+        "bddl": Path(task.bddl_file).name,
+        "instruction": task.instruction,
+        "seeds": [],
+        "episode_index": [],
+        "steps": [],
+        "rejected_seeds": [],
+        "eval_state_seeds": [],
+    }
 
 
 def _next_seed(entry: dict, seed_start: int) -> int:
@@ -366,8 +294,11 @@ def _record(tasks: list[LiberoTask], staging: Path, settings: dict, progress: bo
                     for (_, seed, _), (outcome, steps, frames, index) in played:
                         if outcome == EVAL_STATE:
                             entry["eval_state_seeds"].append([seed, index])
-                            tqdm.write(f"seed {seed} of {task.suite}[{task.index}] places the objects as its "
-                                       f"evaluation init state {index}: not played", file=sys.stderr)  # fmt: skip
+                            tqdm.write(
+                                f"seed {seed} of {task.suite}[{task.index}] places the objects as its "
+                                f"evaluation init state {index}: not played",
+                                file=sys.stderr,
+                            )
                             continue
                         if outcome == FAILED:
                             entry["rejected_seeds"].append(seed)
@@ -375,9 +306,15 @@ def _record(tasks: list[LiberoTask], staging: Path, settings: dict, progress: bo
                             continue
                         saving = True
                         for agent, wrist, state, action in frames:
-                            dataset.add_frame({"observation.images.image": agent, "observation.images.image2": wrist,
-                                               "observation.state": state, "action": action,
-                                               "task": task.instruction})  # fmt: skip
+                            dataset.add_frame(
+                                {
+                                    "observation.images.image": agent,
+                                    "observation.images.image2": wrist,
+                                    "observation.state": state,
+                                    "action": action,
+                                    "task": task.instruction,
+                                }
+                            )
                         dataset.save_episode()
                         entry["episode_index"].append(dataset.meta.total_episodes - 1)
                         entry["seeds"].append(seed)
@@ -394,9 +331,11 @@ def _record(tasks: list[LiberoTask], staging: Path, settings: dict, progress: bo
                 finally:
                     played.close()
                 if len(entry["seeds"]) < episodes:
-                    raise UserError(f"the expert solved only {len(entry['seeds'])} of {s['max_tries']} seeds of "
-                                    f"{task.suite}[{task.index}] {task.name} (wanted {episodes}); the unfinished "
-                                    f"dataset is in {staging}, listed in {DEMOS_META_FILE}")  # fmt: skip
+                    raise UserError(
+                        f"the expert solved only {len(entry['seeds'])} of {s['max_tries']} seeds of "
+                        f"{task.suite}[{task.index}] {task.name} (wanted {episodes}); the unfinished "
+                        f"dataset is in {staging}, listed in {DEMOS_META_FILE}"
+                    )
     finally:
         if pool is not None:
             pool.shutdown(cancel_futures=True)

@@ -113,8 +113,10 @@ def suite_tasks(suite: str) -> list[LiberoTask]:
     bench = _benchmark(suite)
     base = split_suite(suite)[0] == suite
     instructions = [t.language for t in bench.tasks] if base else _perturbed_instructions(suite)
-    return [LiberoTask(suite, i, t.name, instructions[i], bench.get_task_bddl_file_path(i))
-            for i, t in enumerate(bench.tasks)]  # fmt: skip
+    return [
+        LiberoTask(suite, i, t.name, instructions[i], bench.get_task_bddl_file_path(i))
+        for i, t in enumerate(bench.tasks)
+    ]
 
 
 def step_limit(suite: str) -> int:
@@ -137,8 +139,11 @@ def check_suite(suite: str) -> None:
     pro = f"{PRO} (the four paper suites and their {', '.join(PRO_PERTURBATIONS)})"
     valid = f"valid: {', '.join(valid_suites())}, or {pro}"
     if suite in import_libero().get_benchmark_dict():
-        why = ("it ships no BDDL files or init states for it" if suite in perturbation_suites() else
-               "it is not a suite of the paper's table or a LIBERO-PRO perturbation of one")  # fmt: skip
+        why = (
+            "it ships no BDDL files or init states for it"
+            if suite in perturbation_suites()
+            else "it is not a suite of the paper's table or a LIBERO-PRO perturbation of one"
+        )
         raise UserError(f"LIBERO suite {suite!r} is registered by the installed LIBERO package, but {why}; {valid}")
     raise UserError(f"unknown LIBERO suite {suite!r}; {valid}")
 
@@ -212,10 +217,12 @@ def make_env(task: LiberoTask, cameras: bool = True, hard_reset: bool = True):
     from libero.libero.envs.env_wrapper import ControlEnv
 
     if not cameras:
-        return ControlEnv(bddl_file_name=task.bddl_file, has_offscreen_renderer=False, use_camera_obs=False,
-                          hard_reset=hard_reset)  # fmt: skip
-    return OffScreenRenderEnv(bddl_file_name=task.bddl_file, camera_heights=RESOLUTION, camera_widths=RESOLUTION,
-                              hard_reset=hard_reset)  # fmt: skip
+        return ControlEnv(
+            bddl_file_name=task.bddl_file, has_offscreen_renderer=False, use_camera_obs=False, hard_reset=hard_reset
+        )
+    return OffScreenRenderEnv(
+        bddl_file_name=task.bddl_file, camera_heights=RESOLUTION, camera_widths=RESOLUTION, hard_reset=hard_reset
+    )
 
 
 def reset_env(env):

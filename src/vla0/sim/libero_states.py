@@ -35,8 +35,12 @@ def _official_states(source: Path):
     else:
         read = lambda s, n: (source / member.format(s, n)).read_bytes()
     # the files name numpy 1's module paths; numpy 2 keeps the same objects under numpy._core
-    allowed = [(_reconstruct, "numpy.core.multiarray._reconstruct"), np.ndarray, (np.dtype, "numpy.dtype"),
-               type(np.dtype(np.float64))]  # fmt: skip
+    allowed = [
+        (_reconstruct, "numpy.core.multiarray._reconstruct"),
+        np.ndarray,
+        (np.dtype, "numpy.dtype"),
+        type(np.dtype(np.float64)),
+    ]
 
     def load(s, n):
         with torch.serialization.safe_globals(allowed):

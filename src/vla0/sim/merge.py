@@ -40,8 +40,12 @@ def read_settings(folder: str | Path) -> dict:
     return settings
 
 
-def merge_folders(dirs: Sequence[str | Path], out_dir: str | Path, write: Callable[[Path, list, dict], Any],
-                  check: Callable[[Path, dict], None] | None = None) -> Any:  # fmt: skip
+def merge_folders(
+    dirs: Sequence[str | Path],
+    out_dir: str | Path,
+    write: Callable[[Path, list, dict], Any],
+    check: Callable[[Path, dict], None] | None = None,
+) -> Any:
     """Check ``dirs`` (``check(folder, settings)`` adds the simulator's own), write their episodes
     and ``run.json`` into the new folder ``out_dir``; return ``write(out, results, settings)``."""
     if not dirs:
@@ -59,8 +63,10 @@ def merge_folders(dirs: Sequence[str | Path], out_dir: str | Path, write: Callab
             raise UserError(f"{folder} was run with other settings than {first}: {diff}")
         for r in EpisodeLog(folder).read():
             if r.key in source:
-                raise UserError(f"{source[r.key]} and {folder} both hold {r.suite} {r.task} episode {r.episode}: "
-                                "each episode must come from one folder (was a shard given twice?)")  # fmt: skip
+                raise UserError(
+                    f"{source[r.key]} and {folder} both hold {r.suite} {r.task} episode {r.episode}: "
+                    "each episode must come from one folder (was a shard given twice?)"
+                )
             source[r.key], combined[r.key] = folder, _relocate_video(r, folder, out)
     with FolderLock(out, "vla0 eval merge"):
         refuse_results(out)  # again, now that no other process can write it
@@ -73,8 +79,10 @@ def merge_folders(dirs: Sequence[str | Path], out_dir: str | Path, write: Callab
 def refuse_results(out: Path) -> None:
     held = [name for name in RESULT_FILES if (out / name).exists()]
     if held:
-        raise UserError(f"{out} already holds results ({', '.join(held)}); merge writes only into a new folder: "
-                        "give another --out (nothing was changed there)")  # fmt: skip
+        raise UserError(
+            f"{out} already holds results ({', '.join(held)}); merge writes only into a new folder: "
+            "give another --out (nothing was changed there)"
+        )
 
 
 def _relocate_video(r: EpisodeResult, folder: Path, out: Path) -> EpisodeResult:

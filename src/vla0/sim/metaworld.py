@@ -97,8 +97,10 @@ def load_demos_meta(dataset_dir: str | Path) -> dict:
         raise UserError(f"{dataset_dir} is not a vla0 Meta-World demo dataset (no {DEMOS_META_FILE}){hint}")
     record = read_record(path, fix="the dataset folder is damaged")
     if record.get("complete") is False:  # datasets of older versions have no such field: finished
-        raise UserError(f"{dataset_dir} is an unfinished demo dataset (complete: false in {DEMOS_META_FILE}): "
-                        "rerun the `vla0 demos` command that made it")  # fmt: skip
+        raise UserError(
+            f"{dataset_dir} is an unfinished demo dataset (complete: false in {DEMOS_META_FILE}): "
+            "rerun the `vla0 demos` command that made it"
+        )
     return record
 
 
@@ -182,16 +184,20 @@ class MetaWorldSim:
         self.image_size, self.cameras, self.full_state = image_size, tuple(cameras), full_state
 
     def make_env(self, item: WorkItem) -> MetaWorldEnv:
-        return MetaWorldEnv(item.task, item.seed, image_size=self.image_size, cameras=self.cameras,
-                            full_state=self.full_state)  # fmt: skip
+        return MetaWorldEnv(
+            item.task, item.seed, image_size=self.image_size, cameras=self.cameras, full_state=self.full_state
+        )
 
     def play(self, env: MetaWorldEnv, policy, item: WorkItem, on_step, frames):
         success, steps, pairs = rollout(policy, env, item.max_steps, record=frames is not None, on_step=on_step)
         if frames is not None:
             frames += [np.concatenate([obs[IMAGES][c] for c in self.cameras], axis=1) for obs, _ in pairs]
             frames.append(np.concatenate(list(env.render().values()), axis=1))  # the final state
-        extra = {"instruction": INSTRUCTIONS[item.task], "max_steps": item.max_steps,
-                 "min_target_distance": env.min_target_distance}  # fmt: skip
+        extra = {
+            "instruction": INSTRUCTIONS[item.task],
+            "max_steps": item.max_steps,
+            "min_target_distance": env.min_target_distance,
+        }
         return success, steps, extra
 
     def video_name(self, item: WorkItem, success: bool) -> str:
@@ -241,19 +247,40 @@ def run(policy, tasks: str | Sequence[str], episodes: int, seeds: Sequence[int] 
     name = policy_identity(policy if is_factory else probe)
     if is_factory:
         name.update({k: v for k, v in policy_identity(probe).items() if k != "policy"})
-    identity = {**name, **(meta or {}), "suite": SUITE, "max_steps": max_steps,
-                "image_size": image_size if cameras else None, "cameras": list(cameras),
-                "state": "full" if full_state else "proprio",  # and the seeds: shards or resumes of another
-                "seed_start": seeds[0] if seeds else None}  # --seed-start are refused  # fmt: skip
+    identity = {
+        **name,
+        **(meta or {}),
+        "suite": SUITE,
+        "max_steps": max_steps,
+        "image_size": image_size if cameras else None,
+        "cameras": list(cameras),
+        "state": "full" if full_state else "proprio",
+        "seed_start": seeds[0] if seeds else None,  # the seeds: shards, resumes of another --seed-start are refused
+    }
     i, n = check_shard(shard)
-    items = [WorkItem(SUITE, task, episode, seed, max_steps, (task, seed))
-             for task in tasks for episode, seed in enumerate(seeds)][i::n]  # fmt: skip
+    items = [
+        WorkItem(SUITE, task, episode, seed, max_steps, (task, seed))
+        for task in tasks
+        for episode, seed in enumerate(seeds)
+    ][i::n]
 
     what = "vla0 eval metaworld" + (f" (shard {i}/{n})" if n > 1 else "")
     write = lambda results: write_metaworld_results(out_dir, results, identity)
-    return run_episodes(MetaWorldSim(image_size, render_cameras, full_state), policy, items, out_dir, identity,
-                        what=what, write=write, video=video, video_dir=video_dir, progress=progress,
-                        num_envs=num_envs, video_episodes=video_episodes, policy_per_env=policy_per_env)  # fmt: skip
+    return run_episodes(
+        MetaWorldSim(image_size, render_cameras, full_state),
+        policy,
+        items,
+        out_dir,
+        identity,
+        what=what,
+        write=write,
+        video=video,
+        video_dir=video_dir,
+        progress=progress,
+        num_envs=num_envs,
+        video_episodes=video_episodes,
+        policy_per_env=policy_per_env,
+    )
 
 
 def write_metaworld_results(out_dir: str | Path, results: list, identity: dict) -> dict:

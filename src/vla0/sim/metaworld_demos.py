@@ -95,13 +95,23 @@ def generate_demos(tasks: str | Sequence[str], episodes: int, out_dir: str | Pat
     check_max_steps(max_steps)
     check_image_size(image_size)
     if not DEMO_SEED_START <= seed_start <= EVAL_SEED_START - episodes:  # demos never play an evaluation seed
-        raise UserError(f"--seed-start must be in {DEMO_SEED_START}..{EVAL_SEED_START - episodes} for {episodes} "
-                        f"episodes: seeds from {EVAL_SEED_START} up are the evaluation's, got {seed_start}")  # fmt: skip
+        raise UserError(
+            f"--seed-start must be in {DEMO_SEED_START}..{EVAL_SEED_START - episodes} for {episodes} "
+            f"episodes: seeds from {EVAL_SEED_START} up are the evaluation's, got {seed_start}"
+        )
     max_tries = max_tries or 2 * episodes + 10
     out = Path(out_dir)
-    settings = {"tasks": tasks, "episodes": episodes, "seed_start": seed_start, "image_size": image_size,
-                "cameras": list(cameras), "video": video, "max_steps": max_steps, "max_tries": max_tries,
-                "repo_id": repo_id}  # fmt: skip
+    settings = {
+        "tasks": tasks,
+        "episodes": episodes,
+        "seed_start": seed_start,
+        "image_size": image_size,
+        "cameras": list(cameras),
+        "video": video,
+        "max_steps": max_steps,
+        "max_tries": max_tries,
+        "repo_id": repo_id,
+    }
     return build_demos(out, settings, "vla0 demos metaworld",
                        lambda staging: _record_demos(tasks, episodes, staging, settings, progress, num_envs))
 
@@ -135,12 +145,27 @@ def _record_demos(tasks: list[str], episodes: int, staging: Path, settings: dict
         shutil.rmtree(staging)
     s = settings
     image_size, cameras, max_steps, max_tries = s["image_size"], s["cameras"], s["max_steps"], s["max_tries"]
-    dataset = LeRobotDataset.create(s["repo_id"], fps=FPS, features=_features(cameras, image_size, s["video"]),
-                                    root=staging, robot_type="sawyer", use_videos=s["video"],
-                                    image_writer_threads=WRITER_THREADS, video_backend="pyav")  # fmt: skip
-    record = {"suite": SUITE, "fps": FPS, "image_size": image_size, "cameras": list(cameras),
-              "max_steps": max_steps, "eval_seed_start": EVAL_SEED_START, "settings": settings,
-              "complete": False, "tasks": {}}  # fmt: skip
+    dataset = LeRobotDataset.create(
+        s["repo_id"],
+        fps=FPS,
+        features=_features(cameras, image_size, s["video"]),
+        root=staging,
+        robot_type="sawyer",
+        use_videos=s["video"],
+        image_writer_threads=WRITER_THREADS,
+        video_backend="pyav",
+    )
+    record = {
+        "suite": SUITE,
+        "fps": FPS,
+        "image_size": image_size,
+        "cameras": list(cameras),
+        "max_steps": max_steps,
+        "eval_seed_start": EVAL_SEED_START,
+        "settings": settings,
+        "complete": False,
+        "tasks": {},
+    }
     write_record(staging / DEMOS_META_FILE, record)
     bar = tqdm(total=len(tasks) * episodes, desc="demos", unit="ep", disable=not progress)
     seed_start = s["seed_start"]
@@ -163,10 +188,15 @@ def _record_demos(tasks: list[str], episodes: int, staging: Path, settings: dict
                         continue
                     for obs, action in frames:
                         frame = {f"observation.images.{c}": obs[IMAGES][c] for c in cameras}
-                        frame.update({"observation.state": obs[STATE],
-                                      "observation.environment_state": obs[RAW_OBS].astype(np.float32),
-                                      "action": action.astype(np.float32), "seed": np.array([seed], dtype=np.int64),
-                                      "task": obs[INSTRUCTION]})  # fmt: skip
+                        frame.update(
+                            {
+                                "observation.state": obs[STATE],
+                                "observation.environment_state": obs[RAW_OBS].astype(np.float32),
+                                "action": action.astype(np.float32),
+                                "seed": np.array([seed], dtype=np.int64),
+                                "task": obs[INSTRUCTION],
+                            }
+                        )
                         dataset.add_frame(frame)
                     dataset.save_episode()
                     entry["episode_index"].append(dataset.meta.total_episodes - 1)

@@ -154,8 +154,9 @@ class _Renderer:
         import mujoco
 
         self.camera.fixedcamid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
-        mujoco.mjv_updateScene(self.model, data, self.option, None, self.camera, mujoco.mjtCatBit.mjCAT_ALL.value,
-                               self.scene)  # fmt: skip
+        mujoco.mjv_updateScene(
+            self.model, data, self.option, None, self.camera, mujoco.mjtCatBit.mjCAT_ALL.value, self.scene
+        )
         self.gl.make_current()
         mujoco.mjr_render(self.rect, self.scene, self.context)
         out = np.empty((self.size, self.size, 3), dtype=np.uint8)

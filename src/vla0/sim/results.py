@@ -72,8 +72,10 @@ class EpisodeLog:
         try:
             record = json.loads(line)
         except (json.JSONDecodeError, UnicodeDecodeError):
-            raise UserError(f"{self.path} line {number} is not JSON ({line[:60]!r}); only the last line may be "
-                            "torn by a kill: repair or delete that line") from None  # fmt: skip
+            raise UserError(
+                f"{self.path} line {number} is not JSON ({line[:60]!r}); only the last line may be "
+                "torn by a kill: repair or delete that line"
+            ) from None
         try:
             return EpisodeResult(**record)
         except TypeError as e:

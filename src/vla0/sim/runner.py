@@ -75,13 +75,20 @@ def run_episodes(sim: Simulator, policy, items: Sequence[WorkItem], out_dir: str
         for item in items:
             done = finished.get(item.key)
             if done is not None and done.seed != item.seed:
-                raise UserError(f"{out} already holds {item.task} episode {item.episode} with seed {done.seed}, "
-                                f"not {item.seed}; use another --out")  # fmt: skip
+                raise UserError(
+                    f"{out} already holds {item.task} episode {item.episode} with seed {done.seed}, "
+                    f"not {item.seed}; use another --out"
+                )
             if done is None:
                 todo.append(item)
         print(f"{what}: {len(items)} episodes, {len(items) - len(todo)} already done in {out}", flush=True)
-        bar = tqdm(total=sum(i.max_steps for i in todo), desc=what.removeprefix("vla0 "), unit="step",
-                   disable=not progress, dynamic_ncols=True)  # fmt: skip
+        bar = tqdm(
+            total=sum(i.max_steps for i in todo),
+            desc=what.removeprefix("vla0 "),
+            unit="step",
+            disable=not progress,
+            dynamic_ncols=True,
+        )
         per_task = isinstance(policy, type) or not hasattr(policy, "act")  # a class is a factory too
 
         def record(item, success, steps, extra, seconds, counts, video_path):
@@ -118,8 +125,11 @@ def asked_results(out: Path, items: Sequence[WorkItem], logged: Sequence[Episode
     results = [by_key[item.key] for item in items if item.key in by_key]
     others = len(by_key) - len(results)
     if others:
-        print(f"{out} also holds {others} episodes this run did not ask for: results.json counts the "
-              f"{len(results)} asked ({EPISODES_FILE} keeps all)", flush=True)  # fmt: skip
+        print(
+            f"{out} also holds {others} episodes this run did not ask for: results.json counts the "
+            f"{len(results)} asked ({EPISODES_FILE} keeps all)",
+            flush=True,
+        )
     return results
 
 

@@ -12,8 +12,10 @@ from collections.abc import Mapping
 from vla0.errors import UserError
 
 # the launchers whose environment says which shard a process is: (rank variable, count variable, name)
-SHARD_LAUNCHERS = (("RANK", "WORLD_SIZE", "torchrun"),
-                   ("SLURM_ARRAY_TASK_ID", "SLURM_ARRAY_TASK_COUNT", "a SLURM job array"))  # fmt: skip
+SHARD_LAUNCHERS = (
+    ("RANK", "WORLD_SIZE", "torchrun"),
+    ("SLURM_ARRAY_TASK_ID", "SLURM_ARRAY_TASK_COUNT", "a SLURM job array"),
+)
 
 
 def is_shard(i: int, n: int) -> bool:
@@ -54,8 +56,10 @@ def resolve_shard(text: str | None, environ: Mapping[str, str] = os.environ) -> 
             if rank.startswith("SLURM"):
                 i -= int(environ.get("SLURM_ARRAY_TASK_MIN", 0))
         except ValueError:
-            raise UserError(f"{rank}={environ[rank]!r} and {count}={environ[count]!r} are not a shard (integers "
-                            "expected); give --shard i/n") from None  # fmt: skip
+            raise UserError(
+                f"{rank}={environ[rank]!r} and {count}={environ[count]!r} are not a shard (integers "
+                "expected); give --shard i/n"
+            ) from None
         if not is_shard(i, n):
             raise UserError(f"{rank}/{count} give shard {i}/{n}, not i/n with 0 <= i < n; give --shard i/n")
         found.append(((i, n), f"{rank}/{count} ({name})"))

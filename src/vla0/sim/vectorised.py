@@ -113,16 +113,19 @@ def play_vectorised(sim: Simulator, policy, todo: Sequence[WorkItem], num_envs: 
         try:
             pickle.dumps(policy)
         except Exception:
-            raise UserError(f"--num-envs: the policy {type(policy).__name__} cannot be sent to simulator processes; "
-                            "give a picklable policy or a task -> policy factory") from None  # fmt: skip
+            raise UserError(
+                f"--num-envs: the policy {type(policy).__name__} cannot be sent to simulator processes; "
+                "give a picklable policy or a task -> policy factory"
+            ) from None
     units = work_units(todo, bool(getattr(sim, "independent_episodes", False)))
     ctx = multiprocessing.get_context("spawn")  # no fork: EGL contexts and torch threads do not survive it
     slots: list[_Slot] = []
     try:
         for _ in range(min(num_envs, len(units))):
             here, there = ctx.Pipe()
-            process = ctx.Process(target=_worker, args=(there, sim, None if model else policy, videos, threads),
-                                  daemon=True)  # fmt: skip
+            process = ctx.Process(
+                target=_worker, args=(there, sim, None if model else policy, videos, threads), daemon=True
+            )
             process.start()
             there.close()
             stream = EpisodeStream(policy.ensembler.config) if model else None
@@ -167,8 +170,10 @@ def _receive(slot: _Slot, record, bar) -> None:
     try:
         message = slot.conn.recv()
     except EOFError:
-        raise RuntimeError(f"the simulator process playing {slot.item.task} episode {slot.item.episode} died "
-                           f"(exit code {slot.process.exitcode})") from None  # fmt: skip
+        raise RuntimeError(
+            f"the simulator process playing {slot.item.task} episode {slot.item.episode} died "
+            f"(exit code {slot.process.exitcode})"
+        ) from None
     kind = message[0]
     if kind == "reset":
         slot.stream.reset()

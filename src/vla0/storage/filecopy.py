@@ -20,9 +20,11 @@ import stat
 from pathlib import Path
 
 LINKED, REFLINKED, COPIED = "hard-linked", "reflinked", "copied"
-LINK_RISK = ("hard links share one file with the original, so an in-place save into either folder would rewrite both; "
-             "the linked files are made read-only (the originals too, and root ignores that): save into another "
-             "folder")  # fmt: skip
+LINK_RISK = (
+    "hard links share one file with the original, so an in-place save into either folder would rewrite both; "
+    "the linked files are made read-only (the originals too, and root ignores that): save into another "
+    "folder"
+)
 
 
 def place(src: Path, dst: Path, link: bool = False) -> str:

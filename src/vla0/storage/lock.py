@@ -54,13 +54,20 @@ class FolderLock:
             if e.errno not in NO_LOCKS:
                 raise
             # The folder is still usable; refusing would leave such a cluster no way to train at all.
-            print(f"warning: cannot lock {self.folder}: its filesystem ({filesystem_of(self.folder)}) has no file "
-                  f"locks ({errno.errorcode[e.errno]}); going on without the one-writer check, so start no "
-                  "second run on this folder", file=sys.stderr)  # fmt: skip
+            print(
+                f"warning: cannot lock {self.folder}: its filesystem ({filesystem_of(self.folder)}) has no file "
+                f"locks ({errno.errorcode[e.errno]}); going on without the one-writer check, so start no "
+                "second run on this folder",
+                file=sys.stderr,
+            )
             return self
         os.ftruncate(fd, 0)
-        os.write(fd, json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "what": self.what,
-                                 "command": " ".join(sys.argv)}).encode())  # fmt: skip
+        os.write(
+            fd,
+            json.dumps(
+                {"pid": os.getpid(), "host": socket.gethostname(), "what": self.what, "command": " ".join(sys.argv)}
+            ).encode(),
+        )
         os.fsync(fd)
         self._fd = fd
         return self

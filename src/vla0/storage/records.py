@@ -20,8 +20,7 @@ from pathlib import Path
 from vla0.errors import UserError
 
 
-def read_json(path: Path, fix: str | None = None, *, need_object: bool = False,
-              unreadable: str = "is not valid JSON"):  # fmt: skip
+def read_json(path: Path, fix: str | None = None, *, need_object: bool = False, unreadable: str = "is not valid JSON"):
     """The JSON value in ``path``, or one line naming the file: ``PATH is not valid JSON: ERROR``, or
     with ``fix`` ``PATH is not valid JSON (ERROR): FIX``; with ``need_object`` anything but an object
     is ``PATH must hold a JSON object, got list`` (``: FIX``). ``unreadable`` words the first."""

@@ -56,8 +56,7 @@ VISION = dict(
 )
 
 # config.json's special-token ids (the Qwen2 tokenizer gives the same ids to these tokens).
-TOKEN_IDS = dict(image_token_id=151655, video_token_id=151656, vision_start_token_id=151652,
-                 vision_end_token_id=151653)  # fmt: skip
+TOKEN_IDS = dict(image_token_id=151655, video_token_id=151656, vision_start_token_id=151652, vision_end_token_id=151653)
 
 # preprocessor_config.json (image_processor_type Qwen2VLImageProcessor); the mean/std are CLIP's.
 IMAGE_PROCESSOR = dict(
@@ -92,19 +91,23 @@ def expected_parameters(num_hidden_layers: int = TEXT["num_hidden_layers"]) -> d
     v, t = VISION, TEXT
     vh, vi = v["hidden_size"], v["intermediate_size"]
     patch = v["in_channels"] * v["temporal_patch_size"] * v["patch_size"] ** 2 * vh  # Conv3d, no bias
-    block = (2 * vh  # two RMSNorms
-             + vh * 3 * vh + 3 * vh  # qkv (with bias)
-             + vh * vh + vh  # attention output
-             + 2 * (vh * vi + vi) + vi * vh + vh)  # gated MLP (with biases)  # fmt: skip
+    block = (
+        2 * vh  # two RMSNorms
+        + (vh * 3 * vh + 3 * vh)  # qkv (with bias)
+        + (vh * vh + vh)  # attention output
+        + (2 * (vh * vi + vi) + vi * vh + vh)  # gated MLP (with biases)
+    )
     merged = vh * v["spatial_merge_size"] ** 2  # 2x2 neighbouring patches concatenated
     merger = vh + merged * merged + merged + merged * v["out_hidden_size"] + v["out_hidden_size"]
     h, i = t["hidden_size"], t["intermediate_size"]
     kv = t["num_key_value_heads"] * (h // t["num_attention_heads"])
-    layer = (h * h + h  # q (with bias)
-             + 2 * (h * kv + kv)  # k, v (with bias)
-             + h * h  # o (no bias)
-             + 3 * h * i  # gate, up, down (no bias)
-             + 2 * h)  # two RMSNorms  # fmt: skip
+    layer = (
+        (h * h + h)  # q (with bias)
+        + 2 * (h * kv + kv)  # k, v (with bias)
+        + h * h  # o (no bias)
+        + 3 * h * i  # gate, up, down (no bias)
+        + 2 * h  # two RMSNorms
+    )
     parts = {
         "vision": patch + v["depth"] * block + merger,
         "embedding": t["vocab_size"] * h,  # tied: also the output layer
@@ -161,7 +164,10 @@ def build_qwen25_vl_3b_processor(tokenizer=None):
     ip = IMAGE_PROCESSOR
     processor.image_processor = Qwen2VLImageProcessor(
         size={"shortest_edge": ip["min_pixels"], "longest_edge": ip["max_pixels"]},
-        patch_size=ip["patch_size"], temporal_patch_size=ip["temporal_patch_size"], merge_size=ip["merge_size"],
-        image_mean=ip["image_mean"], image_std=ip["image_std"],
-    )  # fmt: skip
+        patch_size=ip["patch_size"],
+        temporal_patch_size=ip["temporal_patch_size"],
+        merge_size=ip["merge_size"],
+        image_mean=ip["image_mean"],
+        image_std=ip["image_std"],
+    )
     return processor

@@ -95,8 +95,14 @@ def build_tiny_model(config: TinyModelConfig | None = None, tokenizer=None):
         if cfg.vocab_size:
             rows = padded_rows(tokenizer)
     mrope = mrope_section(cfg.hidden_size // cfg.num_heads)
-    text_config = text_sizes(cfg, rows, bos=ids["<|endoftext|>"], eos=ids["<|im_end|>"], pad=ids["<|endoftext|>"],
-                             rope_parameters={"rope_type": "default", "rope_theta": 1000000.0, "mrope_section": mrope})  # fmt: skip
+    text_config = text_sizes(
+        cfg,
+        rows,
+        bos=ids["<|endoftext|>"],
+        eos=ids["<|im_end|>"],
+        pad=ids["<|endoftext|>"],
+        rope_parameters={"rope_type": "default", "rope_theta": 1000000.0, "mrope_section": mrope},
+    )
     vision_config = dict(
         **qwen_vision_sizes(cfg),
         fullatt_block_indexes=[cfg.vision_depth - 1],
@@ -105,10 +111,17 @@ def build_tiny_model(config: TinyModelConfig | None = None, tokenizer=None):
         spatial_merge_size=2,
         temporal_patch_size=2,
     )
-    config = Qwen2_5_VLConfig(text_config=text_config, vision_config=vision_config, tie_word_embeddings=True,
-                              **qwen_vision_token_ids(ids))  # fmt: skip
-    return seeded_model(Qwen2_5_VLForConditionalGeneration, config, cfg.seed, eos=ids["<|im_end|>"],
-                        pad=ids["<|endoftext|>"], bos=ids["<|endoftext|>"])  # fmt: skip
+    config = Qwen2_5_VLConfig(
+        text_config=text_config, vision_config=vision_config, tie_word_embeddings=True, **qwen_vision_token_ids(ids)
+    )
+    return seeded_model(
+        Qwen2_5_VLForConditionalGeneration,
+        config,
+        cfg.seed,
+        eos=ids["<|im_end|>"],
+        pad=ids["<|endoftext|>"],
+        bos=ids["<|endoftext|>"],
+    )
 
 
 def build_tiny_qwen2_5_vl(cfg: TinyModelConfig):

@@ -17,14 +17,31 @@ from pathlib import Path
 
 # The Qwen2.5 special tokens, in the order that gives them ids 151643..151664.
 QWEN_SPECIAL_TOKENS = [
-    "<|endoftext|>", "<|im_start|>", "<|im_end|>", "<|object_ref_start|>", "<|object_ref_end|>",
-    "<|box_start|>", "<|box_end|>", "<|quad_start|>", "<|quad_end|>", "<|vision_start|>",
-    "<|vision_end|>", "<|vision_pad|>", "<|image_pad|>", "<|video_pad|>",
-]  # fmt: skip
+    "<|endoftext|>",
+    "<|im_start|>",
+    "<|im_end|>",
+    "<|object_ref_start|>",
+    "<|object_ref_end|>",
+    "<|box_start|>",
+    "<|box_end|>",
+    "<|quad_start|>",
+    "<|quad_end|>",
+    "<|vision_start|>",
+    "<|vision_end|>",
+    "<|vision_pad|>",
+    "<|image_pad|>",
+    "<|video_pad|>",
+]
 QWEN_PLAIN_ADDED_TOKENS = [
-    "<tool_call>", "</tool_call>", "<|fim_prefix|>", "<|fim_middle|>", "<|fim_suffix|>",
-    "<|fim_pad|>", "<|repo_name|>", "<|file_sep|>",
-]  # fmt: skip
+    "<tool_call>",
+    "</tool_call>",
+    "<|fim_prefix|>",
+    "<|fim_middle|>",
+    "<|fim_suffix|>",
+    "<|fim_pad|>",
+    "<|repo_name|>",
+    "<|file_sep|>",
+]
 QWEN_VOCAB_ROWS = 151936  # the real model's embedding rows (padded past the tokenizer)
 
 # Qwen2-VL / Qwen2.5-VL chat template, as published with the Instruct models.
@@ -104,25 +121,34 @@ def build_small_tokenizer(vocab_size: int):
     from transformers.models.qwen2.tokenization_qwen2 import PRETOKENIZE_REGEX
 
     bpe = Tokenizer(models.BPE())
-    bpe.pre_tokenizer = pre_tokenizers.Sequence([
-        pre_tokenizers.Split(Regex(PRETOKENIZE_REGEX), behavior="isolated"),
-        pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=False),
-    ])  # fmt: skip
+    bpe.pre_tokenizer = pre_tokenizers.Sequence(
+        [
+            pre_tokenizers.Split(Regex(PRETOKENIZE_REGEX), behavior="isolated"),
+            pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=False),
+        ]
+    )
     bpe.decoder = decoders.ByteLevel()
     n_added = len(QWEN_SPECIAL_TOKENS) + len(QWEN_PLAIN_ADDED_TOKENS)
-    trainer = trainers.BpeTrainer(vocab_size=vocab_size - n_added, show_progress=False,
-                                  initial_alphabet=pre_tokenizers.ByteLevel.alphabet())  # fmt: skip
+    trainer = trainers.BpeTrainer(
+        vocab_size=vocab_size - n_added, show_progress=False, initial_alphabet=pre_tokenizers.ByteLevel.alphabet()
+    )
     bpe.train_from_iterator(small_vocab_corpus(), trainer)
     model = json.loads(bpe.to_str())["model"]
     merges = [tuple(m.split(" ")) if isinstance(m, str) else tuple(m) for m in model["merges"]]
-    return _finish_tokenizer(Qwen2Tokenizer(vocab=model["vocab"], merges=merges, unk_token=None, eos_token=None,
-                                            pad_token=None), len(model["vocab"]))  # fmt: skip
+    return _finish_tokenizer(
+        Qwen2Tokenizer(vocab=model["vocab"], merges=merges, unk_token=None, eos_token=None, pad_token=None),
+        len(model["vocab"]),
+    )
 
 
 def qwen_vision_token_ids(ids: dict[str, int]) -> dict[str, int]:
     """The model config's image/video/vision-bracket token ids, from Qwen's special-token ids."""
-    return {"image_token_id": ids["<|image_pad|>"], "video_token_id": ids["<|video_pad|>"],
-            "vision_start_token_id": ids["<|vision_start|>"], "vision_end_token_id": ids["<|vision_end|>"]}  # fmt: skip
+    return {
+        "image_token_id": ids["<|image_pad|>"],
+        "video_token_id": ids["<|video_pad|>"],
+        "vision_start_token_id": ids["<|vision_start|>"],
+        "vision_end_token_id": ids["<|vision_end|>"],
+    }
 
 
 def padded_rows(tokenizer) -> int:
@@ -133,10 +159,20 @@ def padded_rows(tokenizer) -> int:
 def text_sizes(cfg, rows: int, bos: int, eos: int, pad: int, **family) -> dict:
     """The text model's part of a tiny config from a ``vla0.testing.tiny.TinyModelConfig``, the same for every
     family (``family``: its own keys)."""
-    return dict(vocab_size=rows, hidden_size=cfg.hidden_size, intermediate_size=cfg.intermediate_size,
-                num_hidden_layers=cfg.num_layers, num_attention_heads=cfg.num_heads,
-                num_key_value_heads=cfg.num_kv_heads, max_position_embeddings=4096, bos_token_id=bos,
-                eos_token_id=eos, pad_token_id=pad, tie_word_embeddings=True, **family)  # fmt: skip
+    return dict(
+        vocab_size=rows,
+        hidden_size=cfg.hidden_size,
+        intermediate_size=cfg.intermediate_size,
+        num_hidden_layers=cfg.num_layers,
+        num_attention_heads=cfg.num_heads,
+        num_key_value_heads=cfg.num_kv_heads,
+        max_position_embeddings=4096,
+        bos_token_id=bos,
+        eos_token_id=eos,
+        pad_token_id=pad,
+        tie_word_embeddings=True,
+        **family,
+    )
 
 
 def seeded_model(model_class, config, seed: int, eos: int, pad: int, bos: int):
@@ -164,5 +200,10 @@ def mrope_section(head_dim: int) -> list[int]:
 
 def qwen_vision_sizes(cfg) -> dict:
     """The vision tower's sizes from a ``TinyModelConfig``, as Qwen2.5-VL and Qwen3-VL name them."""
-    return dict(depth=cfg.vision_depth, hidden_size=cfg.vision_hidden_size, intermediate_size=cfg.vision_intermediate_size,
-                num_heads=cfg.vision_heads, out_hidden_size=cfg.hidden_size)  # fmt: skip
+    return dict(
+        depth=cfg.vision_depth,
+        hidden_size=cfg.vision_hidden_size,
+        intermediate_size=cfg.vision_intermediate_size,
+        num_heads=cfg.vision_heads,
+        out_hidden_size=cfg.hidden_size,
+    )

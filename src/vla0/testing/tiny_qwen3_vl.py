@@ -76,9 +76,20 @@ def build_qwen3_vl_model(cfg, tokenizer):
     rows = padded_rows(tokenizer)
     head_dim = cfg.hidden_size // cfg.num_heads
     mrope = mrope_section(head_dim)
-    text_config = text_sizes(cfg, rows, bos=ids["<|endoftext|>"], eos=ids["<|im_end|>"], pad=ids["<|endoftext|>"],
-                             head_dim=head_dim, rope_parameters={"rope_type": "default", "rope_theta": 5000000.0,
-                                                                 "mrope_section": mrope, "mrope_interleaved": True})  # fmt: skip
+    text_config = text_sizes(
+        cfg,
+        rows,
+        bos=ids["<|endoftext|>"],
+        eos=ids["<|im_end|>"],
+        pad=ids["<|endoftext|>"],
+        head_dim=head_dim,
+        rope_parameters={
+            "rope_type": "default",
+            "rope_theta": 5000000.0,
+            "mrope_section": mrope,
+            "mrope_interleaved": True,
+        },
+    )
     vision_config = dict(
         **qwen_vision_sizes(cfg),
         patch_size=PATCH_SIZE,
@@ -87,7 +98,14 @@ def build_qwen3_vl_model(cfg, tokenizer):
         num_position_embeddings=256,  # a 16 x 16 grid of learned positions, interpolated
         deepstack_visual_indexes=[cfg.vision_depth - 1],
     )
-    config = Qwen3VLConfig(text_config=text_config, vision_config=vision_config, tie_word_embeddings=True,
-                           **qwen_vision_token_ids(ids))  # fmt: skip
-    return seeded_model(Qwen3VLForConditionalGeneration, config, cfg.seed, eos=ids["<|im_end|>"],
-                        pad=ids["<|endoftext|>"], bos=ids["<|endoftext|>"])  # fmt: skip
+    config = Qwen3VLConfig(
+        text_config=text_config, vision_config=vision_config, tie_word_embeddings=True, **qwen_vision_token_ids(ids)
+    )
+    return seeded_model(
+        Qwen3VLForConditionalGeneration,
+        config,
+        cfg.seed,
+        eos=ids["<|im_end|>"],
+        pad=ids["<|endoftext|>"],
+        bos=ids["<|endoftext|>"],
+    )

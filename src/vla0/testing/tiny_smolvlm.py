@@ -17,8 +17,16 @@ from __future__ import annotations
 from vla0.testing.tiny_common import padded_rows, seeded_model, small_vocab_corpus, text_sizes
 
 # The special tokens of SmolVLM2's tokenizer that the processor and the template use.
-SMOLVLM_SPECIAL_TOKENS = ["<|endoftext|>", "<|im_start|>", "<|im_end|>", "<fake_token_around_image>", "<image>",
-                          "<global-img>", "<end_of_utterance>", "<video>"]  # fmt: skip
+SMOLVLM_SPECIAL_TOKENS = [
+    "<|endoftext|>",
+    "<|im_start|>",
+    "<|im_end|>",
+    "<fake_token_around_image>",
+    "<image>",
+    "<global-img>",
+    "<end_of_utterance>",
+    "<video>",
+]
 
 # SmolVLM2's chat template, as published with the SmolVLM2 Instruct models (system, user with images, assistant).
 SMOLVLM_CHAT_TEMPLATE = (
@@ -49,19 +57,29 @@ def build_smolvlm_tokenizer(vocab_size: int):
     from transformers import PreTrainedTokenizerFast
 
     bpe = Tokenizer(models.BPE())
-    bpe.pre_tokenizer = pre_tokenizers.Sequence([
-        pre_tokenizers.Digits(individual_digits=True),
-        pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=True),
-    ])  # fmt: skip
+    bpe.pre_tokenizer = pre_tokenizers.Sequence(
+        [
+            pre_tokenizers.Digits(individual_digits=True),
+            pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=True),
+        ]
+    )
     bpe.decoder = decoders.ByteLevel()
-    trainer = trainers.BpeTrainer(vocab_size=vocab_size - len(SMOLVLM_SPECIAL_TOKENS), show_progress=False,
-                                  initial_alphabet=pre_tokenizers.ByteLevel.alphabet())  # fmt: skip
+    trainer = trainers.BpeTrainer(
+        vocab_size=vocab_size - len(SMOLVLM_SPECIAL_TOKENS),
+        show_progress=False,
+        initial_alphabet=pre_tokenizers.ByteLevel.alphabet(),
+    )
     corpus = small_vocab_corpus() + ["System: User: Assistant: User:<image>"]
     bpe.train_from_iterator(corpus, trainer)
     base = bpe.get_vocab_size()
     bpe.add_special_tokens([AddedToken(t, special=True, normalized=False) for t in SMOLVLM_SPECIAL_TOKENS])
-    tok = PreTrainedTokenizerFast(tokenizer_object=bpe, bos_token="<|im_start|>", eos_token="<end_of_utterance>",
-                                  pad_token="<|im_end|>", unk_token=None)  # fmt: skip
+    tok = PreTrainedTokenizerFast(
+        tokenizer_object=bpe,
+        bos_token="<|im_start|>",
+        eos_token="<end_of_utterance>",
+        pad_token="<|im_end|>",
+        unk_token=None,
+    )
     for i, t in enumerate(SMOLVLM_SPECIAL_TOKENS):  # after the BPE tokens, in order: ids cannot drift
         if tok.convert_tokens_to_ids(t) != base + i:
             raise RuntimeError(f"{t} got id {tok.convert_tokens_to_ids(t)}, expected {base + i}")
@@ -73,12 +91,18 @@ def build_smolvlm_processor(tokenizer):
     from transformers import SmolVLMImageProcessor, SmolVLMProcessor, SmolVLMVideoProcessor
 
     side = NATIVE_IMAGE_SIZE
-    image_processor = SmolVLMImageProcessor(size={"longest_edge": side}, max_image_size={"longest_edge": side},
-                                            do_image_splitting=False)  # fmt: skip
+    image_processor = SmolVLMImageProcessor(
+        size={"longest_edge": side}, max_image_size={"longest_edge": side}, do_image_splitting=False
+    )
     video_processor = SmolVLMVideoProcessor(size={"longest_edge": side}, max_image_size={"longest_edge": side})
     seq = (side // (PATCH_SIZE * SCALE_FACTOR)) ** 2
-    return SmolVLMProcessor(image_processor=image_processor, tokenizer=tokenizer, video_processor=video_processor,
-                            image_seq_len=seq, chat_template=SMOLVLM_CHAT_TEMPLATE)  # fmt: skip
+    return SmolVLMProcessor(
+        image_processor=image_processor,
+        tokenizer=tokenizer,
+        video_processor=video_processor,
+        image_seq_len=seq,
+        chat_template=SMOLVLM_CHAT_TEMPLATE,
+    )
 
 
 def build_smolvlm_model(cfg, tokenizer):
@@ -87,8 +111,15 @@ def build_smolvlm_model(cfg, tokenizer):
 
     ids = {t: tokenizer.convert_tokens_to_ids(t) for t in SMOLVLM_SPECIAL_TOKENS}
     rows = padded_rows(tokenizer)
-    text_config = text_sizes(cfg, rows, bos=ids["<|im_start|>"], eos=ids["<end_of_utterance>"], pad=ids["<|im_end|>"],
-                             model_type="llama", rope_parameters={"rope_type": "default", "rope_theta": 100000.0})  # fmt: skip
+    text_config = text_sizes(
+        cfg,
+        rows,
+        bos=ids["<|im_start|>"],
+        eos=ids["<end_of_utterance>"],
+        pad=ids["<|im_end|>"],
+        model_type="llama",
+        rope_parameters={"rope_type": "default", "rope_theta": 100000.0},
+    )
     vision_config = dict(
         hidden_size=cfg.vision_hidden_size,
         intermediate_size=cfg.vision_intermediate_size,
@@ -97,8 +128,19 @@ def build_smolvlm_model(cfg, tokenizer):
         image_size=NATIVE_IMAGE_SIZE,
         patch_size=PATCH_SIZE,
     )
-    config = SmolVLMConfig(text_config=text_config, vision_config=vision_config, scale_factor=SCALE_FACTOR,
-                           image_token_id=ids["<image>"], tie_word_embeddings=True,
-                           pad_token_id=ids["<|im_end|>"])  # fmt: skip
-    return seeded_model(SmolVLMForConditionalGeneration, config, cfg.seed, eos=ids["<end_of_utterance>"],
-                        pad=ids["<|im_end|>"], bos=ids["<|im_start|>"])  # fmt: skip
+    config = SmolVLMConfig(
+        text_config=text_config,
+        vision_config=vision_config,
+        scale_factor=SCALE_FACTOR,
+        image_token_id=ids["<image>"],
+        tie_word_embeddings=True,
+        pad_token_id=ids["<|im_end|>"],
+    )
+    return seeded_model(
+        SmolVLMForConditionalGeneration,
+        config,
+        cfg.seed,
+        eos=ids["<end_of_utterance>"],
+        pad=ids["<|im_end|>"],
+        bos=ids["<|im_start|>"],
+    )

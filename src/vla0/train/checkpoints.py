@@ -44,8 +44,11 @@ def last_checkpoint(out: Path) -> Path | None:
     ckpts = checkpoint_dir(out)
     if not ckpts.is_dir():
         return None
-    done = [(int(p.name[5:]), p) for p in ckpts.glob("step_*")
-            if p.name[5:].isdigit() and (p / STATE_DIR / TRAINER_STATE).is_file()]  # fmt: skip
+    done = [
+        (int(p.name[5:]), p)
+        for p in ckpts.glob("step_*")
+        if p.name[5:].isdigit() and (p / STATE_DIR / TRAINER_STATE).is_file()
+    ]
     return max(done)[1].resolve() if done else None
 
 

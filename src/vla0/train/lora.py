@@ -16,8 +16,11 @@ def lora_targets(vlm) -> list[str]:
     decoder = vlm.get_decoder()
     head = vlm.get_output_embeddings()
     prefix = next(name for name, m in vlm.named_modules() if m is decoder)
-    names = [f"{prefix}.{n}" if prefix else n for n, m in decoder.named_modules()
-             if isinstance(m, torch.nn.Linear) and m is not head]  # fmt: skip
+    names = [
+        f"{prefix}.{n}" if prefix else n
+        for n, m in decoder.named_modules()
+        if isinstance(m, torch.nn.Linear) and m is not head
+    ]
     if not names:
         raise UserError(f"found no Linear layers in the language model of {type(vlm).__name__} to put LoRA on")
     return names

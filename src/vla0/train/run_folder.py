@@ -42,8 +42,9 @@ def check_out_folder(out: Path) -> None:
     """``out`` can hold a run: neither it nor a folder above it is a file (one line, before anything loads)."""
     where = not_a_folder(out)
     if where is not None:
-        raise UserError(f"--out {out} {where}, not a folder: give a folder for the run (a new one, or a run's to "
-                        "--resume it)")  # fmt: skip
+        raise UserError(
+            f"--out {out} {where}, not a folder: give a folder for the run (a new one, or a run's to --resume it)"
+        )
 
 
 def read_run_config(out: Path) -> tuple[dict, int | None]:
@@ -69,8 +70,9 @@ def check_run_folder(out: Path, resume: bool, config_needed: bool = False) -> No
         why = f"no {RUN_CONFIG}, no checkpoint"
     else:
         return
-    raise UserError(f"--resume: {out} holds no run to continue ({why}); check --out, or drop --resume to start a "
-                    "new run there")  # fmt: skip
+    raise UserError(
+        f"--resume: {out} holds no run to continue ({why}); check --out, or drop --resume to start a new run there"
+    )
 
 
 def resume_point(out: Path, resume: bool, processes: int) -> Path | None:
@@ -90,9 +92,11 @@ def resume_point(out: Path, resume: bool, processes: int) -> Path | None:
         return None
     recorded = read_run_config(out)[1] if has_config else None
     if last is not None and recorded is not None and recorded != processes:
-        raise UserError(f"--resume: the run in {out} trained on {recorded} process(es), this launch has {processes}; "
-                        f"the data order, the global batch and the --epochs step count depend on it: resume it with "
-                        f"{recorded} process(es), or start a new run")  # fmt: skip
+        raise UserError(
+            f"--resume: the run in {out} trained on {recorded} process(es), this launch has {processes}; "
+            f"the data order, the global batch and the --epochs step count depend on it: resume it with "
+            f"{recorded} process(es), or start a new run"
+        )
     return last
 
 
@@ -121,13 +125,17 @@ def check_shared_folder(accelerator, out: Path) -> None:
         probe.unlink(missing_ok=True)  # every rank has read it: the gather above waited for them all
     blind = [rank for rank, (s, _) in enumerate(views) if s != views[0][0]]
     if blind:
-        raise UserError(f"process(es) {blind} do not see the run folder {out} that rank 0 writes: put --train.out "
-                        "on a filesystem that every node mounts at the same path")  # fmt: skip
+        raise UserError(
+            f"process(es) {blind} do not see the run folder {out} that rank 0 writes: put --train.out "
+            "on a filesystem that every node mounts at the same path"
+        )
     steps = sorted({s for _, s in views})
     if len(steps) > 1:
         found = ", ".join(f"step {s}" if s >= 0 else "none" for s in steps)
-        raise UserError(f"the processes find different last checkpoints in {checkpoint_dir(out)} ({found}): the "
-                        "filesystem shows them different files; wait for it to settle, then resume")  # fmt: skip
+        raise UserError(
+            f"the processes find different last checkpoints in {checkpoint_dir(out)} ({found}): the "
+            "filesystem shows them different files; wait for it to settle, then resume"
+        )
 
 
 def truncate_metrics(path: Path, step: int) -> None:
