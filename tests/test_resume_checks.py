@@ -1,8 +1,10 @@
 """What a run folder must be before `vla0 train` loads anything, and what a resume needs to
 continue a run exactly: `--out` naming a file is one line (train and `export lerobot`), `--resume`
 on a folder without a run is an error (a mistyped `--out`), and a checkpoint is only continued by
-as many processes as wrote it (the count is recorded in run_config.json)."""
+as many processes as wrote it (the count is recorded in run_config.json). The rules of what a resume may
+change are the library's: `train(cfg, resume=True)` from Python refuses a changed config with the command's line."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -161,3 +163,76 @@ def test_the_python_api_refuses_before_the_lock_makes_a_folder(dataset, tiny_mod
     with pytest.raises(UserError, match="is a file, not a folder" if case == "file" else "holds no run to continue"):
         train(cfg, resume=case == "typo")
     assert out.read_text() == "notes" if case == "file" else not out.exists()
+
+
+# -- issue 35, item 4: the resume rules are the library's ---------------------------------------
+@pytest.fixture
+def resumable(dataset, tiny_model_dir, tmp_path, capsys):
+    """A run folder as a 1-process run killed after step 2 leaves it: run_config.json and a checkpoint's
+    trainer state (no weights: nothing here gets as far as loading them)."""
+    out = tmp_path / "run"
+    out.mkdir()
+    assert main(["train", *_train_flags(dataset, tiny_model_dir, out), "--print-config"]) == 0
+    saved = json.loads(capsys.readouterr().out)
+    state = out / "checkpoints" / "step_000002" / "training_state"
+    state.mkdir(parents=True)
+    (state / "trainer_state.json").write_text(json.dumps({"step": 2}))
+    (out / "run_config.json").write_text(json.dumps({**saved, "processes": 1}))
+    return out, saved
+
+
+def _python_config(saved: dict, **train):
+    """The run's configuration as a Python caller builds it, with ``train`` fields changed (and checked)."""
+    from vla0.config import from_dict
+    from vla0.train.config import RunConfig
+
+    cfg = from_dict(RunConfig, json.loads(json.dumps(saved)))
+    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **train))
+
+
+@pytest.mark.parametrize(
+    "change, flags",
+    [({"lr": 0.1}, ["--train.lr", "0.1"]), ({"batch_size": 4}, ["--batch-size", "4"]),
+     ({"lr": 0.1, "grad_accum": 2, "steps": 8}, ["--train.lr", "0.1", "--train.grad-accum", "2", "--steps", "8"])],
+    ids=["lr", "batch-size", "lr-and-grad-accum"],
+)  # fmt: skip
+def test_the_python_api_refuses_a_changed_config_with_the_commands_line(resumable, capsys, no_weights, change, flags):
+    from vla0.train.loop import train
+
+    out, saved = resumable
+    before = (out / "run_config.json").read_text()
+    code, err = _train(["--out", str(out), "--resume", *flags], capsys)
+    _one_line(code, err, f"--resume continues {out} with its own configuration", "only the budget and cadence")
+    with pytest.raises(UserError) as refused:
+        train(_python_config(saved, **change), resume=True)
+    assert f"vla0 train: error: {refused.value}\n" == err  # the same line, word for word
+    assert (out / "run_config.json").read_text() == before  # refused before anything is written
+
+
+def test_the_python_api_resumes_with_the_runs_config_and_the_new_budget(resumable, no_weights):
+    """A change in RESUME_MAY_CHANGE (steps, log_every) is taken; a field train resolves, left empty by the
+    caller (policy.model), is no change: the run's own value is trained with."""
+    from vla0.train.loop import train
+    from vla0.train.resume import RESUME_MAY_CHANGE
+
+    out, saved = resumable
+    assert {"train.steps", "train.log_every"} <= RESUME_MAY_CHANGE and "train.lr" not in RESUME_MAY_CHANGE
+    cfg = _python_config(saved, steps=6, log_every=3)
+    cfg.policy.model = ""
+    with pytest.raises(AssertionError, match="weights were loaded"):  # past every check: the weights are next
+        train(cfg, resume=True)
+    written = json.loads((out / "run_config.json").read_text())
+    assert (written["train"]["steps"], written["train"]["log_every"]) == (6, 3)
+    assert written["train"]["lr"] == saved["train"]["lr"] and written["policy"]["model"] == saved["policy"]["model"]
+    assert cfg.policy.model == ""  # the caller's config is left as it was
+
+
+def test_the_resume_rules_are_importable_from_the_command_too(tmp_path):
+    import vla0.cli.train
+    import vla0.train.resume
+    from vla0.train.config import RunConfig, TrainConfig
+
+    assert vla0.cli.train.RESUME_MAY_CHANGE is vla0.train.resume.RESUME_MAY_CHANGE
+    assert vla0.cli.train.RESOLVED_BY_TRAIN is vla0.train.resume.RESOLVED_BY_TRAIN
+    cfg = RunConfig(train=TrainConfig(out=str(tmp_path / "checkpoints-only")))
+    assert vla0.train.resume.resume_config(cfg) is cfg  # no run_config.json: nothing to compare with

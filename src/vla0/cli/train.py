@@ -2,9 +2,10 @@
 
 ``--resume`` continues a run from its own ``run_config.json`` (a folder without one is
 refused: it is a mistyped ``--out``, not a run): flags given beside it may only change the
-budget and the cadence (``RESUME_MAY_CHANGE``); a flag (or a ``--preset``) that would change
-anything else is refused, naming the fields. ``vla0.train.run_folder.resume_point`` checks the rest
-(the process count) once the launch is known.
+budget and the cadence; a flag (or a ``--preset``) that would change anything else is refused,
+naming the fields. The rules are the library's (``vla0.train.resume``: ``RESUME_MAY_CHANGE``,
+``check_unchanged``), which ``train(cfg, resume=True)`` applies to a Python caller's config too;
+``vla0.train.run_folder.resume_point`` checks the rest (the process count) once the launch is known.
 
 A preset's image and prompt values are fitted to the family of the ``--model`` it is given
 (``vla0.model.families.fit_to_model``, which reads the model's processor, not its weights): SmolVLM2
@@ -25,6 +26,8 @@ from pathlib import Path
 from vla0.cli.flags import add_config_flags, apply_flags
 from vla0.errors import UserError
 from vla0.model.families import fit_to_model
+from vla0.train.resume import RESOLVED_BY_TRAIN, RESUME_MAY_CHANGE, check_unchanged, saved_config  # noqa: F401
+from vla0.train.resume import flatten as _flatten  # noqa: F401  (this and RESOLVED_BY_TRAIN: re-exported)
 
 SHORTCUTS = {  # flag -> config field
     "dataset": "data.dataset",
@@ -37,20 +40,6 @@ SHORTCUTS = {  # flag -> config field
     "cameras": "policy.images.cameras",
 }
 DEFAULT_PRESET = "debug"
-
-# What a resumed run may change: how long it trains and how often it logs, saves and
-# validates; never what it learns from or how (the data, the policy, the optimisation).
-RESUME_MAY_CHANGE = {
-    "train.out", "train.steps", "train.epochs", "train.log_every", "train.save_every", "train.keep_last",
-    "train.val_every", "train.val_samples", "train.threads", "train.tensorboard", "train.wandb",
-    "train.record_samples", "data.num_workers",
-}  # fmt: skip
-# Left empty by the presets and filled in by `vla0 train` (from the dataset or the built base
-# model): a preset's empty value there is not a change.
-RESOLVED_BY_TRAIN = {
-    "policy.model", "policy.images.cameras", "policy.images.camera_shape", "policy.action.low",
-    "policy.action.high", "policy.prompt.state_low", "policy.prompt.state_high",
-}  # fmt: skip
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -100,41 +89,18 @@ def _with_budget(flags: dict[str, str]) -> dict[str, str]:
     return flags
 
 
-def _flatten(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flatten(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
 def _resume_config(args: argparse.Namespace, flags: dict[str, str], run_file: Path):
-    """The run's own configuration, with only the budget/cadence flags applied."""
-    from vla0.config import from_dict
-    from vla0.train.config import RUN_PRESETS, RunConfig
-    from vla0.train.run_folder import read_run_config
+    """The run's own configuration, with only the budget/cadence flags applied (the library's rules:
+    ``vla0.train.resume``)."""
+    from vla0.train.config import RUN_PRESETS
 
-    saved = from_dict(RunConfig, read_run_config(run_file.parent)[0])
+    saved = saved_config(run_file.parent)
     candidate = RUN_PRESETS[args.preset]() if args.preset else copy.deepcopy(saved)
     apply_flags(candidate, argparse.Namespace(), flags)
     if args.preset:  # the preset as a new run on the run's model would have it
         fit_to_model(candidate.policy, candidate.policy.model or saved.policy.model, set(flags))
-    before, after = _flatten(dataclasses.asdict(saved)), _flatten(dataclasses.asdict(candidate))
-    changed = []
-    for path, old in before.items():
-        new = after.get(path)
-        if path in RESUME_MAY_CHANGE or new == old:
-            continue
-        if path in RESOLVED_BY_TRAIN and path not in flags and new in (None, "", []):
-            continue
-        changed.append(f"{path} ({old!r} -> {new!r})")
-    if changed:
-        what = f"--preset {args.preset} and the flags" if args.preset else "the flags"
-        raise UserError(f"--resume continues {run_file.parent} with its own configuration, but {what} change "
-                        f"{'; '.join(changed)}; only the budget and cadence may change (steps/epochs, logging, "
-                        "saving, validation, threads, keep_last): drop them, or start a new run")  # fmt: skip
+    what = f"--preset {args.preset} and the flags" if args.preset else "the flags"
+    check_unchanged(saved, candidate, run_file.parent, given=set(flags), what=what)
     return apply_flags(saved, argparse.Namespace(), {k: v for k, v in flags.items() if k in RESUME_MAY_CHANGE})
 
 

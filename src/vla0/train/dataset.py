@@ -2,7 +2,8 @@
 
 ``open_dataset`` checks a dataset before any training starts (keys, cameras, finite and
 non-constant actions, episode lengths), splits off the held-out episodes (the last N) and
-computes the per-dimension action (and state) min/max over the training episodes alone.
+computes the per-dimension action (and state) min/max over the training episodes alone:
+``dataset_keys``, ``check_features``, ``split_episodes``, ``action_range``/``state_range``.
 ``FrameDataset`` turns frame ``t`` into a sample whose target is actions ``t .. t+H-1``
 (``FutureActions``: the last action repeated past an episode's end, as lerobot's
 ``delta_timestamps`` query does), encoded by the same ``SampleEncoder`` the policy uses at
@@ -19,9 +20,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vla0.errors import UserError, check_choice, one_line
+from vla0.errors import UserError, check_choice
 from vla0.keys import IMAGES, INSTRUCTION, STATE, camera_key
-from vla0.storage.records import read_json, read_record
+from vla0.train.lerobot_source import DAMAGED, check_version, find_dataset, load_lerobot  # noqa: F401 (DAMAGED: re-export)
 
 # Key names of known datasets: cameras (in prompt order), action, state.
 # (`physical-intelligence/libero` is not here: it is format v2.0, which vla0 does not read;
@@ -36,7 +37,6 @@ KEY_PRESETS = {
 LEROBOT_DEFAULTS = {"action_key": "action", "state_key": "observation.state"}
 KEY_CHOICES = ("auto", "lerobot", *KEY_PRESETS)
 VIDEO_BACKENDS = ("pyav", "torchcodec")  # what lerobot's decode_video_frames accepts
-DAMAGED = "the dataset folder is damaged"  # ends the line that a broken file of a local dataset gives
 
 
 @dataclass
@@ -79,117 +79,6 @@ class DatasetInfo:
     features: dict = field(repr=False, default_factory=dict)
 
 
-def _resolve_source(name: str) -> tuple[str, Path | None]:
-    path = Path(name).expanduser()
-    partial = path.with_name(path.name + ".partial")
-    if not path.exists() and partial.is_dir():
-        raise UserError(f"dataset {name} is not finished: `vla0 demos` was recording it in {partial} and was "
-                        "killed or failed; rerun that command")  # fmt: skip
-    if path.exists():
-        _check_complete(path)
-        if not (path / "meta" / "info.json").is_file():
-            raise UserError(f"{name} is not a LeRobot dataset folder (meta/info.json is missing)")
-        return f"local/{path.resolve().name}", path.resolve()
-    if name.startswith((".", "/", "~")) or name.count("/") != 1:
-        raise UserError(f"dataset {name!r} not found: no such folder, and not a hub id of the form owner/name")
-    return name, None
-
-
-def _check_complete(root: Path) -> None:
-    """A dataset that vla0 is still writing (or that a killed writer left) says so in its record."""
-    record = root / "meta" / "vla0_demos.json"
-    complete = (read_record(record, fix=DAMAGED) or {}).get("complete", True)
-    if complete is False:
-        raise UserError(f"dataset {root} is unfinished (complete: false in {record}); rerun the `vla0 demos` "
-                        "command that made it")  # fmt: skip
-
-
-def _read_info(root: Path) -> dict:
-    path = root / "meta" / "info.json"
-    info = read_json(path, fix=DAMAGED)
-    if not isinstance(info, dict):
-        raise UserError(f"{path} is not a LeRobot info file (a JSON object is expected)")
-    return info
-
-
-def _check_files(root: Path) -> None:
-    """Name the damaged file of a local dataset before lerobot fails on it without saying which."""
-    import pyarrow.parquet as pq
-
-    for path in sorted((root / "meta").glob("*.json")):
-        read_json(path, fix=DAMAGED)
-    data = sorted((root / "data").rglob("*.parquet"))
-    if not data:
-        raise UserError(f"dataset folder {root} has no data files (data/**/*.parquet)")
-    for path in [root / "meta" / "tasks.parquet", *sorted((root / "meta" / "episodes").rglob("*.parquet")), *data]:
-        if not path.exists():
-            continue  # lerobot names what it misses
-        try:
-            pq.read_metadata(path)  # the footer only: cheap, and what truncation destroys
-        except Exception as e:
-            raise UserError(f"{path} is not a readable parquet file ({type(e).__name__}: {one_line(e)}); it is "
-                            "damaged or was never finished (an interrupted recording)") from e  # fmt: skip
-
-
-def _chain(e: BaseException) -> list[BaseException]:
-    """``e`` and the exceptions behind it (``__cause__``, else ``__context__``), outermost first."""
-    out = [e]
-    while (nxt := out[-1].__cause__ or out[-1].__context__) is not None and nxt not in out:
-        out.append(nxt)
-    return out
-
-
-def _cause_text(e: BaseException) -> str:
-    """``Type: first line`` of ``e``, plus that of its innermost cause where there is one."""
-    inner = _chain(e)[-1]
-    text = f"{type(e).__name__}: {one_line(e)}"
-    return text + (f" (caused by {type(inner).__name__}: {one_line(inner)})" if inner is not e else "")
-
-
-def _old_format_message(name: str, version: str) -> str:
-    return (
-        f"dataset {name} is in LeRobot format {version}; vla0 reads v3.0. Convert it with lerobot's converter "
-        "(`python -m lerobot.scripts.convert_dataset_v21_to_v30 --repo-id <id>`; v2.0 data needs lerobot's "
-        "v2.0->v2.1 step first), or use the same data already in v3.0 (LIBERO: `lerobot/libero` is "
-        "physical-intelligence/libero in v3.0)."
-    )
-
-
-def _check_version(info: dict, name: str) -> None:
-    version = str(info.get("codebase_version", "?"))
-    if not version.startswith("v3"):
-        raise UserError(_old_format_message(name, version))
-
-
-_HUB_MODULES = ("huggingface_hub", "requests", "httpx", "httpcore", "urllib3")
-
-
-def load_lerobot(repo_id: str, root: Path | None, name: str | None = None, **kwargs):
-    """``LeRobotDataset(repo_id, root, **kwargs)``; a failure becomes one line that keeps its cause."""
-    import traceback
-
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    name = name or (str(root) if root else repo_id)
-    try:
-        return LeRobotDataset(repo_id, root=root, **kwargs)
-    except UserError:
-        raise
-    except Exception as e:  # the hub is unreachable, the id is wrong, files are missing or damaged
-        chain = _chain(e)
-        # lerobot refuses pre-v3 data from its version check (for v2.0 with a NotImplementedError)
-        if any("BackwardCompatibilityError" in (f.line or "") for x in chain for f in traceback.extract_tb(x.__traceback__)):
-            raise UserError(_old_format_message(name, "older than v3.0")) from e
-        hub = [x for x in chain if type(x).__module__.startswith(_HUB_MODULES)]
-        if root is None and hub:  # a hub id and a relative path look alike: a mistyped folder ends up here
-            raise UserError(f"dataset {name!r} not found: no such folder (and as a hub id it could not be "
-                            f"fetched: {type(hub[0]).__name__}: {one_line(hub[0])})") from e  # fmt: skip
-        where = f"folder {root}" if root else f"hub id {repo_id}"
-        raise UserError(
-            f"cannot open the LeRobot dataset ({where}): {_cause_text(e)} (vla0 --debug shows the traceback)"
-        ) from e
-
-
 def _camera_feature(name: str, features, camera_keys: list[str]) -> str:
     """A camera as the dataset names it: ``name`` itself, or for a short name (as ``vla0 demos`` /
     ``eval`` take them) the one camera key it is the last dotted part of (corner ->
@@ -204,10 +93,30 @@ def open_dataset(cfg: DataConfig, cameras: list[str] | None, horizon: int, with_
     """Validate the dataset and return (LeRobotDataset, DatasetInfo). Raises UserError on bad input."""
     if not cfg.dataset:
         raise UserError("no dataset given: pass --dataset (a LeRobot hub id or a local folder)")
-    repo_id, root = _resolve_source(cfg.dataset)
-    if root is not None:
-        _check_version(_read_info(root), cfg.dataset)
-        _check_files(root)
+    repo_id, root = find_dataset(cfg.dataset)
+    preset, action_key, state_key = dataset_keys(cfg)
+    ds = load_lerobot(repo_id, root, cfg.dataset, video_backend=cfg.video_backend)
+    check_version(ds.meta.info, cfg.dataset)
+    cameras, state_key = check_features(ds.meta, cfg.dataset, cameras or preset.get("cameras"), action_key,
+                                        state_key, with_state)  # fmt: skip
+    columns = ds.hf_dataset.with_format("numpy")
+    actions, episodes = _actions(columns, action_key)
+    lengths, train_episodes, val_episodes = split_episodes(cfg, episodes, horizon)
+    # The statistics (the codec's min..max) come from the training episodes alone: the held-out
+    # episodes are what validation judges the codec on, and the dropped short ones are not trained on.
+    train_rows = np.isin(episodes, train_episodes)
+    low, high = action_range(cfg, actions[train_rows], action_key)
+    state_low, state_high = state_range(cfg, columns, state_key, train_rows) if with_state else (None, None)
+    info = DatasetInfo(
+        repo_id=repo_id, root=root, fps=int(ds.meta.fps), cameras=cameras, action_key=action_key,
+        state_key=state_key, action_low=low, action_high=high, state_low=state_low, state_high=state_high,
+        train_episodes=train_episodes, val_episodes=val_episodes, episode_lengths=lengths, features=ds.meta.features,
+    )  # fmt: skip
+    return ds, info
+
+
+def dataset_keys(cfg: DataConfig) -> tuple[dict, str, str | None]:
+    """(key preset, action key, state key or None) of ``cfg``: its preset (auto: by dataset id) under the key flags."""
     preset_name = cfg.keys
     if preset_name == "auto":
         preset_name = next((k for k in KEY_PRESETS if cfg.dataset.rstrip("/").endswith(k)), "lerobot")
@@ -216,28 +125,33 @@ def open_dataset(cfg: DataConfig, cameras: list[str] | None, horizon: int, with_
     preset = KEY_PRESETS.get(preset_name, LEROBOT_DEFAULTS)
     action_key = cfg.action_key or preset["action_key"]
     state_key = preset["state_key"] if cfg.state_key is None else (cfg.state_key or None)
+    return preset, action_key, state_key
 
-    ds = load_lerobot(repo_id, root, cfg.dataset, video_backend=cfg.video_backend)
-    _check_version(ds.meta.info, cfg.dataset)
-    features = ds.meta.features
-    camera_keys = list(ds.meta.camera_keys)
-    cameras = list(cameras or preset.get("cameras") or camera_keys)
+
+def check_features(meta, name: str, cameras: list[str] | None, action_key: str, state_key: str | None,
+                   with_state: bool) -> tuple[list[str], str | None]:  # fmt: skip
+    """(the cameras as the dataset names them, the state key or None), checked in lerobot's ``meta``: the cameras
+    (None: all) are image or video features, the action key is there, and the state key if the prompt takes it."""
+    features = meta.features
+    camera_keys = list(meta.camera_keys)
+    cameras = list(cameras or camera_keys)
     if not cameras:
-        raise UserError(f"dataset {cfg.dataset} has no camera features; features: {sorted(features)}")
+        raise UserError(f"dataset {name} has no camera features; features: {sorted(features)}")
     cameras = [_camera_feature(c, features, camera_keys) for c in cameras]
     missing = [c for c in cameras if c not in features]
     if missing:
-        raise UserError(f"camera(s) {missing} not in dataset {cfg.dataset}; its cameras are {camera_keys}")
+        raise UserError(f"camera(s) {missing} not in dataset {name}; its cameras are {camera_keys}")
     not_images = [c for c in cameras if c not in camera_keys]
     if not_images:
         raise UserError(f"{not_images} are not image or video features; the cameras are {camera_keys}")
     for role, key in (("action", action_key), ("state", state_key if with_state else None)):
         if key is not None and key not in features:
-            raise UserError(f"{role} key {key!r} not in dataset {cfg.dataset}; features: {sorted(features)}")
-    if state_key is not None and state_key not in features:
-        state_key = None
+            raise UserError(f"{role} key {key!r} not in dataset {name}; features: {sorted(features)}")
+    return cameras, state_key if state_key in features else None
 
-    columns = ds.hf_dataset.with_format("numpy")
+
+def _actions(columns, action_key: str) -> tuple[np.ndarray, np.ndarray]:
+    """(actions [N, D] as float64, each frame's episode index [N]), refusing NaN/inf actions."""
     actions = np.asarray(columns[action_key], dtype=np.float64)
     episodes = np.asarray(columns["episode_index"])
     actions = actions.reshape(len(actions), -1)
@@ -248,6 +162,12 @@ def open_dataset(cfg: DataConfig, cameras: list[str] | None, horizon: int, with_
             f"{action_key!r} has NaN/inf in {rows.size} frame(s) (e.g. frame {int(rows[0])} of episode "
             f"{int(episodes[rows[0]])}, dimension(s) {np.flatnonzero(bad[rows[0]]).tolist()}); clean the data first"
         )
+    return actions, episodes
+
+
+def split_episodes(cfg: DataConfig, episodes: np.ndarray, horizon: int) -> tuple[dict[int, int], list[int], list[int]]:
+    """({episode: frames}, training episodes, held-out ones: the last ``cfg.val_episodes``) from each frame's
+    episode index; episodes shorter than the horizon are refused (``--data.drop-short-episodes``: left out)."""
     ids, counts = np.unique(episodes, return_counts=True)
     lengths = {int(e): int(n) for e, n in zip(ids, counts)}
     short = [e for e, n in lengths.items() if n < horizon]
@@ -260,12 +180,13 @@ def open_dataset(cfg: DataConfig, cameras: list[str] | None, horizon: int, with_
     if cfg.val_episodes >= len(usable):
         raise UserError(f"--data.val-episodes {cfg.val_episodes} leaves no training episode ({len(usable)} usable)")
     split = len(usable) - cfg.val_episodes
-    train_episodes, val_episodes = usable[:split], usable[split:]
+    return lengths, usable[:split], usable[split:]
 
-    # The statistics (the codec's min..max) come from the training episodes alone: the held-out
-    # episodes are what validation judges the codec on, and the dropped short ones are not trained on.
-    train_rows = np.isin(episodes, train_episodes)
-    low, high = actions[train_rows].min(axis=0), actions[train_rows].max(axis=0)
+
+def action_range(cfg: DataConfig, actions: np.ndarray, action_key: str) -> tuple[np.ndarray, np.ndarray]:
+    """Per-dimension (min, max) of the training frames' ``actions`` [N, D]: the codec's range. A constant
+    dimension is refused, or with ``--data.allow-constant-dims`` gets its value +- 1."""
+    low, high = actions.min(axis=0), actions.max(axis=0)
     flat = np.flatnonzero(high <= low)
     if flat.size and not cfg.allow_constant_dims:
         raise UserError(
@@ -276,23 +197,18 @@ def open_dataset(cfg: DataConfig, cameras: list[str] | None, horizon: int, with_
         )
     low[flat] -= 1.0
     high[flat] += 1.0
-    state_low = state_high = None
-    if with_state:
-        if state_key is None:
-            raise UserError(f"the state is to go into the prompt but dataset {cfg.dataset} has no state key")
-        states = np.asarray(columns[state_key], dtype=np.float64).reshape(len(actions), -1)
-        if not np.isfinite(states).all():
-            raise UserError(f"{state_key!r} has NaN/inf values")
-        state_low, state_high = states[train_rows].min(axis=0), states[train_rows].max(axis=0)
-        same = state_high <= state_low
-        state_high = np.where(same, state_low + 1.0, state_high)  # a constant state dim encodes to 0
+    return low, high
 
-    info = DatasetInfo(
-        repo_id=repo_id, root=root, fps=int(ds.meta.fps), cameras=cameras, action_key=action_key,
-        state_key=state_key, action_low=low, action_high=high, state_low=state_low, state_high=state_high,
-        train_episodes=train_episodes, val_episodes=val_episodes, episode_lengths=lengths, features=features,
-    )  # fmt: skip
-    return ds, info
+
+def state_range(cfg: DataConfig, columns, state_key: str | None, train_rows: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Per-dimension (min, max) of the state over ``train_rows``; a constant dimension's max is min + 1."""
+    if state_key is None:
+        raise UserError(f"the state is to go into the prompt but dataset {cfg.dataset} has no state key")
+    states = np.asarray(columns[state_key], dtype=np.float64).reshape(len(train_rows), -1)
+    if not np.isfinite(states).all():
+        raise UserError(f"{state_key!r} has NaN/inf values")
+    state_low, state_high = states[train_rows].min(axis=0), states[train_rows].max(axis=0)
+    return state_low, np.where(state_high <= state_low, state_low + 1.0, state_high)
 
 
 def frames_of(ds, episodes: list[int]) -> np.ndarray:

@@ -13,8 +13,13 @@ Launch with ``vla0 train ...`` (one process) or ``accelerate launch -m vla0.cli 
 
 Checkpoints are written to a temporary folder and renamed into place, so a crash (or a full
 disk) never leaves a broken ``last``. ``--resume`` continues from ``last`` exactly, with the
-run's own configuration: on the CPU a run killed and resumed logs the same losses as one that
-was never interrupted.
+run's own configuration (``vla0.train.resume``: what a resume may change): on the CPU a run
+killed and resumed logs the same losses as one that was never interrupted.
+
+A run goes: the resume point (``_resume_from``), the dataset's checks and the step count
+(``_plan``), ``run_config.json``, the model and its optimizer (``_setup_model``), the training
+state (``_restore``), then the steps (``_run_steps``: ``vla0.train.steps.optimizer_step``, the
+logging, validation and ``_checkpoint``).
 """
 
 from __future__ import annotations
@@ -22,7 +27,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import time
 from datetime import timedelta
 from pathlib import Path
 
@@ -33,10 +37,19 @@ from vla0.errors import UserError
 from vla0.model.devices import auto_precision, precision_dtype
 from vla0.storage.lock import FolderLock
 from vla0.train.config import RunConfig, TrainConfig, fill_from_dataset
-from vla0.train.dataset import FrameDataset, ShardedBatchSampler, frames_of, open_dataset, open_frames, to_sample
+from vla0.train.dataset import (
+    DatasetInfo,
+    FrameDataset,
+    ShardedBatchSampler,
+    frames_of,
+    open_dataset,
+    open_frames,
+    to_sample,
+)
 from vla0.train.fsdp import fsdp_plugin, prepare_for_training
 from vla0.train.log import MetricsLogger
 from vla0.train.lora import add_lora
+from vla0.train.resume import resume_config
 from vla0.train.run_folder import (  # noqa: F401  (last_checkpoint, checkpoint_dir: re-exported)
     ADAPTERS,
     PROCESSES,
@@ -54,6 +67,7 @@ from vla0.train.run_folder import (  # noqa: F401  (last_checkpoint, checkpoint_
     save_checkpoint,
     truncate_metrics,
 )
+from vla0.train.steps import Meter, Trainee, log_step, optimizer_step
 
 
 # -- the loop ------------------------------------------------------------------------
@@ -144,10 +158,12 @@ def validate(model, val_ds, info, frames: np.ndarray, n: int, batch_size: int) -
 def train(cfg: RunConfig, resume: bool = False) -> Path:
     """Run (or, with ``resume``, continue) training; return the final checkpoint folder.
 
-    The main process holds ``FolderLock(out)`` for the whole run: a second writer into the
-    same run folder is refused with the holder's pid and command line. With several processes,
-    every rank must see rank 0's run folder (checked first); the process group is destroyed at
-    the end, whether the run finished or failed.
+    A resume trains with the run's own configuration (its ``run_config.json``) and the budget and
+    cadence of ``cfg``: a ``cfg`` that changes anything else is refused in one line naming the fields,
+    the line ``vla0 train --resume`` gives (``vla0.train.resume``). The main process holds
+    ``FolderLock(out)`` for the whole run: a second writer into the same run folder is refused with the
+    holder's pid and command line. With several processes, every rank must see rank 0's run folder
+    (checked first); the process group is destroyed at the end, whether the run finished or failed.
     """
     tc = cfg.train
     if tc.threads:
@@ -161,47 +177,84 @@ def train(cfg: RunConfig, resume: bool = False) -> Path:
         check_run_folder(out, resume)
         lock = FolderLock(out, "vla0 train").acquire() if accelerator.is_main_process else None
         check_shared_folder(accelerator, out)
-        return _train(cfg, resume, accelerator, out)
+        return _train(resume_config(cfg) if resume else cfg, resume, accelerator, out)
     finally:
         if lock is not None:
             lock.release()
         accelerator.end_training()  # destroys the process group (NCCL warns at exit otherwise)
 
 
+# -- one run: resume point, setup, the steps, the checkpoints ---------------------------
+@dataclasses.dataclass
+class _Plan:
+    """What the dataset settles before the model loads: the frames each split uses, the step count and
+    the base model."""
+
+    info: DatasetInfo
+    frames: np.ndarray  # training frames (indices into the whole dataset)
+    val_frames: np.ndarray  # held-out frames (empty: no validation)
+    total: int  # optimizer steps of the whole run
+    model_path: str
+
+
 def _train(cfg: RunConfig, resume: bool, accelerator, out: Path) -> Path:
-    from vla0.model.vlm import VLA0Model
+    resume_from = _resume_from(out, resume, accelerator)
+    plan = _plan(cfg, accelerator, out, resumed=resume_from is not None)  # checked before the model loads
+    _write_run_config(cfg, accelerator, out)
+    parts = _setup_model(cfg, accelerator, plan, resume_from)
+    step = _restore(cfg.train, accelerator, out, resume_from)
+    if step >= plan.total:
+        if accelerator.is_main_process:
+            print(f"already trained for {step} of {plan.total} steps")
+        return resume_from
+    return _run_steps(cfg, accelerator, out, plan, parts, step)
 
-    tc = cfg.train
-    main = accelerator.is_main_process
+
+def _resume_from(out: Path, resume: bool, accelerator) -> Path | None:
+    """The checkpoint this run continues from (None: step 0), after ``resume_point``'s checks."""
     resume_from = resume_point(out, resume, accelerator.num_processes)
-    if resume and resume_from is None and main:
+    if resume and resume_from is None and accelerator.is_main_process:
         print(f"{out} has no checkpoint yet (the run stopped before its first); starting it from step 0")
+    return resume_from
 
-    # Everything the user could have got wrong is checked before the model is loaded.
-    pc = cfg.policy
+
+def _plan(cfg: RunConfig, accelerator, out: Path, resumed: bool) -> _Plan:
+    """Everything the user could have got wrong in the data, checked before the model is loaded: the
+    dataset (``cfg.policy`` is completed from it), a step's worth of frames, and the base model."""
+    tc, pc = cfg.train, cfg.policy
     ds, info = open_dataset(cfg.data, cameras=pc.images.cameras or None, horizon=pc.action.horizon,
                                  with_state=pc.prompt.use_state)  # fmt: skip
-    fill_from_dataset(pc, info, resumed=resume_from is not None)
+    fill_from_dataset(pc, info, resumed=resumed)
     frames = frames_of(ds, info.train_episodes)
     val_frames = frames_of(ds, info.val_episodes) if info.val_episodes else np.empty(0, int)
     del ds
-    world, rank = accelerator.num_processes, accelerator.process_index
+    world = accelerator.num_processes
     steps_per_epoch = len(frames) // (tc.batch_size * world * tc.grad_accum)
     if steps_per_epoch == 0:
         raise UserError(f"{len(frames)} frames cannot fill one step of {tc.batch_size}x{tc.grad_accum}x{world}")
     total = tc.steps if tc.steps is not None else max(1, round((tc.epochs or 1) * steps_per_epoch))
-    model_path = _resolve_model(cfg, out, accelerator)
+    return _Plan(info, frames, val_frames, total, _resolve_model(cfg, out, accelerator))
 
+
+def _write_run_config(cfg: RunConfig, accelerator, out: Path) -> None:
+    """``run_config.json``: the resolved configuration and the process count (what a resume continues)."""
     out.mkdir(parents=True, exist_ok=True)
-    if main:
-        (out / RUN_CONFIG).write_text(json.dumps({**dataclasses.asdict(cfg), PROCESSES: world}, indent=2))
+    if accelerator.is_main_process:
+        (out / RUN_CONFIG).write_text(json.dumps({**dataclasses.asdict(cfg), PROCESSES: accelerator.num_processes},
+                                                 indent=2))  # fmt: skip
 
+
+def _setup_model(cfg: RunConfig, accelerator, plan: _Plan, resume_from: Path | None) -> Trainee:
+    """The model (the checkpoint's weights or adapters on resume), its optimizer and lr schedule."""
+    from vla0.model.vlm import VLA0Model
+
+    tc, pc = cfg.train, cfg.policy
     # A full fine-tune resumes from the policy weights at the checkpoint's root (stored once);
     # LoRA keeps the base model frozen and resumes its adapters from training_state.
     full_weights = resume_from if resume_from is not None and not tc.lora_rank else None
     # Straight onto this rank's device, in float32 (the master weights mixed precision keeps): no
     # full copy per rank in host RAM on the way.
-    model = VLA0Model.from_pretrained(str(full_weights or model_path), pc, dtype=torch.float32,
+    model = VLA0Model.from_pretrained(str(full_weights or plan.model_path), pc, dtype=torch.float32,
                                       device=accelerator.device)  # fmt: skip
     if tc.gradient_checkpointing:
         # newer transformers call it activation_checkpointing_enable (the old name warns)
@@ -216,16 +269,22 @@ def _train(cfg: RunConfig, resume: bool, accelerator, out: Path) -> Path:
         if resume_from is not None:
             load_adapters(model.loss_module, resume_from / STATE_DIR / ADAPTERS)
 
-    lr = tc.lr * (world if tc.scale_lr_by_world else 1)
+    lr = tc.lr * (accelerator.num_processes if tc.scale_lr_by_world else 1)
     # The optimizer is built on the prepared module's parameters (FSDP shards them in prepare).
     module, optimizer = prepare_for_training(accelerator, model.loss_module, lambda params: torch.optim.AdamW(
         params, lr=lr, betas=tuple(tc.betas), weight_decay=tc.weight_decay))  # fmt: skip
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _lr_lambda(tc, total))
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _lr_lambda(tc, plan.total))
     # The scheduler stays out of accelerator.prepare: Accelerate would step it once per process at
     # every optimizer step (it assumes a prepared loader whose length shrank by the world size).
     accelerator.register_for_checkpointing(scheduler)
     keep_weights_out_of_state(accelerator)  # the checkpoint's root holds them
+    return Trainee(model, module, optimizer, scheduler)
 
+
+def _restore(tc: TrainConfig, accelerator, out: Path, resume_from: Path | None) -> int:
+    """The step the run continues at: the checkpoint's training state loaded (optimizer, scheduler,
+    RNG), and the logged rows past it dropped."""
+    main = accelerator.is_main_process
     step = 0
     if resume_from is not None:
         load_training_state(accelerator, resume_from / STATE_DIR)  # FSDP: not the weights again
@@ -235,75 +294,58 @@ def _train(cfg: RunConfig, resume: bool, accelerator, out: Path) -> Path:
     if main:
         truncate_metrics(out / "metrics.jsonl", step)  # the killed run's steps past the checkpoint go
     if tc.record_samples:  # rows are written before the step completes: those of step `step` are redone
-        truncate_metrics(out / f"samples_rank{rank}.jsonl", step - 1)
-    if step >= total:
-        if main:
-            print(f"already trained for {step} of {total} steps")
-        return resume_from
+        truncate_metrics(out / f"samples_rank{accelerator.process_index}.jsonl", step - 1)
+    return step
 
-    train_ds = FrameDataset(open_frames(info, pc.action.horizon, cfg.data.video_backend), info, model.encoder,
-                            train=True, seed=tc.seed)  # fmt: skip
-    sampler = ShardedBatchSampler(frames, tc.batch_size, rank, world, tc.seed, start=step * tc.grad_accum)
-    loader = torch.utils.data.DataLoader(train_ds, batch_sampler=sampler, collate_fn=_Collate(model.encoder),
-                                         num_workers=cfg.data.num_workers)  # fmt: skip
-    logger = MetricsLogger(out, cfg, main)
+
+def _run_steps(cfg: RunConfig, accelerator, out: Path, plan: _Plan, parts: Trainee, step: int) -> Path:
+    """Train from ``step`` to ``plan.total``: log, validate and checkpoint on the way; the last checkpoint."""
     from tqdm.auto import tqdm
 
-    bar = tqdm(total=total, initial=step, disable=not main, desc="train", dynamic_ncols=True)
+    tc, main = cfg.train, accelerator.is_main_process
+    world, rank = accelerator.num_processes, accelerator.process_index
+    train_ds = FrameDataset(open_frames(plan.info, cfg.policy.action.horizon, cfg.data.video_backend), plan.info,
+                            parts.model.encoder, train=True, seed=tc.seed)  # fmt: skip
+    sampler = ShardedBatchSampler(plan.frames, tc.batch_size, rank, world, tc.seed, start=step * tc.grad_accum)
+    loader = torch.utils.data.DataLoader(train_ds, batch_sampler=sampler, collate_fn=_Collate(parts.model.encoder),
+                                         num_workers=cfg.data.num_workers)  # fmt: skip
+    logger = MetricsLogger(out, cfg, main)
+    record = out / f"samples_rank{rank}.jsonl" if tc.record_samples else None
+    bar = tqdm(total=plan.total, initial=step, disable=not main, desc="train", dynamic_ncols=True)
     try:
-        module.train()
-        it = iter(loader)
-        t_last, samples_since = time.perf_counter(), 0
-        data_time = compute_time = 0.0
-        while step < total:
-            losses = []
-            for _ in range(tc.grad_accum):
-                t0 = time.perf_counter()
-                batch, indices = next(it)
-                t1 = time.perf_counter()
-                with accelerator.accumulate(module):
-                    loss = module(**{k: v.to(accelerator.device) for k, v in batch.items()})
-                    accelerator.backward(loss)
-                    if tc.max_grad_norm > 0 and accelerator.sync_gradients:
-                        accelerator.clip_grad_norm_(module.parameters(), tc.max_grad_norm)
-                    optimizer.step()  # a no-op on all but the last micro-batch
-                    if accelerator.sync_gradients:
-                        scheduler.step()  # once per optimizer step, whatever the world size
-                    optimizer.zero_grad()
-                losses.append(loss.detach())
-                data_time += t1 - t0
-                compute_time += time.perf_counter() - t1
-                samples_since += len(indices) * world
-                if tc.record_samples:
-                    with open(out / f"samples_rank{rank}.jsonl", "a") as f:
-                        f.write(json.dumps({"step": step, "indices": indices}) + "\n")
+        parts.module.train()
+        batches = iter(loader)
+        meter = Meter()
+        while step < plan.total:
+            step_loss = optimizer_step(accelerator, parts, tc, batches, meter, step, record)
             step += 1
-            step_loss = accelerator.reduce(torch.stack(losses).mean(), reduction="mean").item()
             if not math.isfinite(step_loss):  # every rank sees the reduced loss: all stop, before it is logged or saved
                 raise UserError(non_finite_loss(step_loss, step, out))
             bar.update(1)
-            if step % tc.log_every == 0 or step == total:
-                now = time.perf_counter()
-                rate = samples_since / (now - t_last)
-                logger.log(step, {"loss": step_loss, "lr": scheduler.get_last_lr()[0], "samples_per_s": rate,
-                                  "data_s": data_time, "compute_s": compute_time})  # fmt: skip
-                bar.set_postfix(loss=f"{step_loss:.4f}", sps=f"{rate:.1f}")
-                t_last, samples_since, data_time, compute_time = now, 0, 0.0, 0.0
-            do_val = len(val_frames) and ((tc.val_every and step % tc.val_every == 0) or step == total)
-            if do_val:
-                metrics = _validate(accelerator, module, model, model_path, tc, train_ds.ds, info, val_frames)
+            if step % tc.log_every == 0 or step == plan.total:
+                log_step(logger, bar, meter, step, step_loss, parts.scheduler.get_last_lr()[0])
+            if len(plan.val_frames) and ((tc.val_every and step % tc.val_every == 0) or step == plan.total):
+                metrics = _validate(accelerator, parts.module, parts.model, plan.model_path, tc, train_ds.ds,
+                                    plan.info, plan.val_frames)  # fmt: skip
                 if main:
                     logger.log(step, metrics)
                 accelerator.wait_for_everyone()
-                module.train()
-            if step % tc.save_every == 0 or step == total:
-                save_checkpoint(accelerator, module, model, out, step, tc.keep_last, lora=bool(tc.lora_rank))
-                if main:
-                    tqdm.write(f"saved {checkpoint_dir(out) / f'step_{step:06d}'}")  # one line per checkpoint
+                parts.module.train()
+            if step % tc.save_every == 0 or step == plan.total:
+                _checkpoint(accelerator, parts, tc, out, step)
     finally:
         bar.close()
         logger.close()
     return last_checkpoint(out)
+
+
+def _checkpoint(accelerator, parts: Trainee, tc: TrainConfig, out: Path, step: int) -> None:
+    """checkpoints/step_NNNNNN (``save_checkpoint``), and one line naming it."""
+    from tqdm.auto import tqdm
+
+    save_checkpoint(accelerator, parts.module, parts.model, out, step, tc.keep_last, lora=bool(tc.lora_rank))
+    if accelerator.is_main_process:
+        tqdm.write(f"saved {checkpoint_dir(out) / f'step_{step:06d}'}")  # one line per checkpoint
 
 
 def non_finite_loss(loss: float, step: int, out: Path) -> str:
