@@ -256,8 +256,17 @@ class CtrlCInResetEnv(FakeEnv):
             self._inner = False
 
 
+@pytest.fixture
+def python_sigint():
+    """Python's own SIGINT handler, as in a terminal (a pytest-xdist worker ignores SIGINT)."""
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, before)
+
+
 @pytest.mark.skipif(threading.current_thread() is not threading.main_thread(), reason="SIGINT reaches the main thread")
-def test_ctrl_c_in_libero_reset_stops_the_run_and_keeps_the_finished_episodes(tmp_path, monkeypatch, capsys):
+def test_ctrl_c_in_libero_reset_stops_the_run_and_keeps_the_finished_episodes(tmp_path, monkeypatch, capsys,
+                                                                               python_sigint):
     from vla0.cli import main
 
     monkeypatch.setattr(L, "make_env", CtrlCInResetEnv)

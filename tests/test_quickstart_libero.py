@@ -29,7 +29,7 @@ def test_the_expert_succeeds_on_the_benchmarks_init_states(tmp_path):
 @pytest.mark.slow
 def test_shrunk_libero_quickstart_trains_and_plays_through_the_harness(tmp_path):
     out = tmp_path / "qs"
-    cfg = LiberoQuickstartConfig(out=str(out), tasks=["0"], demos=2, episodes=1, untrained_episodes=1, steps=3,
+    cfg = LiberoQuickstartConfig(out=str(out), suite="libero_object", tasks=["0"], demos=2, episodes=1, untrained_episodes=1, steps=3,
                                  batch_size=2, num_workers=0, max_steps=6, videos=1, num_envs=1, image_size=56,
                                  perturbations=["lan"], robustness_episodes=1)  # fmt: skip
     text = quickstart(cfg)
