@@ -145,9 +145,29 @@ def check_demos_dataset(cfg: QuickstartConfig) -> Path:
     return folder
 
 
+def train_settings(cfg, run_dir: Path):
+    """Both quickstarts' training: ``cfg``'s budget and seed, a cosine schedule, four checkpoints (the last kept)."""
+    from vla0.train.config import TrainConfig
+
+    return TrainConfig(
+        out=str(run_dir),
+        steps=cfg.steps,
+        batch_size=cfg.batch_size,
+        lr=cfg.lr,
+        schedule="cosine",
+        warmup_steps=cfg.warmup_steps,
+        save_every=max(1, cfg.steps // 4),
+        keep_last=1,
+        log_every=max(1, min(25, cfg.steps // 10)),
+        val_samples=32,
+        threads=cfg.threads,
+        seed=cfg.seed,
+    )
+
+
 def run_config(cfg: QuickstartConfig, model: str, demos: Path, out: Path):
     """The `vla0 train` configuration of the quickstart's training (OUT/train)."""
-    from vla0.train.config import RunConfig, TrainConfig
+    from vla0.train.config import RunConfig
     from vla0.train.dataset import DataConfig
 
     run_dir = out / "train"
@@ -171,20 +191,7 @@ def run_config(cfg: QuickstartConfig, model: str, demos: Path, out: Path):
         data=DataConfig(
             dataset=str(demos), val_episodes=len(cfg.tasks), num_workers=cfg.num_workers, allow_constant_dims=True
         ),
-        train=TrainConfig(
-            out=str(run_dir),
-            steps=cfg.steps,
-            batch_size=cfg.batch_size,
-            lr=cfg.lr,
-            schedule="cosine",
-            warmup_steps=cfg.warmup_steps,
-            save_every=max(1, cfg.steps // 4),
-            keep_last=1,
-            log_every=max(1, min(25, cfg.steps // 10)),
-            val_samples=32,
-            threads=cfg.threads,
-            seed=cfg.seed,
-        ),
+        train=train_settings(cfg, run_dir),
     )
 
 

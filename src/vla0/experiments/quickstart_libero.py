@@ -30,6 +30,7 @@ from vla0.experiments.quickstart import (
     finished_training,
     log,
     quiet_child,
+    train_settings,
     validation_metrics,
 )
 from vla0.experiments.quickstart import train_policy as train_run
@@ -144,7 +145,7 @@ def make_demos(cfg: LiberoQuickstartConfig, out: Path) -> Path:
 
 def run_config(cfg: LiberoQuickstartConfig, model: str, demos: Path, out: Path):
     """The `vla0 train` configuration of the quickstart's training (OUT/train)."""
-    from vla0.train.config import RunConfig, TrainConfig
+    from vla0.train.config import RunConfig
     from vla0.train.dataset import DataConfig
 
     policy = PolicyConfig(
@@ -166,20 +167,7 @@ def run_config(cfg: LiberoQuickstartConfig, model: str, demos: Path, out: Path):
             num_workers=cfg.num_workers,
             allow_constant_dims=True,
         ),
-        train=TrainConfig(
-            out=str(out / "train"),
-            steps=cfg.steps,
-            batch_size=cfg.batch_size,
-            lr=cfg.lr,
-            schedule="cosine",
-            warmup_steps=cfg.warmup_steps,
-            save_every=max(1, cfg.steps // 4),
-            keep_last=1,
-            log_every=max(1, min(25, cfg.steps // 10)),
-            val_samples=32,
-            threads=cfg.threads,
-            seed=cfg.seed,
-        ),
+        train=train_settings(cfg, out / "train"),
     )
 
 
