@@ -57,7 +57,7 @@ class LiberoQuickstartConfig:
     tile: bool = True
     horizon: int = 4
     bins: int = 1000
-    steps: int = 1000
+    steps: int = 2000
     batch_size: int = 32
     lr: float = 1e-3
     warmup_steps: int = 100
