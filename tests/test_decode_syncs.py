@@ -166,3 +166,25 @@ def test_batched_speculative_with_holes_and_rows_leaving_syncs_once_per_forward(
     assert_budget(runs)
     _, runs = count(model, lambda: model.predict_chunks(obs))
     assert_budget(runs)
+
+
+def test_fp16_outputs_that_overflow_are_one_line_naming_the_dtype_read_with_the_choices(tiny_model_dir, count):
+    """fp16 weights scaled to overflow (the final norm's weight x 1e5: past fp16's 65,504): argmax
+    over NaN or inf would pick a fixed token and return garbage. The finite check rides in the one
+    read each forward already makes."""
+    from vla0.model.decode_device import NonFiniteLogits
+
+    cfg = make_policy_config(tiny_model_dir, horizon=2, dims=3, bins=100)
+    model = VLA0Model.from_pretrained(str(tiny_model_dir), cfg, dtype=torch.float16)
+    model.vlm.eval()
+    obs = random_sample(np.random.default_rng(0), with_actions=False)
+    batch = model.collate([model.encode(obs)], padding_side="left")
+    ids, runs = count(model, lambda: model.decode_ids(copy.deepcopy(batch))[0])  # finite fp16: decodes
+    assert ids and len(runs[0].forwards) > 1
+    assert_budget(runs)  # the check costs no read of its own
+    with torch.no_grad():
+        model.vlm.get_decoder().norm.weight.mul_(1e5)
+    with pytest.raises(NonFiniteLogits) as e:
+        model.decode_ids(copy.deepcopy(batch))
+    line = str(e.value)
+    assert "\n" not in line and "not finite (NaN or inf) decoding in float16" in line and "dtype=torch.float32" in line

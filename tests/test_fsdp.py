@@ -83,7 +83,7 @@ def test_auto_precision_is_bf16_only_where_the_gpu_has_it(capsys):
     assert auto_precision() == auto_precision("cpu") == "no"  # this machine, the CPU: float32
 
 
-def test_the_policy_takes_a_torch_device_and_chooses_its_dtype_by_native_bf16(tiny_model, tmp_path):
+def test_the_policy_takes_a_torch_device_and_runs_in_bf16_only_where_it_is_native(tiny_model, tmp_path):
     from vla0.model.vlm import VLA0Model
     from vla0.policy.local import Policy
 
@@ -97,7 +97,7 @@ def test_the_policy_takes_a_torch_device_and_chooses_its_dtype_by_native_bf16(ti
         asked.append((torch.device(device), dtype))
         return real(path, config, dtype=dtype, device="cpu", strict=strict)
 
-    for bf16, expected in ((True, torch.bfloat16), (False, torch.float16)):
+    for bf16, expected in ((True, torch.bfloat16), (False, torch.float32)):  # V100, T4: float32, not fp16
         with mock.patch.object(torch.cuda, "is_available", return_value=True), \
                 mock.patch.object(torch.cuda, "is_bf16_supported", return_value=bf16), \
                 mock.patch.object(VLA0Model, "from_pretrained", load_on_the_cpu):  # fmt: skip
@@ -209,6 +209,50 @@ def test_lora_under_fsdp_prepares_and_the_optimizer_holds_the_prepared_parameter
     assert trainable and len(stepped) == len(trainable)
     assert all(a is b for a, b in zip(stepped, trainable))  # the very tensors FSDP computes with
     assert all("lora_" in n for n, p in module.named_parameters() if p.requires_grad)
+
+
+def test_a_lora_checkpoint_under_fsdp_holds_the_adapters_and_the_merged_policy(gloo_group, tiny_model_dir, tmp_path):
+    """FSDP1 wraps the inner blocks even in one process (NO_SHARD): the trainable names of the
+    unwrapped module then hold ``_fsdp_wrapped_module.``, and a copy of its tree holds FSDP units.
+    The checkpoint is made from the gathered state dict instead: the adapters by their ``lora_``
+    names, the merged policy on a CPU copy of the base."""
+    from peft import LoraConfig, get_peft_model
+    from safetensors.torch import load_file
+    from torch.distributed.fsdp import FullyShardedDataParallel as FSDP
+
+    from vla0.model.vlm import VLA0Model
+    from vla0.train.checkpoints import ADAPTERS, STATE_DIR, save_checkpoint
+    from vla0.train.fsdp import prepare_for_training
+    from vla0.train.lora import lora_targets
+
+    cpu_fsdp = make_accelerator(TrainConfig(fsdp=True, mixed_precision="no"))
+    model = VLA0Model.from_pretrained(str(tiny_model_dir), make_policy_config(tiny_model_dir))
+    model.vlm = model.loss_module.vlm = add_lora(model.vlm, 2)
+    torch.manual_seed(0)
+    with torch.no_grad():
+        for name, p in model.vlm.named_parameters():
+            if "lora_B" in name:
+                p.normal_(0, 0.1)  # peft starts B at zero: a merge of zeros would prove nothing
+    reference = VLA0Model.from_pretrained(str(tiny_model_dir), make_policy_config(tiny_model_dir))
+    reference.vlm = get_peft_model(reference.vlm, LoraConfig(r=2, lora_alpha=4, target_modules=lora_targets(reference.vlm)))
+    reference.vlm.load_state_dict(model.vlm.state_dict())
+    reference.vlm.merge_and_unload().save_pretrained(tmp_path / "expected")  # peft's own merge, no FSDP
+    expected = load_file(str(tmp_path / "expected" / "model.safetensors"))
+    module, _ = prepare_for_training(cpu_fsdp, model.loss_module, lambda params: torch.optim.AdamW(params, lr=1e-3))
+    assert any(isinstance(m, FSDP) for m in module.modules())
+    assert any("_fsdp_wrapped_module" in n for n, _ in cpu_fsdp.unwrap_model(module).named_parameters())
+
+    save_checkpoint(cpu_fsdp, module, model, tmp_path / "run", 1, keep_last=0, lora=True, base_model=str(tiny_model_dir))
+    ckpt = tmp_path / "run" / "checkpoints" / "step_000001"
+    adapters = load_file(str(ckpt / STATE_DIR / ADAPTERS))
+    wanted = {n.replace("_fsdp_wrapped_module.", "") for n, p in module.named_parameters() if p.requires_grad}
+    assert set(adapters) == wanted and all(".lora_" in k for k in adapters)  # what load_adapters compares with
+    saved = load_file(str(ckpt / "model.safetensors"))
+    assert set(saved) == set(expected)
+    for key, value in saved.items():
+        assert torch.allclose(value, expected[key], atol=1e-6), key
+    q = next(k for k in saved if k.endswith("self_attn.q_proj.weight") and "visual" not in k)
+    assert not torch.equal(saved[q], load_file(str(tiny_model_dir / "model.safetensors"))[q])  # the adapters are in
 
 
 def _free_port() -> int:

@@ -73,9 +73,33 @@ def test_checkpoint_collectives_carry_tensors_on_the_accelerator_device(tiny_mod
 
     acc = MetaAccelerator(tiny_model.loss_module.state_dict())
     save_checkpoint(acc, tiny_model.loss_module, tiny_model, tmp_path, 1, keep_last=0, lora=False)
-    assert acc.collectives == ["reduce"]
+    assert acc.collectives == ["gather", "gather"]  # can every rank write? then: did every rank write?
     last = tmp_path / "checkpoints" / "last"
     assert last.resolve().name == "step_000001" and (last / "model.safetensors").is_file()
+
+
+def test_any_exception_while_writing_a_checkpoint_is_one_line_naming_the_process(tiny_model, tmp_path, monkeypatch):
+    """Not only a full disk: a TypeError from deep inside a save (FSDP units that cannot be copied, say)
+    must reach every rank as a ``UserError``, never kill one rank alone with a traceback."""
+    from accelerate import Accelerator
+
+    import vla0.train.checkpoints as checkpoints
+    from vla0.errors import UserError
+
+    acc = Accelerator(cpu=True)  # one process: its gather returns this rank's own flag
+    checkpoints.save_checkpoint(acc, tiny_model.loss_module, tiny_model, tmp_path, 1, keep_last=0, lora=False)
+
+    def broken(*args, **kwargs):
+        raise TypeError("cannot pickle 'module' object")
+
+    monkeypatch.setattr(checkpoints, "_write_policy", broken)
+    with pytest.raises(UserError) as e:
+        checkpoints.save_checkpoint(acc, tiny_model.loss_module, tiny_model, tmp_path, 2, keep_last=0, lora=False)
+    line = str(e.value)
+    assert "\n" not in line and "process 0: TypeError: cannot pickle 'module' object" in line
+    assert "the last checkpoint" in line and "step_000001 is intact" in line
+    assert [p.name for p in (tmp_path / "checkpoints").iterdir() if p.name.startswith("step_")] == ["step_000001"]
+    assert not (tmp_path / "checkpoints" / ".tmp-step_000002").exists()
 
 
 def test_start_up_check_gathers_a_tensor_on_the_accelerator_device(tmp_path):
@@ -113,7 +137,8 @@ def test_a_lora_checkpoint_merges_on_the_cpu_not_on_the_models_device(tiny_model
     model.loss_module.to("meta")
     model.vlm.get_base_model().tie_weights()  # .to("meta") gave each tied name a tensor of its own
 
-    save_checkpoint(MetaAccelerator(state), model.loss_module, model, tmp_path, 3, keep_last=0, lora=True)
+    save_checkpoint(MetaAccelerator(state), model.loss_module, model, tmp_path, 3, keep_last=0, lora=True,
+                    base_model=str(tiny_model_dir))  # fmt: skip
     ckpt = tmp_path / "checkpoints" / "step_000003"
     saved = load_file(str(ckpt / "model.safetensors"))
     assert saved and not any("lora" in k for k in saved)
@@ -251,6 +276,14 @@ cfg = PolicyConfig(model=sys.argv[2], action=ActionConfig(horizon=2, bins=10, lo
                    images=ImageConfig(cameras=["image"], size=56))
 model = VLA0Model.from_pretrained(sys.argv[2], cfg)
 module = acc.prepare(model.loss_module)
+real_save_state = acc.save_state
+
+def save_state(*args, **kwargs):  # under FSDP: collectives that a rank which skipped them would hang
+    with open(root / f"rank{rank}.log", "a") as f:
+        f.write("save_state: called\\n")
+    return real_save_state(*args, **kwargs)
+
+acc.save_state = save_state
 attempt("save", lambda: save_checkpoint(acc, module, model, root / f"ckpt{rank}", 1, keep_last=0, lora=False))
 acc.wait_for_everyone()
 acc.end_training()  # the process group down before exit: gloo's threads left running abort a rank at exit
@@ -269,8 +302,9 @@ def test_ranks_that_do_not_share_rank_0s_run_folder_are_refused(tiny_model_dir, 
         assert "--train.out on a filesystem that every node mounts" in said[f"local rank{rank}"]
         assert said[f"steps rank{rank}"].startswith("refused: the processes find different last checkpoints")
         assert "(step 2, step 4)" in said[f"steps rank{rank}"]
-    assert "process 1 does not see the folder rank 0 made" in said["save rank1"]
-    assert "another process failed to write its part" in said["save rank0"]
+    assert "process 1: cannot see the folder rank 0 made" in said["save rank1"]
+    assert "process(es) [1] failed to write their part" in said["save rank0"]
+    assert "save_state rank0" not in said and "save_state rank1" not in said  # all agreed first: none went on
     assert not (tmp_path / "ckpt1" / "checkpoints").exists()  # rank 1 wrote no orphan of its own
     assert not list((tmp_path / "ckpt0" / "checkpoints").iterdir())  # nothing published, nothing left
 

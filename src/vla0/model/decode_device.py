@@ -19,7 +19,24 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from vla0.errors import UserError
 from vla0.model.families import body_and_head, unwrap
+
+
+class NonFiniteLogits(UserError):
+    """The model's outputs hold NaN or inf: argmax would pick a fixed token and the chunk would be
+    garbage (fp16 overflowing, most often)."""
+
+    def __init__(self, dtype: torch.dtype):
+        name = str(dtype).removeprefix("torch.")
+        fix = (
+            "fp16 overflows in Qwen2.5-VL: load the policy in float32 or bfloat16 "
+            "(Policy.from_pretrained(..., dtype=torch.float32))"
+            if dtype == torch.float16
+            else "the weights may hold NaN or inf: check the checkpoint"
+        )
+        super().__init__(f"the model's outputs are not finite (NaN or inf) decoding in {name}, so no chunk: {fix}")
+        self.dtype = dtype
 
 
 def upload(host: torch.Tensor | list, device: torch.device) -> torch.Tensor:
@@ -91,6 +108,7 @@ class DeviceBatch:
         self.device = input_ids.device
         self.head = ActionHead(vlm, upload(ids, self.device))
         self.core = self.head.core
+        self.dtype = next(self.core.parameters()).dtype  # named when the outputs are not finite
         self.table = upload(table, self.device) if table is not None else None  # [S, V]
         self.penalty = penalty
         self.bit = 1 << torch.arange(len(ids), device=self.device)  # [V]: output token i is bit i of a seen field
@@ -149,6 +167,7 @@ class DeviceBatch:
         the output tokens each prompt holds (its padding not counted), read in the same fetch."""
         self.fed = 0
         logits = self.head(self._inputs(None), 1)  # [B, 1, V]
+        finite = torch.isfinite(logits).all(-1).all(-1)  # [B]: read in the same fetch, no sync of its own
         seen = None
         if self.penalty != 1.0:
             seen = ((self.ids.unsqueeze(-1) == self.head.ids) & (self.attn != 0).unsqueeze(-1)).any(1)  # [B, V]
@@ -156,7 +175,8 @@ class DeviceBatch:
         if self.table is not None:
             logits = logits.masked_fill(~self.table[state], float("-inf"))
         padded = (self.attn == 0).any().view(1)
-        choice, padded, *found = fetch(logits.argmax(-1), padded, *([seen] if seen is not None else []))
+        choice, padded, finite, *found = fetch(logits.argmax(-1), padded, finite, *([seen] if seen is not None else []))
+        self._check_finite(finite, range(len(choice)))
         self.masked = bool(padded[0])
         if not found:
             return [[c] for c in choice], None
@@ -197,6 +217,7 @@ class DeviceBatch:
         self.pos = torch.cat([self.pos, new_pos.to(self.pos.dtype)], dim=-1)
         self.token_extras = {n: torch.cat([v, v.new_zeros((rows, k))], dim=1) for n, v in self.token_extras.items()}
         logits = self.head(self._inputs(k), k)  # [rows, k, V]
+        finite = torch.isfinite(logits).all(-1).all(-1)  # [rows]
         at = 2 + 2 * k
         if states is not None:
             allowed = self.table[packed[:, at : at + k]]  # [rows, k, V]
@@ -205,8 +226,14 @@ class DeviceBatch:
             logits = penalise(logits, (packed[:, at : at + k].unsqueeze(-1) & self.bit) != 0, self.penalty)
         if states is not None:
             logits = logits.masked_fill(~allowed, float("-inf"))
-        (choice,) = fetch(logits.argmax(-1))  # the one read of this forward
+        choice, finite = fetch(logits.argmax(-1), finite)  # the one read of this forward
+        self._check_finite(finite, self.live)
         return [choice[r * k : (r + 1) * k] for r in self.live]
+
+    def _check_finite(self, finite: list[int], rows) -> None:
+        """Refuse outputs that are NaN or inf on an active row (padding rows never count)."""
+        if not all(finite[r] for r in rows):
+            raise NonFiniteLogits(self.dtype)
 
     def _settle_on_device(self, select: torch.Tensor, kept: torch.Tensor) -> None:
         """What ``settle`` left for the device: the rows that stay, the holes, the positions."""

@@ -1,8 +1,11 @@
-"""Which device and floating-point type a model runs in: one rule for training's ``auto`` mixed
-precision and for ``Policy.from_pretrained``.
+"""Which device and floating-point type a model runs in: training's ``auto`` mixed precision and
+``Policy.from_pretrained``'s default dtype.
 
 bf16 only where the GPU computes it natively (Ampere and newer). Older GPUs (V100, T4) only emulate
-it, slowly, so they get fp16, and the CPU gets float32. This module knows devices and dtypes, not models.
+it, slowly. There training's ``auto`` takes fp16 mixed precision (float32 master weights, a loss
+scaler) and says so; inference, which has neither, runs in float32 unless fp16 is asked for:
+Qwen2.5-VL's activations overflow fp16's range. The CPU gets float32. This module knows devices
+and dtypes, not models.
 """
 
 from __future__ import annotations
@@ -56,8 +59,19 @@ def auto_precision(device: str | torch.device | None = None) -> str:
 
 
 def auto_dtype(device: str | torch.device | None = None) -> torch.dtype:
-    """The ``torch.dtype`` that ``auto_precision`` chooses for ``device``."""
-    return PRECISION_DTYPES[auto_precision(device)]
+    """The dtype inference runs in on ``device`` by default: bf16 on a GPU that has it natively, float32
+    elsewhere (older GPUs included, said once: fp16 weights overflow there with no loss scaler to
+    notice; pass ``dtype=torch.float16`` to take that risk)."""
+    device = as_device(device)
+    if device.type != "cuda":
+        return torch.float32
+    if torch.cuda.is_bf16_supported(including_emulation=False):
+        return torch.bfloat16
+    _say_once(
+        f"this GPU ({_gpu_name()}) has no native bf16: the policy runs in float32 (fp16 overflows in Qwen2.5-VL; "
+        "Policy.from_pretrained(..., dtype=torch.float16) to choose it anyway)"
+    )
+    return torch.float32
 
 
 def precision_dtype(precision: str) -> torch.dtype:

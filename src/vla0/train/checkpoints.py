@@ -14,7 +14,6 @@ The run folder around them (its configuration, the cross-rank checks, the resume
 from __future__ import annotations
 
 import contextlib
-import copy
 import dis
 import errno
 import inspect
@@ -26,7 +25,7 @@ from pathlib import Path
 
 import torch
 
-from vla0.errors import UserError
+from vla0.errors import UserError, one_line
 
 STATE_DIR = "training_state"
 TRAINER_STATE = "trainer_state.json"
@@ -75,14 +74,21 @@ def _prune(out: Path, keep: int) -> None:
             shutil.rmtree(p, ignore_errors=True)
 
 
-def save_checkpoint(accelerator, module, model, out: Path, step: int, keep_last: int, lora: bool) -> None:
+def save_checkpoint(accelerator, module, model, out: Path, step: int, keep_last: int, lora: bool,
+                    base_model: str | None = None) -> None:  # fmt: skip
     """Write checkpoints/step_NNNNNN: the policy at its root, training_state/ beside it.
 
-    Each weight is stored once: the root holds the policy's weights (merged, for LoRA), which a
-    full fine-tune resumes from; training_state holds the optimizer, scheduler, RNG and data
-    position (and, for LoRA, the adapters). A failed write (a full disk) removes the partial
-    folder and leaves ``last`` on the previous checkpoint.
+    Each weight is stored once: the root holds the policy's weights (merged, for LoRA, onto a CPU
+    copy of ``base_model``, the model the run started from), which a full fine-tune resumes from;
+    training_state holds the optimizer, scheduler, RNG and data position (and, for LoRA, the
+    adapters). Every rank first agrees, in one collective, that the folder can be written, before
+    any of the collectives FSDP's optimizer state needs (a rank that skipped them would hang the
+    others). Any failure (a full disk, a folder a rank cannot see, an exception while writing)
+    removes the partial folder, leaves ``last`` on the previous checkpoint and ends every rank
+    with one line naming the process that failed and why.
     """
+    if lora and base_model is None:
+        raise ValueError("save_checkpoint(lora=True) needs base_model: the folder or hub id the run started from")
     ckpts = checkpoint_dir(out)
     final = ckpts / f"step_{step:06d}"
     tmp = ckpts / f".tmp-step_{step:06d}"
@@ -97,32 +103,50 @@ def save_checkpoint(accelerator, module, model, out: Path, step: int, keep_last:
         error = e
     accelerator.wait_for_everyone()
     if error is None and not tmp.is_dir():  # save_state would make a local orphan of its own there
-        error = OSError(errno.ENOENT, f"process {accelerator.process_index} does not see the folder rank 0 made")
-    state_dict = accelerator.get_state_dict(module)  # the prepared module: FSDP gathers the full weights
-    if error is None:
-        try:
-            save_training_state(accelerator, tmp / STATE_DIR)  # optimizer, scheduler, RNG states (all ranks)
-            if main:
-                _write_policy(accelerator, module, model, state_dict, tmp, lora)
-                (tmp / STATE_DIR / TRAINER_STATE).write_text(json.dumps({"step": step}))
-        except OSError as e:
-            error = e
-    if _count(accelerator, error is not None):
+        error = OSError(errno.ENOENT, "cannot see the folder rank 0 made (is --out on a filesystem every node mounts?)")
+    _refuse_if_any(accelerator, error, tmp, out)  # before any collective of the writing itself
+    try:
+        state_dict = accelerator.get_state_dict(module)  # the prepared module: FSDP gathers the full weights
+        save_training_state(accelerator, tmp / STATE_DIR)  # optimizer, scheduler, RNG states (all ranks)
         if main:
-            shutil.rmtree(tmp, ignore_errors=True)
-        kept = last_checkpoint(out)
-        intact = f"the last checkpoint {kept} is intact" if kept else "no earlier checkpoint exists"
-        why = (error.strerror or str(error)) if error is not None else "another process failed to write its part"
-        raise UserError(f"cannot write the checkpoint {tmp}: {why}; {intact} (free space, then --resume)")
+            _write_policy(model, state_dict, tmp, lora, base_model)
+            (tmp / STATE_DIR / TRAINER_STATE).write_text(json.dumps({"step": step}))
+    except Exception as e:  # noqa: BLE001  (whatever it is, every rank must hear of it: none may die alone)
+        error = e
+    _refuse_if_any(accelerator, error, tmp, out)
     if main:
         _publish(tmp, final)
         _prune(out, keep_last)
     accelerator.wait_for_everyone()
 
 
-def _count(accelerator, flag: bool) -> int:
-    """How many processes raised ``flag``: a sum over a tensor on the accelerator's device."""
-    return int(accelerator.reduce(torch.tensor([int(flag)], device=accelerator.device), reduction="sum").item())
+def _refuse_if_any(accelerator, error: BaseException | None, tmp: Path, out: Path) -> None:
+    """Every rank learns, in one collective, which ranks failed; if any did, each raises one line: its
+    own cause where it failed, the failed processes' numbers where it did not."""
+    failed = _failed_ranks(accelerator, error is not None)
+    if not failed:
+        return
+    if accelerator.is_main_process:
+        shutil.rmtree(tmp, ignore_errors=True)
+    kept = last_checkpoint(out)
+    intact = f"the last checkpoint {kept} is intact" if kept else "no earlier checkpoint exists"
+    if error is None:
+        why = f"process(es) {failed} failed to write their part (their own line says why)"
+        fix = "then --resume"
+    elif isinstance(error, OSError):
+        why = f"process {accelerator.process_index}: {error.strerror or error}"
+        fix = "free space or fix the folder, then --resume"
+    else:
+        why = f"process {accelerator.process_index}: {type(error).__name__}: {one_line(error)}"
+        fix = "then --resume; please report this line"
+    raise UserError(f"cannot write the checkpoint {tmp}: {why}; {intact} ({fix})") from error
+
+
+def _failed_ranks(accelerator, flag: bool) -> list[int]:
+    """The processes that raised ``flag``: one gather of a tensor on the accelerator's device (NCCL has
+    no CPU tensors)."""
+    flags = accelerator.gather(torch.tensor([int(flag)], device=accelerator.device))
+    return [rank for rank, f in enumerate(flags.reshape(-1).tolist()) if f]
 
 
 def keep_weights_out_of_state(accelerator) -> None:
@@ -207,38 +231,39 @@ def _skip(*args, **kwargs) -> None:
     return None
 
 
-def _write_policy(accelerator, module, model, state_dict: dict, folder: Path, lora: bool) -> None:
+def _write_policy(model, state_dict: dict, folder: Path, lora: bool, base_model: str | None) -> None:
+    """The policy at ``folder``'s root from the gathered full state dict (named as the loss module's own,
+    whatever wraps it): never from the live module, whose inner blocks FSDP still wraps."""
     from safetensors.torch import save_file
 
-    vlm = accelerator.unwrap_model(module).vlm
     prefix = "vlm."
     weights = {k[len(prefix) :]: v for k, v in state_dict.items() if k.startswith(prefix)}
     if lora:  # the policy holds merged weights; the adapters (what resume needs) go to training_state
-        trainable = {n for n, p in accelerator.unwrap_model(module).named_parameters() if p.requires_grad}
-        adapters = {k: v.detach().cpu().contiguous() for k, v in state_dict.items() if k in trainable}
+        adapters = {k: v.detach().cpu().contiguous() for k, v in state_dict.items() if ".lora_" in k}
+        if not adapters:
+            raise RuntimeError("the gathered state dict holds no LoRA weights (no '.lora_' key)")
         save_file(adapters, str(folder / STATE_DIR / ADAPTERS))
-        vlm = cpu_copy(vlm, weights).merge_and_unload()
+        vlm = merged_on_cpu(base_model, model.config, state_dict)
         weights = None
+    else:
+        vlm = model.vlm  # its config and save logic; the weights are the state dict's
     vlm.save_pretrained(folder, state_dict=weights)
     model.processor.save_pretrained(folder)
     model.config.save(folder)
 
 
-def cpu_copy(module: torch.nn.Module, tensors: dict) -> torch.nn.Module:
-    """A deep copy of ``module`` whose parameters and buffers are CPU copies of ``tensors`` (named as
-    in ``module.state_dict()``): merging LoRA into it never needs a second model on the GPU, where
-    the small cards LoRA is for have no room for one. A parameter missing from ``tensors`` is copied
-    from the module; non-persistent buffers (rotary frequencies), which no state dict holds, are
-    small and copied where they are."""
-    memo = {}
-    for name, p in module.named_parameters(remove_duplicate=False):
-        if id(p) not in memo:  # a tied weight is one parameter under two names: it stays one
-            host = tensors.get(name, p).detach().to("cpu", copy=True)  # a copy even on a CPU: merging writes into it
-            memo[id(p)] = torch.nn.Parameter(host, requires_grad=False)
-    for name, b in module.named_buffers(remove_duplicate=False):
-        if id(b) not in memo and name in tensors:
-            memo[id(b)] = tensors[name].detach().to("cpu", copy=True)
-    return copy.deepcopy(module, memo)
+def merged_on_cpu(base_model: str, config, state_dict: dict):
+    """The LoRA policy merged on the CPU: ``base_model`` loaded there in float32, the adapters of the
+    state dict's rank added (``add_lora``) and the state dict loaded, then merged. Never a second
+    model on the GPU, where the small cards LoRA is for have no room for one."""
+    from vla0.model.vlm import VLA0Model
+    from vla0.train.lora import add_lora
+
+    rank = next(v.shape[0] for k, v in state_dict.items() if ".lora_A." in k)
+    copy = VLA0Model.from_pretrained(str(base_model), config, dtype=torch.float32, device="cpu")
+    copy.vlm = copy.loss_module.vlm = add_lora(copy.vlm, rank)
+    copy.loss_module.load_state_dict({k: v.detach().to("cpu") for k, v in state_dict.items()})
+    return copy.vlm.merge_and_unload()
 
 
 def load_adapters(loss_module, path: Path) -> None:

@@ -332,18 +332,20 @@ def _run_steps(cfg: RunConfig, accelerator, out: Path, plan: _Plan, parts: Train
                 accelerator.wait_for_everyone()
                 parts.module.train()
             if step % tc.save_every == 0 or step == plan.total:
-                _checkpoint(accelerator, parts, tc, out, step)
+                _checkpoint(accelerator, parts, tc, out, step, plan.model_path)
     finally:
         bar.close()
         logger.close()
     return last_checkpoint(out)
 
 
-def _checkpoint(accelerator, parts: Trainee, tc: TrainConfig, out: Path, step: int) -> None:
-    """checkpoints/step_NNNNNN (``save_checkpoint``), and one line naming it."""
+def _checkpoint(accelerator, parts: Trainee, tc: TrainConfig, out: Path, step: int, model_path: str) -> None:
+    """checkpoints/step_NNNNNN (``save_checkpoint``; LoRA merges onto ``model_path``, the run's base), and
+    one line naming it."""
     from tqdm.auto import tqdm
 
-    save_checkpoint(accelerator, parts.module, parts.model, out, step, tc.keep_last, lora=bool(tc.lora_rank))
+    save_checkpoint(accelerator, parts.module, parts.model, out, step, tc.keep_last, lora=bool(tc.lora_rank),
+                    base_model=model_path)  # fmt: skip
     if accelerator.is_main_process:
         tqdm.write(f"saved {checkpoint_dir(out) / f'step_{step:06d}'}")  # one line per checkpoint
 

@@ -24,11 +24,11 @@ from vla0.train.checkpoints import (  # noqa: F401  (re-exported: the names of t
     STATE_DIR,
     TRAINER_STATE,
     checkpoint_dir,
-    cpu_copy,
     keep_weights_out_of_state,
     last_checkpoint,
     load_adapters,
     load_training_state,
+    merged_on_cpu,
     save_checkpoint,
     save_training_state,
 )
