@@ -76,13 +76,16 @@ class RunConfig:
 
 
 def libero_run() -> RunConfig:
-    """The paper's LIBERO recipe (authors' LIBERO config: 24 epochs, batch 8 per GPU)."""
+    """The paper's LIBERO recipe (authors' LIBERO config: 24 epochs, batch 8 per GPU), with gradient
+    checkpointing: a full fine-tune of the 3B at batch 8 needs ~98 GiB per GPU without it, ~70 GiB with it
+    (``vla0.train.memory``), so it fits an 80 GB card."""
     policy = libero_policy()
     policy.images.cameras = []  # from the dataset's key preset
     return RunConfig(
         policy=policy,
         data=DataConfig(dataset="lerobot/libero", keys="lerobot/libero"),
-        train=TrainConfig(epochs=24, batch_size=8, lr=5e-6, mixed_precision="auto", save_every=2000),
+        train=TrainConfig(epochs=24, batch_size=8, lr=5e-6, mixed_precision="auto", save_every=2000,
+                          gradient_checkpointing=True),
     )
 
 

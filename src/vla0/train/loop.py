@@ -49,6 +49,7 @@ from vla0.train.dataset import (
 from vla0.train.fsdp import fsdp_plugin, prepare_for_training
 from vla0.train.log import MetricsLogger
 from vla0.train.lora import add_lora
+from vla0.train.memory import check_launch
 from vla0.train.resume import resume_config
 from vla0.train.run_folder import (  # noqa: F401  (last_checkpoint, checkpoint_dir: re-exported)
     ADAPTERS,
@@ -112,7 +113,7 @@ PROCESS_GROUP_TIMEOUT = timedelta(hours=2)
 
 def _make_accelerator(cfg: TrainConfig):
     from accelerate import Accelerator
-    from accelerate.utils import InitProcessGroupKwargs, set_seed
+    from accelerate.utils import DistributedDataParallelKwargs, InitProcessGroupKwargs, set_seed
 
     mp = auto_precision() if cfg.mixed_precision == "auto" else cfg.mixed_precision
     kwargs = {}
@@ -123,8 +124,9 @@ def _make_accelerator(cfg: TrainConfig):
     if cfg.fsdp:
         kwargs["fsdp_plugin"] = fsdp_plugin(mp)
     cpu = not torch.cuda.is_available()  # torchrun on CPUs: accelerate only goes distributed (gloo) with cpu=True
+    ddp = DistributedDataParallelKwargs(gradient_as_bucket_view=True)  # the buckets are the gradients: no second copy
     acc = Accelerator(gradient_accumulation_steps=cfg.grad_accum, mixed_precision=mp, cpu=cpu,
-                      kwargs_handlers=[InitProcessGroupKwargs(timeout=PROCESS_GROUP_TIMEOUT)], **kwargs)  # fmt: skip
+                      kwargs_handlers=[InitProcessGroupKwargs(timeout=PROCESS_GROUP_TIMEOUT), ddp], **kwargs)  # fmt: skip
     if cfg.fsdp and cfg.lora_rank and acc.num_processes == 1:
         # One process does not shard (torch falls back to NO_SHARD), and that path fails inside torch
         # on LoRA's frozen, tied embeddings after the model has loaded: say so before.
@@ -252,6 +254,9 @@ def _setup_model(cfg: RunConfig, accelerator, plan: _Plan, resume_from: Path | N
     # A full fine-tune resumes from the policy weights at the checkpoint's root (stored once);
     # LoRA keeps the base model frozen and resumes its adapters from training_state.
     full_weights = resume_from if resume_from is not None and not tc.lora_rank else None
+    on_gpu = accelerator.device.type == "cuda"
+    if on_gpu:  # the memory plan printed, and a launch that cannot fit refused, before any weight is read
+        check_launch(cfg, accelerator, plan.model_path, validates=len(plan.val_frames) > 0)
     # Straight onto this rank's device, in float32 (the master weights mixed precision keeps): no
     # full copy per rank in host RAM on the way.
     model = VLA0Model.from_pretrained(str(full_weights or plan.model_path), pc, dtype=torch.float32,
@@ -270,9 +275,11 @@ def _setup_model(cfg: RunConfig, accelerator, plan: _Plan, resume_from: Path | N
             load_adapters(model.loss_module, resume_from / STATE_DIR / ADAPTERS)
 
     lr = tc.lr * (accelerator.num_processes if tc.scale_lr_by_world else 1)
-    # The optimizer is built on the prepared module's parameters (FSDP shards them in prepare).
+    # The optimizer is built on the prepared module's parameters (FSDP shards them in prepare). Fused on
+    # CUDA: foreach AdamW's step makes one more parameter-sized temporary (vla0.train.memory).
+    fused = True if on_gpu else None
     module, optimizer = prepare_for_training(accelerator, model.loss_module, lambda params: torch.optim.AdamW(
-        params, lr=lr, betas=tuple(tc.betas), weight_decay=tc.weight_decay))  # fmt: skip
+        params, lr=lr, betas=tuple(tc.betas), weight_decay=tc.weight_decay, fused=fused))  # fmt: skip
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _lr_lambda(tc, plan.total))
     # The scheduler stays out of accelerator.prepare: Accelerate would step it once per process at
     # every optimizer step (it assumes a prepared loader whose length shrank by the world size).
