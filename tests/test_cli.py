@@ -59,7 +59,7 @@ def test_train_help_shows_type_default_and_comment(capsys, monkeypatch):
     assert re.search(r"--train\.batch_size V, --train\.batch-size V\s+int, default 8: per device, per micro-batch", text)
     assert re.search(r"--train\.steps V\s+int or none, default none: optimizer steps", text)
     assert re.search(r"--policy\.images\.cameras V\s+list of str, default image,wrist_image", text)
-    assert re.search(r"--data\.num_workers V, --data\.num-workers V\s+int, default 0: DataLoader worker", text)
+    assert re.search(r"--data\.num_workers V, --data\.num-workers V\s+int or none, default none: DataLoader worker", text)
     assert "which a --preset may change" in text
 
 

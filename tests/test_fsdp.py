@@ -54,6 +54,7 @@ def test_the_fsdp_plugin_keeps_the_original_parameters_and_float32_buffers():
     plugin = kwargs["fsdp_plugin"]
     assert plugin.fsdp_version == 1 and plugin.use_orig_params is True  # the optimizer's tensors are the model's
     assert plugin.auto_wrap_policy is not None and plugin.state_dict_type.name == "FULL_STATE_DICT"
+    assert plugin.backward_prefetch.name == "BACKWARD_PRE"  # Accelerate's own default is None: no prefetch
     plugin.set_mixed_precision(kwargs["mixed_precision"])  # what AcceleratorState does with the plugin
     policy = plugin.mixed_precision_policy
     assert policy.param_dtype == torch.bfloat16  # the blocks compute in bf16 ...
@@ -69,6 +70,52 @@ def test_lora_under_fsdp_on_one_process_is_refused_before_the_model_loads():
 
     with pytest.raises(UserError, match="needs two or more processes"):
         _accelerator_arguments(TrainConfig(fsdp=True, lora_rank=4))
+
+
+def test_gradient_accumulation_under_fsdp_reduces_every_micro_batch():
+    """FSDP's no_sync keeps whole unsharded gradients on every rank until the last micro-batch."""
+    fsdp = _accelerator_arguments(TrainConfig(fsdp=True, grad_accum=4))["gradient_accumulation_plugin"]
+    ddp = _accelerator_arguments(TrainConfig(grad_accum=4))["gradient_accumulation_plugin"]
+    assert (fsdp.num_steps, fsdp.sync_each_batch) == (4, True)
+    assert (ddp.num_steps, ddp.sync_each_batch) == (4, False)  # DDP's no_sync costs nothing: kept
+
+
+@pytest.mark.parametrize("fsdp, where", [(True, "cpu"), (False, "meta")])
+def test_under_fsdp_the_model_loads_on_the_cpu_and_fsdp_moves_each_block(tiny_model_dir, fsdp, where):
+    """Every rank loading the float32 model onto its GPU before sharding holds the whole of it there."""
+    import types
+
+    from accelerate.utils import DistributedType
+
+    from vla0.config import PolicyConfig
+    from vla0.model.vlm import VLA0Model
+    from vla0.train import loop
+    from vla0.train.config import RunConfig
+
+    class Stub:  # the main process of a launch on `meta`: whatever is placed on the device shows
+        num_processes, mixed_precision, is_main_process, device = 1, "bf16", True, torch.device("meta")
+        distributed_type = DistributedType.FSDP if fsdp else DistributedType.MULTI_GPU
+        state = types.SimpleNamespace(fsdp_plugin=None)
+
+        def prepare(self, x):
+            return x
+
+        def register_for_checkpointing(self, *objects):
+            pass
+
+        register_save_state_pre_hook = register_load_state_pre_hook = register_for_checkpointing
+
+    cfg = RunConfig(policy=PolicyConfig.from_dict(make_policy_config(tiny_model_dir).to_dict()), train=TrainConfig())
+    plan = loop._Plan(None, np.arange(8), np.empty(0, int), 3, str(tiny_model_dir))
+    real, placed = VLA0Model.from_pretrained, []
+
+    def load(path, config, dtype, device):
+        placed.append(torch.device(device).type)
+        return real(path, config, dtype=dtype)
+
+    with mock.patch.object(VLA0Model, "from_pretrained", side_effect=load):
+        loop._setup_model(cfg, Stub(), plan, None)
+    assert placed == [where]
 
 
 def test_auto_precision_is_bf16_only_where_the_gpu_has_it(capsys):
@@ -140,18 +187,29 @@ class _FsdpStub:
 
 
 @pytest.mark.filterwarnings("ignore:for vlm:UserWarning")  # loading weights into meta tensors is a no-op
-def test_fsdp_validation_decodes_a_copy_on_the_device_in_the_training_dtype(tiny_model_dir, monkeypatch):
+@pytest.mark.parametrize("launcher", ["FSDP", "MULTI_GPU", "NO"])
+@pytest.mark.parametrize("precision, dtype", [("bf16", torch.bfloat16), ("no", torch.float32), ("fp16", torch.float32)])
+def test_every_launcher_validates_a_copy_on_the_device_in_one_dtype(tiny_model_dir, monkeypatch, tmp_path, launcher,
+                                                                    precision, dtype):  # fmt: skip
+    """FSDP, DDP and one GPU validate alike: a copy from the (gathered) state dict, on the main
+    process's device, in the training dtype (fp16: float32, where fp16 overflows), recorded."""
+    from accelerate.utils import DistributedType
+
     import vla0.train.loop
     from vla0.model.vlm import VLA0Model
 
     model = VLA0Model.from_pretrained(str(tiny_model_dir), make_policy_config(tiny_model_dir))
     copies = []
     monkeypatch.setattr(vla0.train.loop, "validate", lambda copy, *args: copies.append(copy) or {})
-    vla0.train.loop._validate(_FsdpStub(), model.loss_module, model, str(tiny_model_dir), TrainConfig(), None, None,
-                         None)  # fmt: skip
+    acc = _FsdpStub()
+    acc.distributed_type, acc.mixed_precision = DistributedType[launcher], precision
+    vla0.train.loop._validate(acc, model.loss_module, model, str(tiny_model_dir), TrainConfig(), None, None, None,
+                              tmp_path)  # fmt: skip
     (copy,) = copies
     assert copy is not model and copy.device == torch.device("meta")
-    assert {p.dtype for p in copy.vlm.parameters()} == {torch.bfloat16}
+    assert {p.dtype for p in copy.vlm.parameters()} == {dtype}
+    record = json.loads((tmp_path / "validation.json").read_text())
+    assert record == {"dtype": str(dtype).removeprefix("torch."), "device": "meta", "weights": "copy"}
 
 
 @pytest.fixture
@@ -209,6 +267,29 @@ def test_lora_under_fsdp_prepares_and_the_optimizer_holds_the_prepared_parameter
     assert trainable and len(stepped) == len(trainable)
     assert all(a is b for a, b in zip(stepped, trainable))  # the very tensors FSDP computes with
     assert all("lora_" in n for n, p in module.named_parameters() if p.requires_grad)
+
+
+def test_lora_under_fsdp_computes_no_gradient_of_the_frozen_base(gloo_group, tiny_model_dir):
+    """With the blocks alone as units, each block's flat parameter mixes the frozen base and the
+    adapters, and backward fills a gradient the size of the whole block. Wrapped by peft's policy,
+    no unit mixes the two: the gradients FSDP computes and reduces are the adapters' alone."""
+    from torch.distributed.fsdp import FullyShardedDataParallel as FSDP
+
+    from vla0.model.vlm import VLA0Model
+    from vla0.train.fsdp import prepare_for_training
+
+    cpu_fsdp = make_accelerator(TrainConfig(fsdp=True, mixed_precision="no"))
+    model = VLA0Model.from_pretrained(str(tiny_model_dir), make_policy_config(tiny_model_dir))
+    model.vlm = model.loss_module.vlm = add_lora(model.vlm, 2)
+    module, _ = prepare_for_training(cpu_fsdp, model.loss_module, lambda params: torch.optim.AdamW(params, lr=1e-3))
+    units = [u for u in FSDP.fsdp_modules(module) if u._handle is not None]
+    assert all(len({p.requires_grad for p in u._handle.flat_param._params}) == 1 for u in units)  # none mixed
+    rng = np.random.default_rng(0)
+    batch = model.collate([model.encode(random_sample(rng)) for _ in range(2)], "right")
+    module(**batch).backward()
+    computed = sum(u._handle.flat_param.grad.numel() for u in units if u._handle.flat_param.grad is not None)
+    trainable = sum(p.numel() for p in module.parameters() if p.requires_grad)
+    assert computed == trainable
 
 
 def test_a_lora_checkpoint_under_fsdp_holds_the_adapters_and_the_merged_policy(gloo_group, tiny_model_dir, tmp_path):

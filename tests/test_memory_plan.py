@@ -92,6 +92,10 @@ def test_fsdp_shards_weights_gradients_and_moments_over_the_world(facts, libero,
     assert fsdp.peak < ddp.peak
     validating = plan(facts, sample, dataclasses.replace(setup, world=world, fsdp=True, validates=True))
     assert validating.validation == 2 * N  # _validate decodes a bf16 copy on the main GPU
+    for how in (dict(world=world), dict(world=1)):  # DDP and one GPU validate a copy alike
+        assert plan(facts, sample, dataclasses.replace(setup, validates=True, **how)).validation == 2 * N
+    fp16 = dataclasses.replace(memory.setup_of(TrainConfig(), world, "fp16", validates=True), batch_size=setup.batch_size)
+    assert plan(facts, sample, fp16).validation == 4 * N  # validation_dtype: float32 where training is fp16
 
 
 def test_lora_trains_only_the_adapters(facts, libero):

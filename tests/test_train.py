@@ -436,3 +436,32 @@ def test_resume_finds_a_checkpoint_published_just_before_a_kill(tmp_path):
     assert last_checkpoint(tmp_path) == (ckpts / "step_000020").resolve()  # no `last` link at all
     (ckpts / "last").symlink_to("step_000010")  # the link one behind
     assert last_checkpoint(tmp_path) == (ckpts / "step_000020").resolve()
+
+
+def test_loader_workers_give_the_same_batches_as_none(dataset, tiny_model_dir):
+    """Workers (the default on a GPU) and pinned memory change no batch: the augmentation is a pure
+    function of (seed, epoch, frame), whichever process draws it."""
+    from conftest import make_policy_config
+
+    from vla0.model.vlm import VLA0Model
+    from vla0.train.dataset import FrameDataset
+    from vla0.train.loop import _Collate, make_loader
+
+    ds, info = open_dataset(DataConfig(dataset=str(dataset), val_episodes=1), None, horizon=2)
+    cfg = make_policy_config(tiny_model_dir, cameras=("observation.images.front", "observation.images.wrist"),
+                             horizon=2, dims=4)  # fmt: skip
+    cfg.images.jitter = True  # random augmentation: what a worker's own RNG would change
+    model = VLA0Model.from_pretrained(str(tiny_model_dir), cfg)
+    frames = np.arange(len(ds))
+    runs = []
+    for workers in (0, 2):
+        train_ds = FrameDataset(open_frames(info, 2), info, model.encoder, train=True, seed=5)
+        loader = make_loader(train_ds, ShardedBatchSampler(frames, 3, 0, 1, seed=5), _Collate(model.encoder), workers,
+                             torch.device("cpu"))  # fmt: skip
+        assert loader.num_workers == workers
+        batches = iter(loader)
+        runs.append([next(batches) for _ in range(4)])
+    for (a, ia), (b, ib) in zip(*runs):
+        assert ia == ib and a.keys() == b.keys()
+        assert all(torch.equal(a[k], b[k]) for k in a)
+    assert make_loader(train_ds, ShardedBatchSampler(frames, 3, 0, 1, seed=5), None, None, torch.device("cpu")).num_workers == 0

@@ -78,6 +78,22 @@ def test_checkpoint_collectives_carry_tensors_on_the_accelerator_device(tiny_mod
     assert last.resolve().name == "step_000001" and (last / "model.safetensors").is_file()
 
 
+def test_a_gathered_state_dict_stores_the_tied_embedding_once(tiny_model, tmp_path):
+    """FSDP's full state dict holds a clone under each name, so the output layer Qwen ties to its input
+    embedding would be written twice (transformers dedupes by storage); loading ties them again."""
+    from vla0.model.vlm import VLA0Model
+    from vla0.train.run_folder import save_checkpoint
+
+    cloned = {k: v.detach().clone() for k, v in tiny_model.loss_module.state_dict().items()}  # as FSDP gathers
+    save_checkpoint(MetaAccelerator(cloned), tiny_model.loss_module, tiny_model, tmp_path, 1, keep_last=0, lora=False)
+    ckpt = tmp_path / "checkpoints" / "step_000001"
+    saved = load_file(str(ckpt / "model.safetensors"))
+    assert "lm_head.weight" not in saved and any(k.endswith("embed_tokens.weight") for k in saved)
+    loaded = VLA0Model.from_pretrained(str(ckpt), tiny_model.config)
+    head, embed = loaded.vlm.get_output_embeddings().weight, loaded.vlm.get_input_embeddings().weight
+    assert torch.equal(head, embed) and torch.equal(head, tiny_model.vlm.get_input_embeddings().weight)
+
+
 def test_any_exception_while_writing_a_checkpoint_is_one_line_naming_the_process(tiny_model, tmp_path, monkeypatch):
     """Not only a full disk: a TypeError from deep inside a save (FSDP units that cannot be copied, say)
     must reach every rank as a ``UserError``, never kill one rank alone with a traceback."""

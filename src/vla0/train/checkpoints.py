@@ -26,6 +26,7 @@ from pathlib import Path
 import torch
 
 from vla0.errors import UserError, one_line
+from vla0.train.fsdp import is_fsdp
 
 STATE_DIR = "training_state"
 TRAINER_STATE = "trainer_state.json"
@@ -154,7 +155,7 @@ def keep_weights_out_of_state(accelerator) -> None:
     holds them, and a full fine-tune resumes from there. Hooks drop them for DDP and one process;
     under FSDP ``save_training_state`` / ``load_training_state`` skip them as well (checked here, at
     the start of a run: ``check_fsdp_skip``)."""
-    if _is_fsdp(accelerator):
+    if is_fsdp(accelerator):
         check_fsdp_skip()
     accelerator.register_save_state_pre_hook(lambda models, weights, folder: weights.clear())
     accelerator.register_load_state_pre_hook(lambda models, folder: models.clear())
@@ -204,16 +205,10 @@ def check_fsdp_skip(accelerate_module=None) -> None:
         )
 
 
-def _is_fsdp(accelerator) -> bool:
-    from accelerate.utils import DistributedType
-
-    return getattr(accelerator, "distributed_type", None) == DistributedType.FSDP
-
-
 @contextlib.contextmanager
 def _without_fsdp_weights(accelerator):
     """Accelerate's FSDP model save and load skipped for the call (the comment above says why)."""
-    if not _is_fsdp(accelerator):
+    if not is_fsdp(accelerator):
         yield
         return
     from accelerate import accelerator as accelerate_module
@@ -247,9 +242,20 @@ def _write_policy(model, state_dict: dict, folder: Path, lora: bool, base_model:
         weights = None
     else:
         vlm = model.vlm  # its config and save logic; the weights are the state dict's
+        weights = stored_once(vlm, weights)
     vlm.save_pretrained(folder, state_dict=weights)
     model.processor.save_pretrained(folder)
     model.config.save(folder)
+
+
+def stored_once(vlm, weights: dict) -> dict:
+    """``weights`` without the names the model ties to another (Qwen's ``lm_head.weight`` is its input
+    embedding): a gathered state dict holds a copy under each name, which transformers' save keeps
+    apart (it dedupes by storage), so the 151,936 x 2,048 table would be stored twice. Loading ties
+    them again."""
+    tied = getattr(vlm, "get_expanded_tied_weights_keys", lambda: {})() or {}
+    drop = {name for name, source in tied.items() if source in weights and name in weights}
+    return {k: v for k, v in weights.items() if k not in drop}
 
 
 def merged_on_cpu(base_model: str, config, state_dict: dict):

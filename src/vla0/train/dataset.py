@@ -49,13 +49,13 @@ class DataConfig:
     drop_short_episodes: bool = False  # skip episodes shorter than the horizon instead of failing
     allow_constant_dims: bool = False  # a constant action dimension gets the range value +- 1 instead of an error
     video_backend: str = "pyav"  # video decoder: pyav | torchcodec (needs FFmpeg's shared libraries)
-    num_workers: int = 0  # DataLoader worker processes
+    num_workers: int | None = None  # DataLoader worker processes; None: 4 on a GPU, 0 on the CPU
 
     def __post_init__(self):
         check_choice("--data.keys", self.keys, KEY_CHOICES)
         check_choice("--data.video-backend", self.video_backend, VIDEO_BACKENDS)
         for name in ("num_workers", "val_episodes"):
-            if getattr(self, name) < 0:
+            if getattr(self, name) is not None and getattr(self, name) < 0:
                 raise UserError(f"--data.{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
 
 

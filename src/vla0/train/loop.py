@@ -36,6 +36,7 @@ import torch
 from vla0.errors import UserError
 from vla0.model.devices import auto_precision, precision_dtype
 from vla0.storage.lock import FolderLock
+from vla0.storage.records import write_atomic
 from vla0.train.config import RunConfig, TrainConfig, fill_from_dataset
 from vla0.train.dataset import (
     DatasetInfo,
@@ -46,7 +47,7 @@ from vla0.train.dataset import (
     open_frames,
     to_sample,
 )
-from vla0.train.fsdp import fsdp_plugin, prepare_for_training
+from vla0.train.fsdp import fsdp_plugin, is_fsdp, prepare_for_training
 from vla0.train.log import MetricsLogger
 from vla0.train.lora import add_lora
 from vla0.train.memory import check_launch
@@ -78,6 +79,18 @@ class _Collate:
 
     def __call__(self, feats):
         return self.encoder.collate(feats, "right"), [f["index"] for f in feats]
+
+
+def make_loader(dataset, sampler, collate, num_workers: int | None, device: torch.device):
+    """The training batches in ``sampler``'s order whatever the workers: ``num_workers`` processes (None:
+    ``GPU_WORKERS`` on a GPU, none on the CPU, whose cores train), and pinned memory on a GPU."""
+    gpu = device.type == "cuda"
+    workers = (GPU_WORKERS if gpu else 0) if num_workers is None else num_workers
+    return torch.utils.data.DataLoader(dataset, batch_sampler=sampler, collate_fn=collate, num_workers=workers,
+                                       pin_memory=gpu, persistent_workers=workers > 0)  # fmt: skip
+
+
+GPU_WORKERS = 4  # decoding and augmenting a batch of LIBERO frames keeps a GPU's step fed
 
 
 def _resolve_model(cfg: RunConfig, out: Path, accelerator) -> str:
@@ -113,7 +126,12 @@ PROCESS_GROUP_TIMEOUT = timedelta(hours=2)
 
 def _make_accelerator(cfg: TrainConfig):
     from accelerate import Accelerator
-    from accelerate.utils import DistributedDataParallelKwargs, InitProcessGroupKwargs, set_seed
+    from accelerate.utils import (
+        DistributedDataParallelKwargs,
+        GradientAccumulationPlugin,
+        InitProcessGroupKwargs,
+        set_seed,
+    )
 
     mp = auto_precision() if cfg.mixed_precision == "auto" else cfg.mixed_precision
     kwargs = {}
@@ -125,7 +143,10 @@ def _make_accelerator(cfg: TrainConfig):
         kwargs["fsdp_plugin"] = fsdp_plugin(mp)
     cpu = not torch.cuda.is_available()  # torchrun on CPUs: accelerate only goes distributed (gloo) with cpu=True
     ddp = DistributedDataParallelKwargs(gradient_as_bucket_view=True)  # the buckets are the gradients: no second copy
-    acc = Accelerator(gradient_accumulation_steps=cfg.grad_accum, mixed_precision=mp, cpu=cpu,
+    # Under FSDP every micro-batch reduce-scatters its gradients: FSDP's no_sync would keep whole unsharded
+    # gradients on every rank until the last one.
+    accumulation = GradientAccumulationPlugin(num_steps=cfg.grad_accum, sync_each_batch=cfg.fsdp)
+    acc = Accelerator(gradient_accumulation_plugin=accumulation, mixed_precision=mp, cpu=cpu,
                       kwargs_handlers=[InitProcessGroupKwargs(timeout=PROCESS_GROUP_TIMEOUT), ddp], **kwargs)  # fmt: skip
     if cfg.fsdp and cfg.lora_rank and acc.num_processes == 1:
         # One process does not shard (torch falls back to NO_SHARD), and that path fails inside torch
@@ -257,10 +278,12 @@ def _setup_model(cfg: RunConfig, accelerator, plan: _Plan, resume_from: Path | N
     on_gpu = accelerator.device.type == "cuda"
     if on_gpu:  # the memory plan printed, and a launch that cannot fit refused, before any weight is read
         check_launch(cfg, accelerator, plan.model_path, validates=len(plan.val_frames) > 0)
-    # Straight onto this rank's device, in float32 (the master weights mixed precision keeps): no
-    # full copy per rank in host RAM on the way.
+    # In float32 (the master weights mixed precision keeps), straight onto this rank's device: no full
+    # copy per rank in host RAM on the way. Under FSDP onto the CPU instead: FSDP moves each block to
+    # the GPU as it shards it, so no GPU ever holds the whole float32 model.
+    where = torch.device("cpu") if is_fsdp(accelerator) else accelerator.device
     model = VLA0Model.from_pretrained(str(full_weights or plan.model_path), pc, dtype=torch.float32,
-                                      device=accelerator.device)  # fmt: skip
+                                      device=where)  # fmt: skip
     if tc.gradient_checkpointing:
         # newer transformers call it activation_checkpointing_enable (the old name warns)
         enable = getattr(model.vlm, "activation_checkpointing_enable", None)
@@ -314,8 +337,7 @@ def _run_steps(cfg: RunConfig, accelerator, out: Path, plan: _Plan, parts: Train
     train_ds = FrameDataset(open_frames(plan.info, cfg.policy.action.horizon, cfg.data.video_backend), plan.info,
                             parts.model.encoder, train=True, seed=tc.seed)  # fmt: skip
     sampler = ShardedBatchSampler(plan.frames, tc.batch_size, rank, world, tc.seed, start=step * tc.grad_accum)
-    loader = torch.utils.data.DataLoader(train_ds, batch_sampler=sampler, collate_fn=_Collate(parts.model.encoder),
-                                         num_workers=cfg.data.num_workers)  # fmt: skip
+    loader = make_loader(train_ds, sampler, _Collate(parts.model.encoder), cfg.data.num_workers, accelerator.device)
     logger = MetricsLogger(out, cfg, main)
     record = out / f"samples_rank{rank}.jsonl" if tc.record_samples else None
     bar = tqdm(total=plan.total, initial=step, disable=not main, desc="train", dynamic_ncols=True)
@@ -333,7 +355,7 @@ def _run_steps(cfg: RunConfig, accelerator, out: Path, plan: _Plan, parts: Train
                 log_step(logger, bar, meter, step, step_loss, parts.scheduler.get_last_lr()[0])
             if len(plan.val_frames) and ((tc.val_every and step % tc.val_every == 0) or step == plan.total):
                 metrics = _validate(accelerator, parts.module, parts.model, plan.model_path, tc, train_ds.ds,
-                                    plan.info, plan.val_frames)  # fmt: skip
+                                    plan.info, plan.val_frames, out)  # fmt: skip
                 if main:
                     logger.log(step, metrics)
                 accelerator.wait_for_everyone()
@@ -366,30 +388,40 @@ def non_finite_loss(loss: float, step: int, out: Path) -> str:
             f"({kept}); lower --train.lr, clip gradients (--train.max-grad-norm) or check the data")
 
 
-def _validate(accelerator, module, model, model_path: str, tc: TrainConfig, val_ds, info, frames) -> dict:
-    """Held-out metrics on the main process (other ranks return {}).
+def _validate(accelerator, module, model, model_path: str, tc: TrainConfig, val_ds, info, frames, out: Path) -> dict:
+    """Held-out metrics on the main process (other ranks return {}), with the same numerics under
+    every launcher: the main process validates a fresh copy of the model holding the (gathered)
+    full state dict, on its device, in ``validation_dtype`` (recorded in ``validation.json``).
 
-    Under FSDP the parameters are sharded, so ``generate`` cannot run on one rank's module:
-    every rank takes part in gathering the full state dict, and the main process validates a
-    fresh copy of the model holding it.
+    Under FSDP the parameters are sharded, so ``generate`` cannot run on one rank's module: every
+    rank takes part in the gather. DDP and one process copy their own weights the same way, so a run
+    validates alike on one GPU and on eight.
     """
-    from accelerate.utils import DistributedType
-
-    if accelerator.distributed_type != DistributedType.FSDP:
-        if not accelerator.is_main_process:
-            return {}
-        return validate(model, val_ds, info, frames, tc.val_samples, tc.batch_size)
     from vla0.model.vlm import VLA0Model
 
     state = accelerator.get_state_dict(module)  # all ranks; the full weights land on the main process
     if not accelerator.is_main_process:
         return {}
-    # On this rank's device in the dtype training computes in: not a float32 copy on the CPU, which
-    # is slow enough at 3B to outlast the other ranks' wait in the next collective.
-    dtype = precision_dtype(accelerator.mixed_precision)
+    # On this rank's device: not a float32 copy on the CPU, which is slow enough at 3B to outlast the
+    # other ranks' wait in the next collective.
+    dtype = validation_dtype(accelerator.mixed_precision)
+    write_atomic(out / VALIDATION, json.dumps({"dtype": str(dtype).removeprefix("torch."),
+                                               "device": accelerator.device.type, "weights": "copy"}) + "\n")  # fmt: skip
     copy = VLA0Model.from_pretrained(model_path, model.config, dtype=dtype, device=accelerator.device)
     if tc.lora_rank:
         copy.vlm = add_lora(copy.vlm, tc.lora_rank)
         copy.loss_module.vlm = copy.vlm
     copy.loss_module.load_state_dict(state)
+    copy.vlm.eval()
     return validate(copy, val_ds, info, frames, tc.val_samples, tc.batch_size)
+
+
+VALIDATION = "validation.json"  # the run folder's record of how it validates: dtype, device
+
+
+def validation_dtype(mixed_precision: str) -> torch.dtype:
+    """The dtype held-out validation decodes in under every launcher: the one training computes in
+    (bf16 under bf16, float32 without mixed precision), except fp16, where it is float32, as for the
+    policy itself on such a GPU (``vla0.model.devices.auto_dtype``): fp16 weights overflow in
+    Qwen2.5-VL with no loss scaler to notice, and validation must not stop a run."""
+    return torch.float32 if mixed_precision == "fp16" else precision_dtype(mixed_precision)

@@ -163,7 +163,8 @@ class Setup:
     compute_bytes: int = 2  # bf16/fp16 autocast; 4: float32 (mixed precision "no")
     fused: bool = True  # fused AdamW; False: foreach (torch's default on CUDA)
     bucket_view: bool = True  # DDP's gradient_as_bucket_view
-    validates: bool = False  # held-out validation (FSDP: a copy of the model on the main GPU)
+    validates: bool = False  # held-out validation: a copy of the model on the main GPU, every launcher
+    validation_bytes: int = 2  # that copy's bytes per parameter (vla0.train.loop.validation_dtype: fp16 -> 4)
 
     def describe(self) -> str:
         how = "FSDP" if self.fsdp else "DDP" if self.world > 1 else "one GPU"
@@ -186,7 +187,7 @@ class MemoryPlan:
     temporaries: int  # at the optimizer step
     copies: int  # 16-bit weight copies (FSDP: gathered blocks), during forward and backward
     activations: int
-    validation: int  # FSDP's copy of the model for validation, after a step
+    validation: int  # the copy of the model validation decodes, after a step
     runtime: int = RUNTIME
 
     @property
@@ -254,7 +255,7 @@ def plan(facts: ModelFacts, sample: Sample, setup: Setup) -> MemoryPlan:
         copies = c * (facts.outside_blocks + 2 * facts.block) + (0 if setup.lora_rank else (c + 4) * facts.block)
     else:
         copies = cached // 4 * c if c < 4 else 0
-    validation = c * facts.count() if setup.fsdp and setup.validates else 0
+    validation = setup.validation_bytes * facts.count() if setup.validates else 0
     return MemoryPlan(
         setup,
         sample,
@@ -324,6 +325,7 @@ def setup_of(tc, world: int, mixed_precision: str, validates: bool = False) -> S
         gradient_checkpointing=tc.gradient_checkpointing,
         compute_bytes=4 if mixed_precision == "no" else 2,
         validates=validates,
+        validation_bytes=2 if mixed_precision == "bf16" else 4,
     )
 
 

@@ -21,8 +21,10 @@ from vla0.train.run_folder import RUN_CONFIG, read_run_config
 RESUME_MAY_CHANGE = {
     "train.out", "train.steps", "train.epochs", "train.log_every", "train.save_every", "train.keep_last",
     "train.val_every", "train.val_samples", "train.threads", "train.tensorboard", "train.wandb",
-    "train.record_samples", "data.num_workers",
+    "train.record_samples", "train.gradient_checkpointing", "data.num_workers",
 }  # fmt: skip
+# gradient_checkpointing recomputes the same activations (memory, not results): a resumed run may turn it
+# on to fit, and a run made before the libero preset turned it on resumes under the preset.
 # Left empty by the presets and filled in by `train` (from the dataset or the built base model): an
 # empty value there is not a change, unless it was given (`given`: a flag typed on the command line).
 RESOLVED_BY_TRAIN = {
