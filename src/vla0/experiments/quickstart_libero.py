@@ -330,29 +330,16 @@ def tables(cfg: LiberoQuickstartConfig, summaries: dict[str, dict], val: dict, o
 
 
 def plot(cfg: LiberoQuickstartConfig, summaries: dict[str, dict], run_dir: Path, path: Path) -> None:
-    import matplotlib
-    import numpy as np
+    from vla0.experiments.quickstart_report import loss_and_success_plot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
-    losses = sorted({r["step"]: r["loss"] for r in rows if "loss" in r}.items())
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
-    ax1.plot([s for s, _ in losses], [v for _, v in losses])
-    ax1.set(xlabel="step", ylabel="training loss", yscale="log", title="VLA-0 training loss")
     tasks = chosen_tasks(cfg)
-    names = [n for n in summaries if n != "robustness"]
-    width = 0.8 / len(names)
-    for i, name in enumerate(names):
-        rates = [100 * summaries[name]["suites"][cfg.suite]["tasks"][t.name]["success_rate"] for t in tasks]
-        ax2.bar(np.arange(len(tasks)) + i * width, rates, width, label=name)
-    ax2.set_xticks(np.arange(len(tasks)) + width * (len(names) - 1) / 2, [f"task {t.index}" for t in tasks])
-    ax2.set(ylabel="success %", ylim=(0, 125), title=f"{cfg.suite}, init states 0-{cfg.episodes - 1}")
-    ax2.legend(fontsize=8, ncol=len(names), loc="upper center")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    rates = {
+        name: [100 * summary["suites"][cfg.suite]["tasks"][t.name]["success_rate"] for t in tasks]
+        for name, summary in summaries.items()
+        if name != "robustness"
+    }
+    title = f"{cfg.suite}, init states 0-{cfg.episodes - 1}"
+    loss_and_success_plot(run_dir, [f"task {t.index}" for t in tasks], rates, title, path)
 
 
 def quickstart(cfg: LiberoQuickstartConfig) -> str:

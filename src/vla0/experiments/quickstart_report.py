@@ -52,6 +52,19 @@ def tables(cfg, summaries: dict[str, dict], val: dict, out: Path) -> str:
 
 
 def plot(cfg, summaries: dict[str, dict], run_dir: Path, path: Path) -> None:
+    rates = {
+        name: [100 * summary["suites"]["metaworld"]["tasks"][t]["success_rate"] for t in cfg.tasks]
+        for name, summary in summaries.items()
+    }
+    untrained = f", untrained {min(cfg.episodes, cfg.untrained_episodes)}" if "untrained" in summaries else ""
+    loss_and_success_plot(run_dir, list(cfg.tasks), rates, f"held-out seeds ({cfg.episodes} per task{untrained})", path,
+                          fontsize=8)  # fmt: skip
+
+
+def loss_and_success_plot(run_dir: Path, tasks: list[str], rates: dict[str, list[float]], title: str, path: Path,
+                          fontsize: int | None = None) -> None:  # fmt: skip
+    """Both quickstarts' figure: the training loss of ``run_dir`` (its metrics.jsonl) beside the
+    success rate (%) of each policy in ``rates`` on each of ``tasks``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -62,15 +75,12 @@ def plot(cfg, summaries: dict[str, dict], run_dir: Path, path: Path) -> None:
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
     ax1.plot([s for s, _ in losses], [v for _, v in losses])
     ax1.set(xlabel="step", ylabel="training loss", yscale="log", title="VLA-0 training loss")
-    names = list(summaries)
-    width = 0.8 / len(names)
-    for i, name in enumerate(names):
-        rates = [100 * summaries[name]["suites"]["metaworld"]["tasks"][t]["success_rate"] for t in cfg.tasks]
-        ax2.bar(np.arange(len(cfg.tasks)) + i * width, rates, width, label=name)
-    ax2.set_xticks(np.arange(len(cfg.tasks)) + width * (len(names) - 1) / 2, cfg.tasks, fontsize=8)
-    untrained = f", untrained {min(cfg.episodes, cfg.untrained_episodes)}" if "untrained" in summaries else ""
-    ax2.set(ylabel="success %", ylim=(0, 125), title=f"held-out seeds ({cfg.episodes} per task{untrained})")
-    ax2.legend(fontsize=8, ncol=len(names), loc="upper center")
+    width = 0.8 / len(rates)
+    for i, (name, values) in enumerate(rates.items()):
+        ax2.bar(np.arange(len(tasks)) + i * width, values, width, label=name)
+    ax2.set_xticks(np.arange(len(tasks)) + width * (len(rates) - 1) / 2, tasks, fontsize=fontsize)
+    ax2.set(ylabel="success %", ylim=(0, 125), title=title)
+    ax2.legend(fontsize=8, ncol=len(rates), loc="upper center")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
