@@ -298,7 +298,8 @@ def test_decode_flags_of_the_eval_commands(capsys, tmp_path):
     add_decode_flags(p)
     choices = {a.dest: tuple(a.choices) for a in p._actions if a.choices}
     assert choices == {"decode": DECODES, "constraint": CONSTRAINTS}
-    assert vars(p.parse_args([])) == {"decode": "greedy", "constraint": None}  # constraint: the checkpoint's
+    defaults = {"decode": "greedy", "constraint": None, "compile": False}  # constraint: the checkpoint's
+    assert vars(p.parse_args([])) == defaults and p.parse_args(["--compile"]).compile
     for argv in (["eval", "metaworld", "--policy", "zero", "--tasks", "reach-v3", "--episodes", "1"],
                  ["eval", "libero", "--policy", "zero"]):  # fmt: skip
         with pytest.raises(SystemExit) as e:

@@ -70,6 +70,9 @@ def add_decode_flags(p) -> None:
     p.add_argument("--constraint", choices=("tokens", "grammar"), default=None,  # vla0.config.CONSTRAINTS
                    help="what decoding may write: tokens (digits, space, end of turn anywhere: the paper's) or "
                         "grammar (exactly H*D integers in 0..B: nothing left to repair) (default: the checkpoint's)")
+    p.add_argument("--compile", action="store_true",
+                   help="torch.compile the decode forwards over a static KV cache (CUDA graphs on a GPU); the same "
+                        "actions; the first chunks pay for compiling (docs/decoding.md)")
 
 
 def check_named_tasks(given: str | None, chosen: list) -> list:

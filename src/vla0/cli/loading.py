@@ -97,7 +97,10 @@ def load_checkpoint(path: str | Path, args, check=None, device: str | None = Non
         raise UserError(str(e)) from None
     decode, constraint = getattr(args, "decode", "greedy"), getattr(args, "constraint", None)
     device = device or launcher_device()
-    policy = Policy.from_pretrained(path, ensemble=ensemble, device=device, decode=decode, constraint=constraint)
+    compile = getattr(args, "compile", False)
+    policy = Policy.from_pretrained(
+        path, ensemble=ensemble, device=device, decode=decode, constraint=constraint, compile=compile
+    )
     identity = {**checkpoint_identity(path), **ensemble_identity(ensemble)}
     if constraint not in (None, config.constraint):  # the checkpoint's own is in its digest; decode changes nothing
         identity["constraint"] = constraint

@@ -28,6 +28,7 @@ import torch
 from vla0.config import CONSTRAINTS
 from vla0.errors import UserError, check_choice  # noqa: F401  (check_choice: also imported from here)
 from vla0.model.decode_device import DeviceBatch
+from vla0.model.decode_static import StaticBatch
 from vla0.model.stats import DECODE_COUNTERS, DecodeStats  # noqa: F401  (DECODE_COUNTERS: also imported from here)
 
 DECODES = ("greedy", "speculative")  # speculative: drafts from the previous chunk, the same tokens as greedy
@@ -217,6 +218,8 @@ def decode(
     stop_numbers: int | None = None,
     drafts: list[list[str]] | None = None,
     use_cache: bool = True,
+    static: bool = False,
+    compile: bool = False,
 ) -> tuple[list[list[int]], list[DecodeStats]]:
     """Greedy decoding of a left-padded batch under ``constraint``, speculating from ``drafts``
     (draft numbers per row, see ``shifted_draft``; None or empty: plain greedy).
@@ -225,13 +228,18 @@ def decode(
     are closed (one-step decoding). The model's ``generation_config.repetition_penalty`` applies
     as ``generate`` applies it (Qwen's Instruct models ship 1.05). Returns per row the new token
     ids (without the end of turn or the space that closed number ``stop_numbers``) and its
-    ``DecodeStats``. Each forward synchronises host and device once (``vla0.model.decode_device``)."""
+    ``DecodeStats``. Each forward synchronises host and device once (``vla0.model.decode_device``).
+    ``static``: a preallocated cache and bucketed widths; ``compile``: those forwards through
+    ``torch.compile`` (implies ``static``; ``vla0.model.decode_static``). The same tokens."""
     ids = constraint.ids
     stop = stop_numbers if stop_numbers is not None else sys.maxsize
     penalty = _repetition_penalty(vlm)
     rows = [_Row(list(d or [])) for d in (drafts or [None] * batch["input_ids"].shape[0])]
     table = None if constraint.free else constraint.table
-    run = DeviceBatch(vlm, batch, ids, use_cache, table, penalty)
+    if (static or compile) and use_cache:
+        run = StaticBatch(vlm, batch, ids, table, penalty, budget=max_new, compile=compile)
+    else:
+        run = DeviceBatch(vlm, batch, ids, use_cache, table, penalty)
     choice, prompt_seen = run.prefill(constraint.state_id(TextState()))
     for row, seen in zip(rows, prompt_seen or []):  # the tokens the penalty counts: the prompt, not its padding
         row.seen = {ids[i] for i in seen}

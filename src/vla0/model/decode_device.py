@@ -101,6 +101,8 @@ class DeviceBatch:
     ``table``: the constraint's allowed tokens per state, ``[states, V]`` bool on the host (None:
     every token allowed); ``penalty``: the repetition penalty (1: none)."""
 
+    drops_rows = True  # rows that finish leave the cache (``vla0.model.decode_static`` keeps them)
+
     def __init__(self, vlm, batch: dict, ids: list[int], use_cache: bool, table: torch.Tensor | None, penalty: float):
         from transformers import DynamicCache
 
@@ -191,7 +193,7 @@ class DeviceBatch:
         of the greedy choice after each fed token: the repetition penalty on the output tokens
         set in ``seen`` (a bit field per fed token), then the constraint at ``states`` (a row of
         ``table`` per fed token)."""
-        k = self.fed = max(len(f) for f in fed)
+        k = self.fed = self.width(max(len(f) for f in fed))
         rows = len(self.select) if self.select is not None else self.ids.shape[0]
         width = 2 + k * (2 + (states is not None) + (seen is not None))
         host = [[0] * width for _ in range(rows)]  # padding slots: id 0, masked out, any state, nothing seen
@@ -229,6 +231,10 @@ class DeviceBatch:
         choice, finite = fetch(logits.argmax(-1), finite)  # the one read of this forward
         self._check_finite(finite, self.live)
         return [choice[r * k : (r + 1) * k] for r in self.live]
+
+    def width(self, n: int) -> int:
+        """Slots a forward feeds when the longest row feeds ``n`` tokens (the rest: masked padding)."""
+        return n
 
     def _check_finite(self, finite: list[int], rows) -> None:
         """Refuse outputs that are NaN or inf on an active row (padding rows never count)."""
@@ -269,7 +275,7 @@ class DeviceBatch:
         self.keep = keep
         self.holes = keep > 0 and any(v < keep for v in valid)
         self.masked |= self.holes
-        if self.cache is not None and len(live) < len(self.live):
+        if self.cache is not None and self.drops_rows and len(live) < len(self.live):
             self.select, self.live = live, list(range(len(live)))
             self.kept = [kept[r] for r in live]
         else:

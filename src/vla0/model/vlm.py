@@ -258,10 +258,13 @@ class VLA0Model:
         drafts: list[list[str]] | None = None,
         use_cache: bool = True,
         max_new_tokens: int | None = None,
+        static: bool = False,
+        compile: bool = False,
     ) -> tuple[list[list[int]], list[DecodeStats]]:
         """Greedy decoding of a left-padded batch under the config's constraint -> (new token ids
         per sample, ``DecodeStats`` per sample). ``steps`` < H stops after that many timesteps
-        (``steps * D`` numbers); ``drafts`` (draft numbers per sample) make it speculative."""
+        (``steps * D`` numbers); ``drafts`` (draft numbers per sample) make it speculative.
+        ``static`` / ``compile``: the static-shape path (``vla0.model.decode_static``), same tokens."""
         horizon, dims = self.config.action.horizon, self.codec.action_dim
         steps = horizon if steps is None else steps
         if not 1 <= steps <= horizon:
@@ -279,6 +282,8 @@ class VLA0Model:
             drafts=drafts,
             stop_numbers=steps * dims if steps < horizon else None,
             use_cache=use_cache,
+            static=static,
+            compile=compile,
         )
 
     def generate_ids(self, batch: dict, use_cache: bool = True, max_new_tokens: int | None = None) -> list[list[int]]:
@@ -291,10 +296,12 @@ class VLA0Model:
         steps: int | None = None,
         decode: str = "greedy",
         previous: list[tuple[str | None, int]] | None = None,
+        compile: bool = False,
     ) -> list[Prediction]:
         """Observations -> one ``Prediction`` each (``steps`` timesteps, default H). Under
         ``decode="speculative"``, ``previous[i]`` = (the text of sample i's previous chunk, the
-        timesteps executed since) is the draft; the output is the same as greedy's."""
+        timesteps executed since) is the draft; the output is the same as greedy's. ``compile``:
+        the decode forwards through ``torch.compile`` over a static cache (the same output)."""
         check_choice("decode", decode, DECODES)
         dims, horizon = self.codec.action_dim, self.config.action.horizon
         if not isinstance(samples, (list, tuple)) or not samples:
@@ -310,7 +317,9 @@ class VLA0Model:
         self.vlm.eval()
         try:
             feats = [self.encode({**s, "actions": None}, train=False) for s in samples]
-            ids, stats = self.decode_ids(self.collate(feats, padding_side="left"), steps=steps, drafts=drafts)
+            ids, stats = self.decode_ids(
+                self.collate(feats, padding_side="left"), steps=steps, drafts=drafts, compile=compile
+            )
         finally:
             self.vlm.train(was_training)
         texts = [self.tokenizer.decode(row, skip_special_tokens=True) for row in ids]

@@ -50,7 +50,9 @@ def placement(model: VLA0Model) -> dict:
 
 
 class Policy(ChunkPolicy):
-    def __init__(self, model: VLA0Model, ensemble: EnsembleConfig | None = None, decode: str = "greedy"):
+    def __init__(
+        self, model: VLA0Model, ensemble: EnsembleConfig | None = None, decode: str = "greedy", compile: bool = False
+    ):
         ensemble = ensemble or model.config.ensemble
         horizon = model.config.action.horizon
         check_execute_steps(ensemble.execute_steps, horizon)
@@ -61,6 +63,7 @@ class Policy(ChunkPolicy):
         self.repaired_calls = 0
         self.failed_calls = 0
         self.decode = check_choice("decode", decode, DECODES)
+        self.compile = bool(compile)  # torch.compile the decode forwards (vla0.model.decode_static)
         for name in DECODE_COUNTERS:
             setattr(self, name, 0)
 
@@ -73,10 +76,12 @@ class Policy(ChunkPolicy):
         dtype=None,
         decode: str = "greedy",
         constraint: str | None = None,
+        compile: bool = False,
     ) -> Policy:
         """``device`` (a string or ``torch.device``; default the GPU if there is one) and ``dtype`` (default
         bf16 on GPUs that have it natively, fp16 on older GPUs, float32 on the CPU: ``vla0.model.devices``);
-        ``constraint`` (tokens, grammar) replaces the checkpoint's; ``decode`` is greedy or speculative."""
+        ``constraint`` (tokens, grammar) replaces the checkpoint's; ``decode`` is greedy or speculative;
+        ``compile``: the decode forwards through ``torch.compile`` (``docs/decoding.md``)."""
         folder = Path(folder).expanduser()
         if not folder.is_dir():
             raise UserError(f"checkpoint folder {folder} does not exist")
@@ -87,7 +92,7 @@ class Policy(ChunkPolicy):
         device = as_device(device)
         dtype = auto_dtype(device) if dtype is None else dtype
         model = VLA0Model.from_pretrained(str(folder), config, dtype=dtype, device=device)
-        return cls(model, ensemble, decode=decode)
+        return cls(model, ensemble, decode=decode, compile=compile)
 
     @property
     def config(self) -> PolicyConfig:
@@ -133,7 +138,7 @@ class Policy(ChunkPolicy):
             ensemble = dataclasses.replace(self.ensembler.config, **changes)
         except (TypeError, ValueError) as e:
             raise UserError(f"ensemble settings {changes}: {e}") from e
-        return Policy(self.model, ensemble, decode=self.decode)
+        return Policy(self.model, ensemble, decode=self.decode, compile=self.compile)
 
     def predict_chunks(
         self, observations: list[dict], steps: int | None = None, previous: list[tuple[str | None, int]] | None = None
@@ -144,7 +149,11 @@ class Policy(ChunkPolicy):
         (``vla0.policy.observations``). ``previous[i]`` (observation i's previous chunk text, timesteps
         executed since) drafts speculative decoding: a caller keeps each row's ``text`` for its next call."""
         preds = self.model.predict_chunks(
-            [as_observation(o) for o in observations], steps=steps, decode=self.decode, previous=previous
+            [as_observation(o) for o in observations],
+            steps=steps,
+            decode=self.decode,
+            previous=previous,
+            compile=self.compile,
         )
         results = [ChunkResult(p.decoded.actions, p.text, p.stats, p.decoded) for p in preds]
         for r in results:
