@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import functools
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -176,6 +177,7 @@ class _Row:
     finished: bool = False
     pending: int | None = None  # the last generated token: not yet in the cache
     seen: set[int] = field(default_factory=set)  # output tokens in the sequence (for a repetition penalty)
+    reported: int = 0  # numbers closed when ``on_numbers`` last heard of this row
 
     def push(self, token: int, vocab: ActionTokens, max_new: int, stop: int) -> None:
         self.out.append(token)
@@ -201,6 +203,14 @@ class _Row:
                 return j + 1
         return len(draft) + 1
 
+    def closed(self, vocab: ActionTokens) -> list[int]:
+        """The ids of the text up to its last closed number: the digits of the open one, and the
+        separators after the last closed one, left out."""
+        ids = self.out[: len(self.out) - len(self.state.digits)]
+        while ids and ids[-1] not in vocab.digits:
+            ids = ids[:-1]
+        return ids
+
     def text(self, vocab: ActionTokens, stop: int) -> list[int]:
         """The action text's ids: without the end of turn, or the space that closed number ``stop``."""
         closed = self.state.done or (self.state.numbers >= stop and self.out[-1] == vocab.space)
@@ -217,12 +227,18 @@ def decode(
     max_new: int,
     stop_numbers: int | None = None,
     drafts: list[list[str]] | None = None,
+    on_numbers: Callable[[int, int, list[int]], None] | None = None,
     use_cache: bool = True,
     static: bool = False,
     compile: bool = False,
 ) -> tuple[list[list[int]], list[DecodeStats]]:
     """Greedy decoding of a left-padded batch under ``constraint``, speculating from ``drafts``
     (draft numbers per row, see ``shifted_draft``; None or empty: plain greedy).
+
+    ``on_numbers(i, numbers, ids)`` (streaming) is called after every forward in which row ``i``
+    closed numbers: how many it has closed and the ids of its text up to the last of them. A
+    number is closed only by the token after it (a space or the end of turn), so those ids are a
+    prefix of the row's final text. An exception it raises ends the decode (a cancellation).
 
     A row stops at the end of turn, after ``max_new`` tokens, or once ``stop_numbers`` numbers
     are closed (one-step decoding). The model's ``generation_config.repetition_penalty`` applies
@@ -246,6 +262,11 @@ def decode(
     active, drafted = rows, [[] for _ in rows]
     while True:
         valid = [r.accept([ids[c] for c in cs], d, vocab, max_new, stop) for r, cs, d in zip(active, choice, drafted)]
+        if on_numbers is not None:
+            for i, row in enumerate(rows):
+                if row.state.numbers > row.reported:
+                    row.reported = row.state.numbers
+                    on_numbers(i, row.reported, row.closed(vocab))
         run.settle(valid, [r.finished for r in active])
         active = [r for r in active if not r.finished]
         if not active:

@@ -11,6 +11,7 @@ datasets, simulators or ensembling.
 from __future__ import annotations
 
 import numbers
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -258,6 +259,7 @@ class VLA0Model:
         drafts: list[list[str]] | None = None,
         use_cache: bool = True,
         max_new_tokens: int | None = None,
+        on_numbers: Callable[[int, int, list[int]], None] | None = None,
         static: bool = False,
         compile: bool = False,
     ) -> tuple[list[list[int]], list[DecodeStats]]:
@@ -282,6 +284,7 @@ class VLA0Model:
             drafts=drafts,
             stop_numbers=steps * dims if steps < horizon else None,
             use_cache=use_cache,
+            on_numbers=on_numbers,
             static=static,
             compile=compile,
         )
@@ -296,11 +299,14 @@ class VLA0Model:
         steps: int | None = None,
         decode: str = "greedy",
         previous: list[tuple[str | None, int]] | None = None,
+        on_steps: Callable[[int, np.ndarray], None] | None = None,
         compile: bool = False,
     ) -> list[Prediction]:
         """Observations -> one ``Prediction`` each (``steps`` timesteps, default H). Under
         ``decode="speculative"``, ``previous[i]`` = (the text of sample i's previous chunk, the
-        timesteps executed since) is the draft; the output is the same as greedy's. ``compile``:
+        timesteps executed since) is the draft; the output is the same as greedy's.
+        ``on_steps(i, actions)`` (streaming) hears, while the batch decodes, each time sample i has
+        more whole timesteps written: their actions ``[k, D]``, the first k rows of its final chunk. ``compile``:
         the decode forwards through ``torch.compile`` over a static cache (the same output)."""
         check_choice("decode", decode, DECODES)
         dims, horizon = self.codec.action_dim, self.config.action.horizon
@@ -313,17 +319,30 @@ class VLA0Model:
         drafts = None
         if decode == "speculative" and previous is not None:
             drafts = [shifted_draft(text, shift, dims, steps * dims) for text, shift in previous]
+        on_numbers = None if on_steps is None else self._steps_heard(steps, on_steps)
         was_training = self.vlm.training
         self.vlm.eval()
         try:
             feats = [self.encode({**s, "actions": None}, train=False) for s in samples]
-            ids, stats = self.decode_ids(
-                self.collate(feats, padding_side="left"), steps=steps, drafts=drafts, compile=compile
-            )
+            batch = self.collate(feats, padding_side="left")
+            ids, stats = self.decode_ids(batch, steps=steps, drafts=drafts, on_numbers=on_numbers, compile=compile)
         finally:
             self.vlm.train(was_training)
         texts = [self.tokenizer.decode(row, skip_special_tokens=True) for row in ids]
         return [Prediction(self.codec.decode(t, steps), t, s) for t, s in zip(texts, stats)]
+
+    def _steps_heard(self, steps: int, on_steps: Callable[[int, np.ndarray], None]):
+        """``decode``'s ``on_numbers`` -> ``on_steps(i, [k, D])`` each time row i has more whole
+        timesteps (``steps`` at most): its text so far, read by the codec."""
+        dims, heard = self.codec.action_dim, {}
+
+        def on_numbers(i: int, closed: int, ids: list[int]) -> None:
+            k = min(closed // dims, steps)
+            if k > heard.get(i, 0):
+                heard[i] = k
+                on_steps(i, self.codec.whole_steps(self.tokenizer.decode(ids, skip_special_tokens=True))[:k])
+
+        return on_numbers
 
     def predict(self, samples: list[dict]) -> tuple[list[DecodeResult], list[str]]:
         """Observations -> decoded action chunks ``[H, D]`` (with repair records) and raw texts."""

@@ -158,6 +158,16 @@ class ActionCodec:
             k = k[:horizon]
         return DecodeResult(self.from_integers(k), k, repairs, details)
 
+    def whole_steps(self, text: str) -> np.ndarray:
+        """The actions of the whole timesteps of ``text`` whose every number is complete (the
+        beginning of a text being written): ``[k, D]``, k >= 0. They are the first k rows of what
+        ``decode`` makes of any text that begins with ``text`` (the same clamping, no padding), so a
+        streaming caller can act on them before the rest is written."""
+        d = self.action_dim
+        values = np.array([min(max(int(m), 0), self.bins) for m in _NUMBER.findall(text)], dtype=np.int64)
+        steps = values.size // d
+        return self.from_integers(values[: steps * d].reshape(steps, d))
+
     # -- persistence ----------------------------------------------------------------
     def to_dict(self) -> dict:
         return {"low": self.low.tolist(), "high": self.high.tolist(), "bins": self.bins}

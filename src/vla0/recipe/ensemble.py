@@ -61,8 +61,7 @@ class ActionEnsembler:
     def reset(self) -> None:
         self.chunks = []
 
-    def _weights(self) -> np.ndarray:
-        n = len(self.chunks)
+    def _weights(self, n: int) -> np.ndarray:
         age = np.arange(n - 1, -1, -1, dtype=np.float64)  # oldest first
         mode = self.config.mode
         if mode == "none":
@@ -73,27 +72,41 @@ class ActionEnsembler:
             return self.config.decay**age
         return np.exp(-self.config.act_k * np.arange(n, dtype=np.float64))
 
-    def add(self, chunk) -> np.ndarray:
-        """Add a new chunk ``[H, D]``; return the next ``execute_steps`` actions to run."""
+    def _with(self, chunk) -> list[np.ndarray]:
+        """The chunks kept once ``chunk`` ``[h, D]`` is added."""
         chunk = np.asarray(chunk, dtype=np.float64)
         if chunk.ndim != 2 or chunk.shape[0] == 0:
             raise ValueError(f"chunk must have shape [H, D] with H >= 1, got {chunk.shape}")
         if self.chunks and chunk.shape[1] != self.chunks[0].shape[1]:
             raise ValueError(f"chunk has {chunk.shape[1]} dims, earlier chunks {self.chunks[0].shape[1]}")
         step = self.config.execute_steps
-        if self.config.mode == "none":
-            self.chunks = []
-        self.chunks = [c[step:] for c in self.chunks if len(c) > step]
-        self.chunks.append(chunk)
-        self.chunks = self.chunks[-self.config.max_chunks :]
-        return self.current(min(step, len(chunk)))
+        kept = [] if self.config.mode == "none" else self.chunks
+        kept = [c[step:] for c in kept if len(c) > step]
+        return [*kept, chunk][-self.config.max_chunks :]
+
+    def add(self, chunk) -> np.ndarray:
+        """Add a new chunk ``[H, D]``; return the next ``execute_steps`` actions to run."""
+        self.chunks = self._with(chunk)
+        return self.current(min(self.config.execute_steps, len(self.chunks[-1])))
+
+    def preview(self, first) -> np.ndarray:
+        """What ``add`` would return for a new chunk that begins with the timesteps ``first``
+        ``[k, D]``, as far as they reach (its first ``min(k, execute_steps)`` actions), without adding
+        it: step t mixes only the chunks' rows t, so these are ``add``'s actions, to the bit. A
+        streaming policy acts on them while the rest of the chunk is decoded."""
+        chunks = self._with(first)
+        return _mix(chunks, self._weights(len(chunks)), min(self.config.execute_steps, len(chunks[-1])))
 
     def current(self, steps: int) -> np.ndarray:
         """Weighted mean over chunks for each of the next ``steps`` steps: ``[steps, D]``."""
-        weights = self._weights()
-        out = []
-        for t in range(steps):
-            covering = [(w, c[t]) for w, c in zip(weights, self.chunks) if len(c) > t and w > 0]
-            total = sum(w for w, _ in covering)
-            out.append(sum(w * a for w, a in covering) / total)
-        return np.stack(out)
+        return _mix(self.chunks, self._weights(len(self.chunks)), steps)
+
+
+def _mix(chunks: list[np.ndarray], weights: np.ndarray, steps: int) -> np.ndarray:
+    """Per step t < ``steps``, the ``weights``' mean of the chunks' rows t (of those that reach t)."""
+    out = []
+    for t in range(steps):
+        covering = [(w, c[t]) for w, c in zip(weights, chunks) if len(c) > t and w > 0]
+        total = sum(w for w, _ in covering)
+        out.append(sum(w * a for w, a in covering) / total)
+    return np.stack(out)
