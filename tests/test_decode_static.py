@@ -1,15 +1,20 @@
 """vla0.model.decode_static: the preallocated cache with bucketed widths writes the tokens the
-dynamic cache writes (greedy, grammar, speculative, one step; batch 1 and 4; three families)."""
+dynamic cache writes (greedy, grammar, speculative, one step; batch 1 and 4; three families), and
+``torch.compile`` of its forwards writes them too, over whole episodes, with a bounded number of
+graphs (dynamo's ``unique_graphs`` counter): none more once every width has been seen."""
 
 import copy
 import dataclasses
 
 import numpy as np
 import pytest
-from conftest import SMALL_VOCAB, make_policy_config, random_sample
+from conftest import SMALL_VOCAB, TRAJECTORY, make_policy_config, random_sample, trajectory_episode, trajectory_model
+from torch._dynamo.utils import counters
 
 from vla0.model.decode_static import cache_length, widths
 from vla0.model.vlm import VLA0Model
+from vla0.policy.local import Policy
+from vla0.recipe.ensemble import EnsembleConfig
 
 
 @pytest.fixture(scope="module")
@@ -60,3 +65,47 @@ def test_static_cache_decodes_the_dynamic_caches_tokens(request, folder, size):
             assert model.decode_ids(copy.deepcopy(batch), steps=1, drafts=drafts, static=True) == one
         # the drafts were used, not only greedy (the untrained SmolVLM2 accepts none of them)
         assert folder.name.startswith("tiny-smolvlm") or any(s.accepted_draft_tokens for s in spec[1])
+
+
+def graphs() -> int:
+    return counters["stats"]["unique_graphs"]
+
+
+def episode(policy: Policy, obs: list[dict]) -> tuple[list[np.ndarray], list[str]]:
+    policy.reset()
+    actions, texts = [], []
+    for o in obs:
+        actions.append(policy.act(o))
+        texts.append(policy.previous_text)
+    return actions, texts
+
+
+def test_compiled_decoding_is_eager_token_for_token_with_bounded_graphs(tiny_model_dir):
+    """An episode under speculative decoding and ensembling (a greedy first chunk, then verify
+    forwards of many widths, each as wide as its draft): the same texts and actions as eager, at
+    most one graph per width; a second episode compiles nothing. Then a batch of four (greedy,
+    speculative, the grammar) and one step, compiled, equal eager. The untrained model at the
+    trained policy's shapes (``TRAJECTORY``): compiling depends on shapes, not on weights."""
+    horizon, dims, bins, length = TRAJECTORY
+    model = trajectory_model(tiny_model_dir, horizon, dims, bins)
+    model.vlm.eval()
+    # the grammar: an untrained model's text is then always whole numbers, so every chunk drafts the next
+    grammar = VLA0Model(model.vlm, model.processor, dataclasses.replace(model.config, constraint="grammar"))
+    obs = trajectory_episode(horizon, length)[0]
+    ensemble = EnsembleConfig(mode="v1", execute_steps=1)
+    eager = episode(Policy(grammar, ensemble, decode="speculative"), obs)
+    before = graphs()
+    policy = Policy(grammar, ensemble, decode="speculative", compile=True)
+    compiled = episode(policy, obs)
+    assert compiled[1] == eager[1] and all(np.array_equal(a, b) for a, b in zip(compiled[0], eager[0]))
+    budget = model.codec.max_text_tokens(horizon) + len(model.chat.end_ids)
+    assert 1 < graphs() - before <= len(widths(budget))  # one per width seen, at batch 1
+    seen = graphs()
+    assert episode(policy, obs)[1] == eager[1] and graphs() == seen  # every shape seen: nothing compiled
+
+    batch, texts = obs[2:6], eager[1][1:5]  # each observation's previous chunk: the draft
+    previous = [(t, 1) for t in texts]
+    for m, kwargs in ((model, dict(decode="speculative", previous=previous)), (grammar, dict(decode="greedy")),
+                      (model, dict(steps=1))):  # fmt: skip
+        want = [p.text for p in m.predict_chunks(batch, **kwargs)]
+        assert [p.text for p in m.predict_chunks(batch, compile=True, **kwargs)] == want, kwargs
