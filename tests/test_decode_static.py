@@ -80,6 +80,7 @@ def episode(policy: Policy, obs: list[dict]) -> tuple[list[np.ndarray], list[str
     return actions, texts
 
 
+@pytest.mark.slow  # inductor compiles ~20 graphs: minutes on 2 cores with a cold cache (seconds with a warm one)
 def test_compiled_decoding_is_eager_token_for_token_with_bounded_graphs(tiny_model_dir):
     """An episode under speculative decoding and ensembling (a greedy first chunk, then verify
     forwards of many widths, each as wide as its draft): the same texts and actions as eager, at
