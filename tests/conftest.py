@@ -110,6 +110,24 @@ def random_sample(rng, cameras=("image", "wrist_image"), horizon=4, dims=7, side
     return s
 
 
+def left_padded_observations(seed: int, n: int) -> list[dict]:
+    """``n`` observations whose prompts differ in length: a batch of them is left-padded."""
+    rng = np.random.default_rng(seed)
+    obs = [random_sample(rng, with_actions=False) for _ in range(n)]
+    for i, o in enumerate(obs):
+        o["instruction"] = "x" * (i + 1) + " open the drawer"  # prompts of different lengths: left padding
+    return obs
+
+
+@pytest.fixture(scope="session")
+def qwen3_vl_model_dir(tmp_path_factory):
+    """The tiny Qwen3-VL, small vocabulary."""
+    from vla0.testing.tiny import TinyModelConfig, make_tiny_model
+
+    folder = tmp_path_factory.mktemp("tiny-qwen3-vl")
+    return make_tiny_model(folder, TinyModelConfig(family="qwen3_vl", vocab_size=SMALL_VOCAB))
+
+
 @pytest.fixture(scope="session")
 def tiny_model(tiny_model_dir):
     from vla0.model.vlm import VLA0Model

@@ -10,7 +10,7 @@ import re
 
 import numpy as np
 import pytest
-from conftest import TRAJECTORY, make_policy_config, random_sample
+from conftest import TRAJECTORY, left_padded_observations, make_policy_config
 
 from vla0.errors import UserError
 from vla0.model.decode import (
@@ -40,14 +40,6 @@ def reference_generate(model: VLA0Model, batch: dict, max_new: int) -> list[list
     return [row[: row.index(eot)] if eot in row else row for row in new]
 
 
-def observations(seed: int, n: int) -> list[dict]:
-    rng = np.random.default_rng(seed)
-    obs = [random_sample(rng, with_actions=False) for _ in range(n)]
-    for i, o in enumerate(obs):
-        o["instruction"] = "x" * (i + 1) + " open the drawer"  # prompts of different lengths: left padding
-    return obs
-
-
 # The decode loop never looks at which ids the digits have: the small vocabulary in the fast suite,
 # the real Qwen vocabulary (151,936 output rows, its own digit ids) in the whole suite.
 @pytest.fixture(scope="module", params=["small_vocab", pytest.param("real_vocab", marks=pytest.mark.slow)])
@@ -67,7 +59,7 @@ def untrained(request, tiny_model_dir):
 def test_greedy_tokens_is_generate_token_for_token(untrained):
     """Alone and in a left-padded batch, with the real Qwen vocabulary and a small one."""
     model = untrained
-    obs = observations(1, 3)
+    obs = left_padded_observations(1, 3)
     max_new = model.codec.max_text_tokens(2) + len(model.chat.end_ids)
     for group in ([obs[0]], obs):
         batch = model.collate([model.encode(o) for o in group], padding_side="left")
@@ -82,7 +74,7 @@ def test_a_repetition_penalty_in_the_generation_config_applies_as_generate_appli
     """Qwen's Instruct models ship repetition_penalty 1.05; generate applied it to vla0's (and the
     authors') greedy decoding, so the decode loop does too: prompt tokens count, padding does not."""
     model = untrained
-    batch = model.collate([model.encode(o) for o in observations(3, 3)], padding_side="left")
+    batch = model.collate([model.encode(o) for o in left_padded_observations(3, 3)], padding_side="left")
     plain = model.generate_ids(copy.deepcopy(batch))
     model.vlm.generation_config.repetition_penalty = 50.0  # large enough to change an untrained model's text
     try:
@@ -105,7 +97,7 @@ def test_a_repetition_penalty_in_the_generation_config_applies_as_generate_appli
 def test_grammar_never_repairs_where_tokens_always_does(untrained):
     tokens = untrained
     grammar = VLA0Model(tokens.vlm, tokens.processor, dataclasses.replace(tokens.config, constraint="grammar"))
-    obs = observations(2, 3)
+    obs = left_padded_observations(2, 3)
     free, _ = tokens.predict(obs)
     assert all(r.repaired for r in free)  # an untrained model writes no valid chunk
     results, texts = grammar.predict(obs)

@@ -8,29 +8,13 @@ import dataclasses
 
 import numpy as np
 import pytest
-from conftest import SMALL_VOCAB, TRAJECTORY, make_policy_config, random_sample, trajectory_episode, trajectory_model
+from conftest import TRAJECTORY, left_padded_observations, make_policy_config, trajectory_episode, trajectory_model
 from torch._dynamo.utils import counters
 
 from vla0.model.decode_static import cache_length, widths
 from vla0.model.vlm import VLA0Model
 from vla0.policy.local import Policy
 from vla0.recipe.ensemble import EnsembleConfig
-
-
-@pytest.fixture(scope="module")
-def qwen3_vl_model_dir(tmp_path_factory):
-    from vla0.testing.tiny import TinyModelConfig, make_tiny_model
-
-    folder = tmp_path_factory.mktemp("tiny-qwen3-vl")
-    return make_tiny_model(folder, TinyModelConfig(family="qwen3_vl", vocab_size=SMALL_VOCAB))
-
-
-def observations(seed: int, n: int) -> list[dict]:
-    rng = np.random.default_rng(seed)
-    obs = [random_sample(rng, with_actions=False) for _ in range(n)]
-    for i, o in enumerate(obs):
-        o["instruction"] = "x" * (i + 1) + " open the drawer"  # prompts of different lengths: left padding
-    return obs
 
 
 def test_widths_and_cache_length():
@@ -52,7 +36,7 @@ def test_static_cache_decodes_the_dynamic_caches_tokens(request, folder, size):
     for constraint in ("tokens", "grammar"):
         model = VLA0Model.from_pretrained(str(folder), dataclasses.replace(cfg, constraint=constraint))
         model.vlm.eval()
-        obs = observations(0, 4)
+        obs = left_padded_observations(0, 4)
         for group in (obs[:1], obs):
             batch = model.collate([model.encode(o) for o in group], padding_side="left")
             ids, stats = model.decode_ids(copy.deepcopy(batch))

@@ -90,13 +90,6 @@ def test_smolvlm_image_size_rules_come_from_its_processor(smolvlm_model_dir):
     assert ids.count(small.tokenizer.convert_tokens_to_ids("<image>")) == 2 * 4  # (32 / 16) ** 2 per image
 
 
-@pytest.fixture(scope="module")
-def qwen3_vl_model_dir(tmp_path_factory):
-    from vla0.testing.tiny import TinyModelConfig, make_tiny_model
-
-    return make_tiny_model(tmp_path_factory.mktemp("tiny-qwen3-vl"), TinyModelConfig(family="qwen3_vl", vocab_size=512))
-
-
 def _overfit(model_dir, cfg, steps: int, lr: float):
     return overfit_model(model_dir, cfg, steps, lr)
 
